@@ -54,6 +54,7 @@ class PolicyModel(nn.Module):
     """
 
     context_length: int = 1
+    uses_returns: bool = True  # conditioned on returns-to-go: evaluated at every target return
 
     def loss(self, batch: Batch, progress: float) -> tuple[torch.Tensor, dict[str, float]]:
         """Training loss on a batch and the named terms to log.

@@ -1,0 +1,51 @@
+"""The task registry: the paper's 21 tasks, their environments, references and targets."""
+
+import pytest
+
+from sdmb.envs import make_env
+from sdmb.errors import UserError
+from sdmb.tasks import PAPER_TASKS, TASKS, get_task
+
+
+def test_the_papers_21_tasks_are_registered():
+    assert len(PAPER_TASKS) == 21
+    assert sum(TASKS[t].suite == "mujoco" for t in PAPER_TASKS) == 9
+    assert sum(TASKS[t].suite == "adroit" for t in PAPER_TASKS) == 12
+
+
+def test_d4rl_reference_scores_and_normalisation():
+    hopper = get_task("hopper-medium-replay")
+    assert hopper.reference == (-20.272305, 3234.3)
+    assert hopper.normalized_score(3234.3, hopper.reference) == pytest.approx(100.0)
+    assert hopper.normalized_score(-20.272305, hopper.reference) == pytest.approx(0.0)
+    assert get_task("door-cloned").reference == (-56.512833, 2880.5693)
+
+
+def test_sources():
+    assert get_task("hopper-medium-expert").minari_ids == ("mujoco/hopper/medium-v0", "mujoco/hopper/expert-v0")
+    assert get_task("hopper-medium-replay").minari_ids == ()  # Minari publishes no medium-replay
+    assert get_task("pen-human").minari_ids == ("D4RL/pen/human-v2",)
+    assert not get_task("pen-human").generatable and get_task("pen-expert").generatable
+
+
+def test_targets_follow_the_reference_implementations():
+    assert get_task("hopper-medium").targets == (3600.0, 1800.0)
+    assert get_task("door-expert").targets == (2000.0, 1000.0, 500.0) and get_task("door-expert").return_scale == 100.0
+
+
+@pytest.mark.parametrize("name", ["hopper-medium", "walker2d-medium", "halfcheetah-medium", "pen-expert", "door-expert",
+                                  "hammer-expert", "relocate-expert", "pendulum-medium"])
+def test_environments_exist_with_the_registered_episode_length(name):
+    task = get_task(name)
+    env = make_env(task)
+    try:
+        assert env.spec.max_episode_steps == task.max_episode_steps
+        obs, _ = env.reset(seed=0)
+        assert obs.ndim == 1
+    finally:
+        env.close()
+
+
+def test_unknown_task_is_a_user_error():
+    with pytest.raises(UserError, match="unknown task 'hoper-medium'"):
+        get_task("hoper-medium")
