@@ -17,9 +17,15 @@ energy:
   e_ac_pj: 0.9    # 45 nm, 32-bit float accumulate
 
 # Behaviour policies for locally generated datasets (D4RL protocol; sdmb/behaviour.py).
+# The defaults follow D4RL (SAC, 1M steps, 1M-step datasets); GenerationConfig documents each knob.
+# CPU profiles use PPO instead: ~1.3k Hopper steps/s against SAC's ~75 here (measured), and
+# PPO reaches Hopper's medium return (1/3 of D4RL's expert, 1078) in ~140k steps (~2 min).
 generation:
-  defaults: {}
-  domains: {}
+  defaults: {algorithm: sac, total_timesteps: 1000000, dataset_steps: 1000000, eval_every: 10000, eval_episodes: 10}
+  domains:
+    pendulum:   # the smoke domain: no D4RL reference, so its expert return is the maximum, 200
+      {algorithm: ppo, total_timesteps: 30000, eval_every: 2000, eval_episodes: 5, expert_return: 200.0,
+       dataset_steps: 10000, random_episodes: 20}
 
 # Reference hyperparameters (DESIGN.md "Methods"): what the `paper` profile runs.
 methods:
@@ -47,6 +53,10 @@ profiles:
     seeds: [0, 1, 2]
     methods: [bc, dt]
     dataset_sources: [local, generate]
+    generation:
+      domains:
+        hopper: {algorithm: ppo, total_timesteps: 300000, eval_every: 20000, eval_episodes: 5, dataset_steps: 100000,
+                 random_episodes: 20}
     train: {steps: 2000, eval_every: 1000, eval_episodes: 5}
     evaluation: {episodes: 10}
     bootstrap_reps: 2000

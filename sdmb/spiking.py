@@ -41,11 +41,17 @@ def _lif_forward(x: torch.Tensor, decay: float, threshold: float) -> tuple[torch
     return u, s
 
 
+def _next_up(value: float) -> float:
+    """The smallest float32 above value (for bf16/fp16 too: comparisons run in float32)."""
+    return torch.nextafter(torch.tensor(value), torch.tensor(float("inf"))).item()
+
+
 class _LIFFunction(torch.autograd.Function):
     """Heaviside spikes forward, rectangular surrogate gradient backward (DSFormer's `ActFun`).
 
-    d s / d u = 1 / (2 * width) where |u - threshold| < width (DSFormer: threshold 0.5, width 0.5,
-    i.e. 1 on (0, 1)). As in DSFormer's LIFNode the reset term uses the detached spike, so the
+    d s / d u = 1 / (2 * width) on the open interval (threshold - width, threshold + width)
+    (DSFormer: |u - threshold| < width with threshold 0.5, width 0.5, i.e. 1 on (0, 1); the two
+    differ only within float rounding of the interval's ends). As in DSFormer's LIFNode the reset term uses the detached spike, so the
     gradient flows through the leak (decay * (1 - s[t-1])) but not through the reset decision.
     """
 
@@ -60,22 +66,20 @@ class _LIFFunction(torch.autograd.Function):
     def backward(ctx, grad_s):
         (u,) = ctx.saved_tensors
         decay, threshold, width = ctx.constants
+        # hardtanh_backward(g, u, lo, hi) = g where lo < u < hi, else 0: one fused pass per mask
+        window = torch.ops.aten.hardtanh_backward
+        below = _next_up(threshold)  # u < below  <=>  u <= threshold  <=>  s = 0
         grad_s = grad_s.contiguous()
         grad_x = torch.empty_like(u)
-        surrogate = torch.empty_like(u[0])
         carry = torch.empty_like(u[0])
         for t in range(u.shape[0] - 1, -1, -1):
-            # surrogate = 1[|u - threshold| < width] / (2 width)
-            torch.sub(u[t], threshold, out=surrogate).abs_()
-            torch.lt(surrogate, width, out=surrogate)
+            # dL/du[t] = dL/ds[t] * surrogate(u[t]) + decay * (1 - s[t]) * dL/du[t+1]
+            window(grad_s[t], u[t], threshold - width, threshold + width, grad_input=grad_x[t])
             if width != 0.5:
-                surrogate.mul_(0.5 / width)
-            if t == u.shape[0] - 1:
-                torch.mul(grad_s[t], surrogate, out=grad_x[t])
-            else:  # dL/du[t] = dL/ds[t] * surrogate + dL/du[t+1] * decay * (1 - s[t])
-                torch.le(u[t], threshold, out=carry)
-                carry.mul_(grad_x[t + 1]).mul_(decay)
-                torch.addcmul(carry, grad_s[t], surrogate, out=grad_x[t])
+                grad_x[t].mul_(0.5 / width)
+            if t < u.shape[0] - 1:
+                window(grad_x[t + 1], u[t], float("-inf"), below, grad_input=carry)
+                grad_x[t].add_(carry, alpha=decay)
         return grad_x, None, None, None
 
 

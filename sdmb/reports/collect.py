@@ -13,6 +13,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import pandas as pd
 
 from sdmb.errors import UserError
@@ -81,6 +82,10 @@ class Plan:
         if self.energy_runs is not None:
             return run in self.energy_runs
         return run.method in ENERGY_METHODS
+
+    @property
+    def seeds(self) -> list[int]:
+        return sorted({r.seed for r in self.runs})
 
     @property
     def methods(self) -> list[str]:
@@ -218,8 +223,6 @@ def runs_frame(records: Iterable[RunRecord]) -> pd.DataFrame:
 
     A run without metrics keeps one row whose status and note say why.
     """
-    import numpy as np
-
     rows = []
     for r in records:
         if not r.ok:

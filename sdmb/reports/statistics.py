@@ -20,6 +20,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import pandas as pd
 from rliable import metrics as rly
+from scipy.stats import trim_mean
 
 from sdmb.reports.collect import order_methods
 
@@ -60,8 +61,6 @@ class Interval:
 # Each aggregate: (rliable's estimator for the point estimate, the same statistic over a batch of
 # score matrices [reps, runs, tasks] -> [reps] for the bootstrap).
 def _iqm_batch(x: np.ndarray) -> np.ndarray:
-    from scipy.stats import trim_mean
-
     return trim_mean(x.reshape(len(x), -1), proportiontocut=0.25, axis=1)
 
 
@@ -142,18 +141,21 @@ class Aggregates:
     profiles: dict[str, tuple[np.ndarray, np.ndarray, np.ndarray]]  # method -> (profile, low, high)
     taus: np.ndarray
     excluded: dict[str, str] = field(default_factory=dict)  # method -> why it is not aggregated
+    dropped: dict[str, str] = field(default_factory=dict)  # task -> why it is not a common task
 
     @property
     def methods(self) -> list[str]:
         return list(self.estimates)
 
 
-def score_matrices(scores: pd.DataFrame, protocol: str) -> tuple[list[str], dict[str, np.ndarray], dict[str, str]]:
+def score_matrices(scores: pd.DataFrame, protocol: str):
     """Per method a [runs, tasks] matrix over the tasks every compared method has run.
 
     The common tasks are those on which every core method (BC, DT, PSSA, SDMB) that ran at all
     has a run; another method is aggregated only if it covers them too. A task with more seeds
     than another contributes its lowest-numbered seeds, so the matrix is rectangular.
+
+    Returns (tasks, {method: matrix}, {method: why excluded}, {task: why dropped}).
     """
     frame = scores[scores["protocol"] == protocol]
     methods = order_methods(frame["method"].unique())
@@ -161,6 +163,10 @@ def score_matrices(scores: pd.DataFrame, protocol: str) -> tuple[list[str], dict
     core = [m for m in methods if m in CORE_METHODS] or methods
     common = set.intersection(*(tasks_of[m] for m in core)) if core else set()
     tasks = [t for t in dict.fromkeys(frame["task"]) if t in common]
+    dropped = {
+        t: "no run of " + ", ".join(m for m in core if t not in tasks_of[m])
+        for t in dict.fromkeys(frame["task"]) if t not in common
+    }
     matrices, excluded = {}, {}
     for method in methods:
         if not common or not common <= tasks_of[method]:
@@ -169,7 +175,7 @@ def score_matrices(scores: pd.DataFrame, protocol: str) -> tuple[list[str], dict
         per_task = [frame[(frame["method"] == method) & (frame["task"] == t)].sort_values("seed")["score"].to_numpy() for t in tasks]
         runs = min(len(v) for v in per_task)
         matrices[method] = np.stack([v[:runs] for v in per_task], axis=1)
-    return tasks, matrices, excluded
+    return tasks, matrices, excluded, dropped
 
 
 def compute_aggregates(
@@ -185,7 +191,7 @@ def compute_aggregates(
     Every bootstrap starts from the same seed, so a method's interval does not depend on which
     other methods ran.
     """
-    tasks, matrices, excluded = score_matrices(scores, protocol)
+    tasks, matrices, excluded, dropped = score_matrices(scores, protocol)
     if taus is None:
         top = max([GAMMA] + [float(m.max()) for m in matrices.values()])
         taus = np.linspace(0.0, np.ceil(top / 10) * 10, 101)
@@ -197,7 +203,7 @@ def compute_aggregates(
     }
     profiles = {m: performance_profile(s, taus, reps, seed) for m, s in matrices.items()}
     runs = {m: int(s.shape[0]) for m, s in matrices.items()}
-    return Aggregates(protocol, tasks, runs, estimates, improvement, profiles, taus, excluded)
+    return Aggregates(protocol, tasks, runs, estimates, improvement, profiles, taus, excluded, dropped)
 
 
 def per_task_summaries(scores: pd.DataFrame) -> Mapping[tuple[str, str, str], Summary]:

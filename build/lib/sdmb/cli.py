@@ -1,0 +1,96 @@
+"""`sdmb`: one subcommand per pipeline stage. The Snakefile and dvc.yaml call only these.
+
+Bad input ends with one sentence on stderr and exit status 2, never a traceback.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+from sdmb.errors import UserError
+
+
+def _parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="sdmb", description="SDMB reproducibility harness: one subcommand per pipeline stage.")
+    parser.add_argument("--params", default="params.yaml", help="the configuration file (default: params.yaml)")
+    parser.add_argument("--profile", default=None, help="smoke, quick or paper (default: params.yaml's 'profile')")
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    def add(name: str, help: str, *positionals: str) -> argparse.ArgumentParser:
+        command = sub.add_parser(name, help=help, description=help)
+        for positional in positionals:
+            command.add_argument(positional, type=int if positional == "seed" else str)
+        return command
+
+    add("tasks", "list the registered tasks")
+    add("methods", "list the registered methods")
+    add("plan", "print, as JSON, what the profile runs and what it cannot")
+    add("behaviour", "train the behaviour policies of a domain (for locally generated datasets)", "domain")
+    add("dataset", "make or fetch a task's dataset into data/<task>/", "task")
+    add("train", "train a method on a task with a seed", "task", "method", "seed")
+    add("evaluate", "evaluate a trained checkpoint and write its metrics.json", "task", "method", "seed")
+    add("energy", "count MACs and SOPs of a trained checkpoint and write its energy.json", "task", "method", "seed")
+    add("tables", "aggregate every run into results/tables.md, tables.csv, figures and the manifest")
+    add("appendix", "write paper/appendix.tex from the same numbers")
+    dvc = add("dvc-yaml", "write dvc.yaml for a profile (the stages of `dvc repro`)")
+    dvc.add_argument("--output", default="dvc.yaml")
+    return parser
+
+
+def run(argv: list[str] | None = None) -> int:
+    args = _parser().parse_args(argv)
+    from sdmb import pipeline
+    from sdmb.config import load_params
+
+    if args.command == "tasks":
+        from sdmb.tasks import TASKS
+
+        for task in TASKS.values():
+            print(f"{task.name:28s} {task.env_id:24s} {task.suite}")
+        return 0
+    if args.command == "methods":
+        from sdmb.methods import available_methods
+
+        print("\n".join(available_methods()))
+        return 0
+
+    params = load_params(args.params)
+    profile, paths = pipeline.resolve(params, args.profile)
+    if args.command == "plan":
+        print(json.dumps(pipeline.plan(profile, paths), indent=2))
+    elif args.command == "behaviour":
+        pipeline.stage_behaviour(params, profile, args.domain, paths)
+    elif args.command == "dataset":
+        pipeline.stage_dataset(params, profile, args.task, paths)
+    elif args.command == "train":
+        pipeline.stage_train(params, profile, args.task, args.method, args.seed, paths)
+    elif args.command == "evaluate":
+        pipeline.stage_evaluate(params, profile, args.task, args.method, args.seed, paths)
+    elif args.command == "energy":
+        pipeline.stage_energy(params, profile, args.task, args.method, args.seed, paths)
+    elif args.command == "tables":
+        pipeline.stage_tables(params, profile, paths)
+    elif args.command == "appendix":
+        pipeline.stage_appendix(params, profile, paths)
+    elif args.command == "dvc-yaml":
+        from sdmb.dvc_stages import write_dvc_yaml
+
+        write_dvc_yaml(params, profile, paths, args.output)
+    return 0
+
+
+def main(argv: list[str] | None = None) -> None:
+    try:
+        sys.exit(run(argv))
+    except UserError as error:
+        print(f"sdmb: error: {error}", file=sys.stderr)
+        sys.exit(2)
+    except KeyboardInterrupt:
+        print("sdmb: interrupted", file=sys.stderr)
+        sys.exit(130)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,217 @@
+"""The pipeline's stages as functions: files in, files out. The CLI and tests call these.
+
+dataset -> train -> evaluate -> energy -> tables / appendix; each stage reads the files the
+previous one wrote, so any stage can be rerun, cached, pushed and pulled on its own.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+from sdmb.config import Profile, generation_settings, get_profile, run_settings
+from sdmb.errors import UserError
+from sdmb.io import read_json, write_json
+from sdmb.methods import Dims, build_config, get_method
+from sdmb.tasks import get_task
+
+
+@dataclass(frozen=True)
+class Paths:
+    data: Path
+    behaviour: Path
+    checkpoints: Path
+    results: Path
+    paper: Path = Path("paper")
+
+    @classmethod
+    def from_params(cls, params: dict) -> "Paths":
+        paths = params["paths"]
+        return cls(**{k: Path(paths[k]) for k in ("data", "behaviour", "checkpoints", "results")})
+
+    def run_dir(self, task: str, method: str, seed: int) -> Path:
+        return self.results / "runs" / task / method / f"seed{seed}"
+
+    def checkpoint_dir(self, task: str, method: str, seed: int) -> Path:
+        return self.checkpoints / task / method / f"seed{seed}"
+
+
+def _dataclass_from(cls, values: dict, what: str):
+    known = {f.name for f in dataclasses.fields(cls)}
+    unknown = sorted(set(values) - known)
+    if unknown:
+        raise UserError(f"params.yaml sets {', '.join(unknown)} under {what}, which is not a setting: use {', '.join(sorted(known))}.")
+    return cls(**values)
+
+
+# --------------------------------------------------------------------------------------- dataset
+def stage_behaviour(params: dict, profile: Profile, domain: str, paths: Paths) -> Path:
+    from sdmb.behaviour import GenerationConfig, train_behaviour
+
+    config = _dataclass_from(GenerationConfig, generation_settings(params, profile, domain), f"generation for '{domain}'")
+    return train_behaviour(domain, paths.behaviour, config)
+
+
+def stage_dataset(params: dict, profile: Profile, task_name: str, paths: Paths) -> dict:
+    from sdmb.behaviour import GenerationConfig
+    from sdmb.datasets import prepare_dataset
+
+    task = get_task(task_name)
+    config = _dataclass_from(GenerationConfig, generation_settings(params, profile, task.domain), f"generation for '{task.domain}'")
+    return prepare_dataset(task, paths.data / task.name, list(profile.dataset_sources), config, paths.behaviour)
+
+
+# ----------------------------------------------------------------------------------------- train
+def _setup(params: dict, profile: Profile, task_name: str, method: str, seed: int, paths: Paths):
+    from sdmb.datasets import load_dataset
+    from sdmb.runtime import pick_device, seed_everything, set_threads
+    from sdmb.training import TrainConfig
+
+    set_threads()
+    task, spec = get_task(task_name), get_method(method)
+    settings = run_settings(params, profile, method)
+    generator = seed_everything(seed)
+    device = pick_device(settings["device"])
+    data = load_dataset(task, paths.data / task.name)
+    model_config = build_config(spec, settings["model"])
+    train_config = _dataclass_from(TrainConfig, settings["train"], f"methods.{method}.train")
+    return task, spec, settings, generator, device, data, model_config, train_config
+
+
+def _eval_seed(settings: dict, seed: int) -> int:
+    return int(settings["evaluation"]["seed"]) + 1000 * seed  # distinct starts per training seed
+
+
+def stage_train(params: dict, profile: Profile, task_name: str, method: str, seed: int, paths: Paths) -> Path:
+    from sdmb.checkpoints import save_checkpoint
+    from sdmb.evaluation import EvalSettings, rollout
+    from sdmb.training import train
+    from sdmb.trajectories import TrajectorySampler, compute_normalization
+
+    task, spec, settings, generator, device, data, model_config, train_config = _setup(
+        params, profile, task_name, method, seed, paths
+    )
+    first = data.trajectories[0]
+    dims = Dims(first["observations"].shape[1], first["actions"].shape[1], task.max_episode_steps)
+    model = spec.build(model_config, dims).to(device)
+    normalization = compute_normalization(data.trajectories, data.action_low, data.action_high)
+    sampler = TrajectorySampler(
+        data.trajectories, normalization, model.context_length, task.return_scale, task.max_episode_steps, device
+    )
+    targets = list(task.targets) if model.uses_returns else [None]
+    reference = tuple(data.info["reference"])
+    eval_settings = EvalSettings(train_config.eval_episodes, _eval_seed(settings, seed))
+
+    def evaluate(step: int) -> list[dict]:
+        return rollout(model, task, normalization, targets, eval_settings, reference, device)
+
+    out_dir = paths.checkpoint_dir(task.name, method, seed)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    history = train(model, sampler, train_config, evaluate, out_dir, generator)
+    meta = {"task": task.name, "seed": seed, "profile": profile.name, "settings": settings, "dataset": data.info,
+            "device": str(device)}
+    save_checkpoint(out_dir / "model.pt", method, model, model_config, dims, normalization, meta)
+    write_json(out_dir / "history.json", history)
+    (out_dir / "state.pt").unlink(missing_ok=True)
+    return out_dir / "model.pt"
+
+
+# -------------------------------------------------------------------------------------- evaluate
+def stage_evaluate(params: dict, profile: Profile, task_name: str, method: str, seed: int, paths: Paths) -> Path:
+    from sdmb.checkpoints import load_checkpoint
+    from sdmb.evaluation import EvalSettings, rollout
+    from sdmb.runtime import pick_device, seed_everything, set_threads, versions
+
+    set_threads()
+    seed_everything(seed)
+    task = get_task(task_name)
+    ckpt_dir = paths.checkpoint_dir(task.name, method, seed)
+    if not (ckpt_dir / "model.pt").exists():
+        raise UserError(f"no checkpoint at {ckpt_dir / 'model.pt'}: run `sdmb train {task.name} {method} {seed}` first.")
+    settings = run_settings(params, profile, method)
+    device = pick_device(settings["device"])
+    model, normalization, payload = load_checkpoint(ckpt_dir / "model.pt", device)
+    history = read_json(ckpt_dir / "history.json")
+    dataset = payload["meta"]["dataset"]
+    targets = list(task.targets) if model.uses_returns else [None]
+    episodes = int(settings["evaluation"]["episodes"])
+    firing_rates: dict | None = {} if get_method(method).spiking else None
+    started = time.perf_counter()
+    final = rollout(model, task, normalization, targets, EvalSettings(episodes, _eval_seed(settings, seed)),
+                    tuple(dataset["reference"]), device, firing_rates=firing_rates)
+    eval_time = time.perf_counter() - started
+    steps = history["steps"]
+    evaluations = history["evaluations"] + [{"step": steps, **result} for result in final]
+    summary = lambda e: {k: e[k] for k in ("step", "target", "normalized_mean", "return_mean")}  # noqa: E731
+    metrics = {
+        "task": task.name, "method": method, "seed": seed, "profile": profile.name,
+        "dataset": {k: dataset.get(k) for k in ("ids", "source", "sha256", "reference", "reference_source", "episodes", "steps")},
+        "protocol": {
+            "eval_episodes": episodes, "train_eval_episodes": history["config"]["eval_episodes"],
+            "targets": targets, "return_scale": task.return_scale,
+            "last": "final evaluation, primary (first) target",
+            "best": "max over evaluation points and targets (DSFormer's published protocol)",
+        },
+        "evaluations": evaluations,
+        "last": summary({"step": steps, **final[0]}),
+        "best": summary(max(evaluations, key=lambda e: e["normalized_mean"])),
+        "firing_rates": firing_rates,
+        "train": {"steps": steps, "wall_time_s": history["wall_time_s"], "log": history["log"]},
+        "evaluate": {"wall_time_s": eval_time},
+        "config": payload["meta"]["settings"],
+        "versions": versions(),
+        "device": str(device),
+    }
+    out = paths.run_dir(task.name, method, seed) / "metrics.json"
+    write_json(out, metrics)
+    return out
+
+
+def resolve(params: dict, profile_name: str | None) -> tuple[Profile, Paths]:
+    return get_profile(params, profile_name), Paths.from_params(params)
+
+
+# ------------------------------------------------------------------------------------------ plan
+def dataset_unavailable_reason(task_name: str, profile: Profile, paths: Paths) -> str | None:
+    """Why a task's dataset cannot be had under this profile's sources, or None if it can."""
+    from sdmb.datasets import minari_reachable
+
+    task = get_task(task_name)
+    sources = profile.dataset_sources
+    if "local" in sources and (paths.data / task.name / "dataset.json").exists():
+        return None
+    if "generate" in sources and task.generatable:
+        return None
+    if "minari" in sources and task.minari_ids and minari_reachable():
+        return None
+    if task.minari_ids:
+        ids = " ".join(task.minari_ids)
+        return (f"needs the published Minari dataset(s) {ids} and no network is reachable: online, run "
+                f"`pip install 'minari[hf]' && MINARI_DATASETS_PATH={paths.data / task.name} minari download {ids}` "
+                f"or `sdmb dataset {task.name}`.")
+    return f"cannot be generated locally and has no published dataset under sources {list(sources)}."
+
+
+def plan(profile: Profile, paths: Paths) -> dict:
+    """What a profile runs: tasks with a dataset, the behaviour domains to train, every run, and what cannot run."""
+    unavailable = {t: r for t in profile.tasks if (r := dataset_unavailable_reason(t, profile, paths))}
+    tasks = [t for t in profile.tasks if t not in unavailable]
+    generated = [t for t in tasks if _will_generate(t, profile, paths)]
+    runs = [{"task": t, "method": m, "seed": s} for t in tasks for m in profile.methods for s in profile.seeds]
+    return {
+        "profile": profile.name,
+        "tasks": tasks,
+        "behaviour_domains": sorted({get_task(t).domain for t in generated}),
+        "generated_tasks": generated,
+        "runs": runs,
+        "energy_runs": [r for r in runs if r["method"] in profile.energy_methods],
+        "unavailable": unavailable,
+    }
+
+
+def _will_generate(task_name: str, profile: Profile, paths: Paths) -> bool:
+    task = get_task(task_name)
+    local = "local" in profile.dataset_sources and (paths.data / task.name / "dataset.json").exists()
+    return not local and "generate" in profile.dataset_sources and task.generatable

@@ -1,0 +1,263 @@
+"""Reading what the earlier stages wrote: the plan, every planned run's metrics and energy, datasets.
+
+A planned run whose files are missing is kept, with a sentence that says why (the run did not
+finish, or its dataset could not be had), so that no table row silently disappears.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from collections.abc import Iterable, Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import pandas as pd
+
+from sdmb.errors import UserError
+from sdmb.io import read_json
+from sdmb.reports.paper import METHOD_ORDER
+
+PROTOCOLS = ("last", "best")
+# Methods that get an energy.json (ARCHITECTURE.md: dt and the spiking methods).
+ENERGY_METHODS = ("dt", "pssa", "sdmb", "sdmb-noentropy")
+_METRICS_KEYS = ("task", "method", "seed", "evaluations", "last", "best")
+
+
+@dataclass(frozen=True)
+class PlannedRun:
+    task: str
+    method: str
+    seed: int
+
+
+@dataclass
+class Plan:
+    """What the profile asked for, and why some of its tasks could not run."""
+
+    runs: list[PlannedRun]
+    unavailable: dict[str, str] = field(default_factory=dict)  # task -> reason
+    energy_runs: set[PlannedRun] | None = None  # None: every run of an ENERGY_METHODS method
+
+    @classmethod
+    def coerce(cls, plan: Any) -> "Plan":
+        """Accept a Plan, `sdmb plan`'s dict ({"runs", "unavailable", "energy_runs"}) or a list of runs.
+
+        In a list, an entry with a "reason" marks its task as unavailable.
+        """
+        if isinstance(plan, Plan):
+            return plan
+        if isinstance(plan, Mapping):
+            runs = [_planned(r) for r in plan.get("runs", [])]
+            unavailable = plan.get("unavailable") or {}
+            if not isinstance(unavailable, Mapping):  # [{"task", "reason"}, ...]
+                unavailable = {u["task"]: u["reason"] for u in unavailable}
+            energy = plan.get("energy_runs")
+            return cls(runs, dict(unavailable), None if energy is None else {_planned(r) for r in energy})
+        if isinstance(plan, Iterable):
+            runs, unavailable = [], {}
+            for entry in plan:
+                if isinstance(entry, Mapping) and entry.get("reason"):
+                    unavailable[entry["task"]] = entry["reason"]
+                    if entry.get("method") is None:
+                        continue
+                runs.append(_planned(entry))
+            return cls(runs, unavailable)
+        raise TypeError(f"cannot read a plan from {type(plan).__name__}")
+
+    @classmethod
+    def discover(cls, runs_root: str | os.PathLike) -> "Plan":
+        """Every run found on disk, for a report without a plan."""
+        root = Path(runs_root)
+        runs = []
+        for path in sorted(root.glob("*/*/seed*/metrics.json")):
+            seed = path.parent.name.removeprefix("seed")
+            if seed.isdigit():
+                runs.append(PlannedRun(path.parent.parent.parent.name, path.parent.parent.name, int(seed)))
+        return cls(runs)
+
+    def expects_energy(self, run: PlannedRun) -> bool:
+        if self.energy_runs is not None:
+            return run in self.energy_runs
+        return run.method in ENERGY_METHODS
+
+    @property
+    def methods(self) -> list[str]:
+        return order_methods({r.method for r in self.runs})
+
+    @property
+    def tasks(self) -> list[str]:
+        """Planned tasks in plan order, then the unavailable ones."""
+        seen = dict.fromkeys(r.task for r in self.runs)
+        seen.update(dict.fromkeys(self.unavailable))
+        return list(seen)
+
+
+def _planned(entry: Any) -> PlannedRun:
+    if isinstance(entry, PlannedRun):
+        return entry
+    if isinstance(entry, Mapping):
+        return PlannedRun(str(entry["task"]), str(entry["method"]), int(entry["seed"]))
+    task, method, seed = entry
+    return PlannedRun(str(task), str(method), int(seed))
+
+
+def order_methods(methods: Iterable[str]) -> list[str]:
+    """The paper's order, unknown names after it alphabetically."""
+    methods = set(methods)
+    return [m for m in METHOD_ORDER if m in methods] + sorted(methods - set(METHOD_ORDER))
+
+
+@dataclass
+class RunRecord:
+    """One planned run and what the stages left of it."""
+
+    task: str
+    method: str
+    seed: int
+    metrics_path: Path
+    energy_path: Path
+    metrics: dict | None = None
+    energy: dict | None = None
+    note: str = ""  # why metrics are missing; "" when the run is complete
+    energy_note: str = ""  # why energy is missing, for a run that should have it
+    unavailable: bool = False  # the task's dataset could not be had
+
+    @property
+    def ok(self) -> bool:
+        return self.metrics is not None
+
+    @property
+    def key(self) -> str:
+        return f"{self.task}/{self.method}/seed{self.seed}"
+
+    def score(self, protocol: str) -> float:
+        """The run's normalised score under a protocol ('last' or 'best')."""
+        return float(self.metrics[protocol]["normalized_mean"])
+
+
+def run_dir(runs_root: str | os.PathLike, task: str, method: str, seed: int) -> Path:
+    return Path(runs_root) / task / method / f"seed{seed}"
+
+
+def collect_runs(runs_root: str | os.PathLike, plan: Plan) -> list[RunRecord]:
+    """One record per planned run, in plan order; runs of unavailable tasks say why."""
+    records = []
+    for run in plan.runs:
+        folder = run_dir(runs_root, run.task, run.method, run.seed)
+        record = RunRecord(run.task, run.method, run.seed, folder / "metrics.json", folder / "energy.json")
+        reason = plan.unavailable.get(run.task)
+        if record.metrics_path.exists():
+            record.metrics = _read_metrics(record)
+        elif reason:
+            record.note, record.unavailable = f"dataset unavailable: {reason}", True
+        else:
+            record.note = f"missing run: {record.metrics_path} not found"
+        if plan.expects_energy(run):
+            if record.energy_path.exists():
+                record.energy = _read_checked(record.energy_path, record, ("components",))
+            else:
+                record.energy_note = record.note or f"missing energy: {record.energy_path} not found"
+        records.append(record)
+    return records
+
+
+def _read_metrics(record: RunRecord) -> dict:
+    metrics = _read_checked(record.metrics_path, record, _METRICS_KEYS)
+    for protocol in PROTOCOLS:
+        if not isinstance(metrics[protocol], Mapping) or "normalized_mean" not in metrics[protocol]:
+            raise UserError(f"'{record.metrics_path}' has no '{protocol}.normalized_mean': rerun `sdmb evaluate`.")
+    return metrics
+
+
+def _read_checked(path: Path, record: RunRecord, keys: tuple[str, ...]) -> dict:
+    """Read a run's JSON file, refusing one that is malformed or belongs to another run."""
+    try:
+        data = read_json(path)
+    except json.JSONDecodeError as error:
+        raise UserError(f"'{path}' is not valid JSON ({error}): delete it and rerun its stage.")
+    missing = [k for k in keys if k not in data]
+    if missing:
+        raise UserError(f"'{path}' lacks {', '.join(missing)}: it was written by another version; rerun its stage.")
+    for name in ("task", "method", "seed"):
+        if name in data and str(data[name]) != str(getattr(record, name)):
+            raise UserError(f"'{path}' says {name} = {data[name]!r} but lies in the folder of {record.key}: move or rerun it.")
+    return data
+
+
+def load_datasets(data_root: str | os.PathLike, tasks: Iterable[str]) -> dict[str, dict | None]:
+    """Each task's data/<task>/dataset.json, None where there is none."""
+    out = {}
+    for task in tasks:
+        path = Path(data_root) / task / "dataset.json"
+        out[task] = read_json(path) if path.exists() else None
+    return out
+
+
+def scores_frame(records: Iterable[RunRecord]) -> pd.DataFrame:
+    """One row per completed run and protocol: task, method, seed, protocol, score."""
+    rows = [
+        {"task": r.task, "method": r.method, "seed": r.seed, "protocol": p, "score": r.score(p)}
+        for r in records
+        if r.ok
+        for p in PROTOCOLS
+    ]
+    return pd.DataFrame(rows, columns=["task", "method", "seed", "protocol", "score"])
+
+
+RUNS_COLUMNS = [
+    "task", "method", "seed", "status", "note", "profile", "step", "target", "primary_target",
+    "is_last", "is_best", "normalized_mean", "normalized_std", "return_mean", "return_std",
+    "length_mean", "episodes", "dataset_sha256",
+]
+
+
+def runs_frame(records: Iterable[RunRecord]) -> pd.DataFrame:
+    """results/runs.csv: one row per task, method, seed, evaluation point and target.
+
+    A run without metrics keeps one row whose status and note say why.
+    """
+    import numpy as np
+
+    rows = []
+    for r in records:
+        if not r.ok:
+            status = "unavailable" if r.unavailable else "missing"
+            rows.append({"task": r.task, "method": r.method, "seed": r.seed, "status": status, "note": r.note})
+            continue
+        m = r.metrics
+        targets = (m.get("protocol") or {}).get("targets") or []
+        primary = targets[0] if targets else None
+        last, best = m["last"], m["best"]
+        for ev in m["evaluations"]:
+            returns = np.asarray(ev.get("returns", []), dtype=float)
+            normalized = np.asarray(ev.get("normalized", []), dtype=float)
+            lengths = np.asarray(ev.get("lengths", []), dtype=float)
+            rows.append({
+                "task": r.task, "method": r.method, "seed": r.seed, "status": "ok", "note": "",
+                "profile": m.get("profile"), "step": ev["step"], "target": ev["target"],
+                "primary_target": primary is not None and float(ev["target"]) == float(primary),
+                "is_last": _same_point(ev, last), "is_best": _same_point(ev, best),
+                "normalized_mean": ev["normalized_mean"],
+                "normalized_std": float(normalized.std()) if normalized.size else None,
+                "return_mean": float(returns.mean()) if returns.size else None,
+                "return_std": float(returns.std()) if returns.size else None,
+                "length_mean": float(lengths.mean()) if lengths.size else None,
+                "episodes": int(returns.size),
+                "dataset_sha256": (m.get("dataset") or {}).get("sha256"),
+            })
+    return pd.DataFrame(rows, columns=RUNS_COLUMNS)
+
+
+def _same_point(evaluation: Mapping, point: Mapping) -> bool:
+    return evaluation["step"] == point.get("step") and float(evaluation["target"]) == float(point.get("target", "nan"))
+
+
+def learning_curve(metrics: Mapping) -> tuple[list[int], list[float]]:
+    """Steps and normalised scores of the primary (first) target, in step order."""
+    targets = (metrics.get("protocol") or {}).get("targets") or []
+    evaluations = metrics["evaluations"]
+    primary = float(targets[0]) if targets else float(evaluations[0]["target"])
+    points = sorted((e["step"], e["normalized_mean"]) for e in evaluations if float(e["target"]) == primary)
+    return [s for s, _ in points], [v for _, v in points]

@@ -1,0 +1,48 @@
+"""Where and how a run executes: device, seeds, threads, and the versions it records."""
+
+from __future__ import annotations
+
+import importlib.metadata
+import os
+import platform
+import random
+
+import numpy as np
+import torch
+
+RECORDED_PACKAGES = (
+    "torch", "numpy", "mujoco", "gymnasium", "gymnasium-robotics", "minari",
+    "stable-baselines3", "snakemake", "dvc", "rliable",
+)
+
+
+def pick_device(requested: str = "auto") -> torch.device:
+    """CUDA when present (or asked for), else CPU: one code path for both."""
+    if requested == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    return torch.device(requested)
+
+
+def seed_everything(seed: int) -> torch.Generator:
+    """Seed python, numpy and torch; return a torch generator for the run's own sampling."""
+    random.seed(seed)
+    np.random.seed(seed)
+    torch.manual_seed(seed)
+    return torch.Generator().manual_seed(seed)
+
+
+def set_threads() -> None:
+    """Use the cores Snakemake gave this job (SDMB_THREADS / OMP_NUM_THREADS), else torch's default."""
+    threads = os.environ.get("SDMB_THREADS") or os.environ.get("OMP_NUM_THREADS")
+    if threads:
+        torch.set_num_threads(max(1, int(threads)))
+
+
+def versions() -> dict[str, str]:
+    found = {"python": platform.python_version()}
+    for name in RECORDED_PACKAGES:
+        try:
+            found[name] = importlib.metadata.version(name)
+        except importlib.metadata.PackageNotFoundError:
+            found[name] = "not installed"
+    return found

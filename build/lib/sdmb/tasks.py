@@ -1,0 +1,151 @@
+"""The task registry: every task of the paper plus the tiny smoke task.
+
+Facts, not tunables: the Gymnasium environment, where the dataset comes from, the D4RL
+reference returns for the normalised score, and the return-to-go targets of the reference
+implementations (DT's `gym/experiment.py`, DSFormer's configs). Profiles in params.yaml pick
+which tasks run.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+from sdmb.errors import UserError
+
+# D4RL reference returns (d4rl/infos.py): (random policy, expert policy).
+D4RL_REFERENCE = {
+    "hopper": (-20.272305, 3234.3),
+    "halfcheetah": (-280.178953, 12135.0),
+    "walker2d": (1.629008, 4592.3),
+    "pen": (96.262799, 3076.8331),
+    "door": (-56.512833, 2880.5693),
+    "hammer": (-274.856578, 12794.1348),
+    "relocate": (-6.425911, 4233.8778),
+}
+
+ENV_IDS = {
+    "hopper": "Hopper-v5",
+    "halfcheetah": "HalfCheetah-v5",
+    "walker2d": "Walker2d-v5",
+    "pen": "AdroitHandPen-v1",
+    "door": "AdroitHandDoor-v1",
+    "hammer": "AdroitHandHammer-v1",
+    "relocate": "AdroitHandRelocate-v1",
+    "pendulum": "InvertedPendulum-v5",
+}
+
+# Return-to-go targets and scales. MuJoCo: DT's reference targets (scale 1000); DSFormer adds
+# a middle target for halfcheetah and walker2d. Adroit: DSFormer's targets (door at scale 100).
+TARGETS = {
+    "hopper": ((3600.0, 1800.0), 1000.0),
+    "halfcheetah": ((12000.0, 9000.0, 6000.0), 1000.0),
+    "walker2d": ((5000.0, 4000.0, 2500.0), 1000.0),
+    "pen": ((12000.0, 6000.0), 1000.0),
+    "door": ((2000.0, 1000.0, 500.0), 100.0),
+    "hammer": ((12000.0, 6000.0, 3000.0), 1000.0),
+    "relocate": ((3000.0, 1000.0), 1000.0),
+    "pendulum": ((200.0, 100.0), 100.0),
+}
+
+MUJOCO_QUALITIES = ("medium", "medium-replay", "medium-expert")
+ADROIT_QUALITIES = ("expert", "human", "cloned")
+
+
+@dataclass(frozen=True)
+class Task:
+    """One benchmark task: an environment and a dataset quality."""
+
+    name: str  # e.g. "hopper-medium-replay"
+    domain: str  # "hopper", "door", ...
+    quality: str  # "medium", "medium-replay", "medium-expert", "expert", "human", "cloned"
+    suite: str  # "mujoco", "adroit" or "smoke"
+    env_id: str
+    max_episode_steps: int
+    targets: tuple[float, ...]
+    return_scale: float
+    # Minari ids that supply this task, combined in order (medium-expert = medium + expert).
+    minari_ids: tuple[str, ...] = ()
+    # Whether the harness can generate the dataset locally (D4RL protocol, SB3 behaviour policies).
+    generatable: bool = True
+    reference: tuple[float, float] | None = None  # D4RL (min, max); None: the dataset's own
+    paper_table: int | None = None  # the paper's table that reports this task
+    tags: tuple[str, ...] = field(default_factory=tuple)
+
+    def normalized_score(self, ret: float, reference: tuple[float, float]) -> float:
+        """D4RL's score: 100 * (return - random) / (expert - random)."""
+        low, high = reference
+        return 100.0 * (ret - low) / (high - low)
+
+
+def _mujoco(domain: str, quality: str) -> Task:
+    env = {"hopper": "hopper", "halfcheetah": "halfcheetah", "walker2d": "walker2d"}[domain]
+    parts = {"medium": ("medium",), "medium-expert": ("medium", "expert"), "medium-replay": ()}[quality]
+    targets, scale = TARGETS[domain]
+    return Task(
+        name=f"{domain}-{quality}",
+        domain=domain,
+        quality=quality,
+        suite="mujoco",
+        env_id=ENV_IDS[domain],
+        max_episode_steps=1000,
+        targets=targets,
+        return_scale=scale,
+        minari_ids=tuple(f"mujoco/{env}/{p}-v0" for p in parts),
+        generatable=True,
+        reference=D4RL_REFERENCE[domain],
+        paper_table=1,
+    )
+
+
+def _adroit(domain: str, quality: str) -> Task:
+    targets, scale = TARGETS[domain]
+    return Task(
+        name=f"{domain}-{quality}",
+        domain=domain,
+        quality=quality,
+        suite="adroit",
+        env_id=ENV_IDS[domain],
+        max_episode_steps=200 if domain != "pen" else 100,
+        targets=targets,
+        return_scale=scale,
+        minari_ids=(f"D4RL/{domain}/{quality}-v2",),
+        # Human demonstrations (and the BC policies cloned from them) cannot be made locally.
+        generatable=quality == "expert",
+        reference=D4RL_REFERENCE[domain],
+        paper_table=2,
+    )
+
+
+def _smoke(quality: str) -> Task:
+    targets, scale = TARGETS["pendulum"]
+    return Task(
+        name=f"pendulum-{quality}",
+        domain="pendulum",
+        quality=quality,
+        suite="smoke",
+        env_id=ENV_IDS["pendulum"],
+        max_episode_steps=200,  # shortened from 1000 so that the smoke profile runs in minutes
+        targets=targets,
+        return_scale=scale,
+        minari_ids=(),
+        generatable=True,
+        reference=None,
+        paper_table=None,
+    )
+
+
+def _build_registry() -> dict[str, Task]:
+    tasks = [_mujoco(d, q) for d in ("halfcheetah", "hopper", "walker2d") for q in MUJOCO_QUALITIES]
+    tasks += [_adroit(d, q) for d in ("pen", "door", "hammer", "relocate") for q in ADROIT_QUALITIES]
+    tasks += [_smoke(q) for q in ("medium", "medium-replay", "medium-expert")]
+    return {t.name: t for t in tasks}
+
+
+TASKS: dict[str, Task] = _build_registry()
+PAPER_TASKS = tuple(name for name, t in TASKS.items() if t.paper_table is not None)
+
+
+def get_task(name: str) -> Task:
+    if name not in TASKS:
+        raise UserError(f"unknown task '{name}': choose one of {', '.join(TASKS)}.")
+    return TASKS[name]

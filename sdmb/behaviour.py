@@ -1,0 +1,419 @@
+"""Behaviour policies and D4RL-protocol dataset generation, with stable-baselines3 and Minari.
+
+D4RL made its MuJoCo datasets from one SAC run per environment: medium = a policy at about a
+third of expert return, medium-replay = everything the learner collected up to that point,
+expert = the best policy; medium-expert = medium + expert. This module does the same: one
+training run per domain (`train_behaviour`, a frozen artefact in `behaviour/<domain>/`), then
+stochastic rollouts of the saved policies recorded with Minari's DataCollector
+(`generate_task_datasets`), so generated data load through the same `minari.load_dataset`.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import importlib.metadata
+import json
+import shutil
+import time
+import warnings
+import zlib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Iterator
+
+import gymnasium as gym
+import minari
+import numpy as np
+import torch
+from minari import DataCollector
+from stable_baselines3 import PPO, SAC
+from stable_baselines3.common.base_class import BaseAlgorithm
+from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.monitor import Monitor
+from stable_baselines3.common.utils import set_random_seed
+from stable_baselines3.common.vec_env import DummyVecEnv
+from tqdm.auto import tqdm
+
+from sdmb.datasets import minari_root
+from sdmb.envs import make_env
+from sdmb.errors import UserError
+from sdmb.io import atomic_path, read_json, write_json
+from sdmb.tasks import D4RL_REFERENCE, TASKS, Task
+
+ALGORITHMS: dict[str, type[BaseAlgorithm]] = {"sac": SAC, "ppo": PPO}
+
+# Which behaviour datasets make up each generatable quality, in order (medium-expert = medium + expert).
+QUALITY_PARTS = {
+    "medium": ("medium",),
+    "expert": ("expert",),
+    "medium-expert": ("medium", "expert"),
+    "medium-replay": ("medium-replay",),
+}
+
+
+@dataclass(frozen=True)
+class GenerationConfig:
+    """Every knob of behaviour training and dataset generation; the defaults follow D4RL.
+
+    D4RL: SAC, 1M training steps, 1M-step medium and expert datasets. PPO is ~20x faster per
+    environment step on a CPU (Hopper-v5, one thread: ~1.3k vs ~60 steps/s) and is the
+    documented choice for the CPU profiles (see SMOKE below and params.yaml).
+    """
+
+    algorithm: str = "sac"  # "sac" (D4RL's protocol) or "ppo" (faster on CPU)
+    total_timesteps: int = 1_000_000  # the behaviour learner's budget of environment steps
+    eval_every: int = 10_000  # environment steps between evaluations (checkpoints)
+    eval_episodes: int = 10  # episodes per evaluation, the same seeds every time
+    deterministic_eval: bool = False  # False: judge the policy as it is rolled out (stochastically)
+    medium_fraction: float = 1 / 3  # medium = first checkpoint reaching this fraction of the expert return
+    expert_return: float | None = None  # expert target where D4RL has none (the smoke domain)
+    dataset_steps: int = 1_000_000  # steps per medium / expert dataset (D4RL: 1M)
+    random_episodes: int = 100  # episodes of the random policy for the reference minimum (Minari's default)
+    seed: int = 0
+    torch_threads: int = 1  # SB3's small MLPs run fastest on one thread; leaves the other cores free
+    hyperparameters: dict[str, Any] = field(default_factory=dict)  # passed to the SB3 constructor
+
+    def __post_init__(self) -> None:
+        if self.algorithm not in ALGORITHMS:
+            raise UserError(f"unknown behaviour algorithm '{self.algorithm}': choose one of {', '.join(ALGORITHMS)}.")
+        for name in ("total_timesteps", "eval_every", "eval_episodes", "dataset_steps", "random_episodes", "torch_threads"):
+            if getattr(self, name) < 1:
+                raise UserError(f"generation.{name} must be a positive integer, not {getattr(self, name)}.")
+        if not 0 < self.medium_fraction <= 1:
+            raise UserError(f"generation.medium_fraction must be in (0, 1], not {self.medium_fraction}.")
+
+    def as_dict(self) -> dict[str, Any]:
+        """The settings as they read back from JSON, so that stored and requested settings compare equal."""
+        return json.loads(json.dumps(dataclasses.asdict(self)))
+
+    def training_dict(self) -> dict[str, Any]:
+        """The knobs that shape the training run (the rollout size does not)."""
+        return {k: v for k, v in self.as_dict().items() if k != "dataset_steps"}
+
+
+# The smoke domain (InvertedPendulum-v5, 200-step episodes, return <= 200): PPO reaches the
+# medium threshold (67) after ~12k steps and 200 after ~30k, ~1.8k steps/s on one thread.
+SMOKE = GenerationConfig(
+    algorithm="ppo",
+    total_timesteps=30_000,
+    eval_every=2_000,
+    eval_episodes=5,
+    expert_return=200.0,
+    dataset_steps=10_000,
+    random_episodes=20,
+)
+
+
+def generated_id(domain: str, part: str) -> str:
+    """Minari id of a dataset made here; the `sdmb/` namespace keeps it apart from Minari's own."""
+    return f"sdmb/{domain}/{part}-v0"
+
+
+def expert_target(domain: str, generation: GenerationConfig) -> float:
+    """The expert return the medium threshold is a fraction of: D4RL's, else the configured one."""
+    if domain in D4RL_REFERENCE:
+        return D4RL_REFERENCE[domain][1]
+    if generation.expert_return is None:
+        raise UserError(f"domain '{domain}' has no D4RL expert return: set generation.expert_return for it in params.yaml.")
+    return float(generation.expert_return)
+
+
+def train_behaviour(domain: str, behaviour_root: Path, generation: GenerationConfig) -> dict[str, Any]:
+    """Train the domain's behaviour learner once; return its record (training.json).
+
+    Writes `behaviour_root/<domain>/`: medium.zip, expert.zip, the medium-replay Minari
+    dataset under minari/, and training.json (the return curve and both checkpoints). The
+    folder appears only when complete, so an existing one is reused as it is.
+    """
+    home = Path(behaviour_root) / domain
+    if (home / "training.json").exists():
+        record = read_json(home / "training.json")
+        if record["config"] != generation.training_dict():
+            raise UserError(
+                f"{home} was trained with other generation settings than those requested: "
+                "delete it to train again, or restore the settings."
+            )
+        return record
+    task = _domain_task(domain)
+    target = expert_target(domain, generation)
+    start = time.perf_counter()
+    with atomic_path(home) as tmp, _torch_threads(generation.torch_threads):
+        tmp.mkdir()
+        set_random_seed(generation.seed)
+        random_return = float(np.mean(_random_returns(task, generation)))
+        with minari_root(tmp / "minari"):
+            run = _learn(task, tmp, generation, threshold=target * generation.medium_fraction)
+            reference = reference_returns(domain, random_return, run.best["return"])
+            # Only now is the best return known: give the replay its reference returns.
+            replay = minari.load_dataset(generated_id(domain, "medium-replay"))
+            replay.storage.update_metadata(_reference_metadata(reference, generation))
+        wall = time.perf_counter() - start
+        record = {
+            "domain": domain,
+            "env_id": task.env_id,
+            "max_episode_steps": task.max_episode_steps,
+            "config": generation.training_dict(),
+            "expert_target": target,
+            "medium_threshold": run.threshold,
+            "random_return": random_return,
+            "reference": list(reference),
+            "medium": run.medium,
+            "expert": run.best,
+            "replay": {"id": replay.id, "episodes": replay.total_episodes, "steps": replay.total_steps},
+            "curve": run.curve,
+            "steps": run.num_timesteps,
+            "wall_time_s": wall,
+            "steps_per_s": run.num_timesteps / wall,
+            "versions": _versions(),
+        }
+        write_json(tmp / "training.json", record)
+    return read_json(home / "training.json")
+
+
+def _learn(task: Task, folder: Path, generation: GenerationConfig, threshold: float) -> _Checkpoints:
+    """Run the SB3 learner on a recorded environment; the callback keeps checkpoints and the replay."""
+    recorder = _Recorder(make_env(task), seed=generation.seed)
+    learner_env = DummyVecEnv([lambda: Monitor(recorder)])
+    evaluate = _Evaluator(task, generation)
+    checkpoints = _Checkpoints(folder, recorder, evaluate, threshold, generation, task.domain)
+    try:
+        algorithm = ALGORITHMS[generation.algorithm]
+        model = algorithm("MlpPolicy", learner_env, seed=generation.seed, device="cpu", verbose=0, **generation.hyperparameters)
+        model.learn(total_timesteps=generation.total_timesteps, callback=checkpoints)
+        checkpoints.finish()
+    finally:
+        checkpoints.bar.close()
+        learner_env.close()
+        evaluate.env.close()
+    return checkpoints
+
+
+def generate_task_datasets(task: Task, folder: Path, behaviour_root: Path, generation: GenerationConfig) -> dict[str, Any]:
+    """Write the task's Minari datasets into `folder` from the domain's behaviour run.
+
+    Returns the ids (in loading order), the reference returns and the generation details that
+    dataset.json records. Each rollout has a fixed seed per policy, so the medium half of
+    medium-expert is exactly the medium dataset, as in D4RL.
+    """
+    if task.quality not in QUALITY_PARTS:
+        raise UserError(f"task '{task.name}' cannot be generated: its {task.quality} data come only from Minari.")
+    training = train_behaviour(task.domain, behaviour_root, generation)
+    home = Path(behaviour_root) / task.domain
+    ids = []
+    for part in QUALITY_PARTS[task.quality]:
+        dataset_id = generated_id(task.domain, part)
+        if part == "medium-replay":
+            shutil.copytree(home / "minari" / dataset_id, Path(folder) / dataset_id)
+        else:
+            _rollout(home, part, training, folder, generation)
+        ids.append(dataset_id)
+    details = {
+        "algorithm": generation.algorithm,
+        "total_timesteps": generation.total_timesteps,
+        "dataset_steps": generation.dataset_steps,
+        "random_return": training["random_return"],
+        "expert_target": training["expert_target"],
+        "medium": training["medium"],
+        "expert": training["expert"],
+        "replay": training["replay"],
+        "curve": training["curve"],
+        "config": generation.as_dict(),
+    }
+    return {"ids": ids, "reference": tuple(training["reference"]), "generation": details}
+
+
+def reference_returns(domain: str, random_return: float, best_return: float) -> tuple[float, float]:
+    """D4RL's reference returns where they exist, else this run's (random policy, best policy)."""
+    if domain in D4RL_REFERENCE:
+        return D4RL_REFERENCE[domain]
+    return (random_return, best_return)
+
+
+class _Recorder(DataCollector):
+    """A DataCollector that seeds every episode from its own generator and can stop recording.
+
+    DataCollector seeds unseeded resets from `secrets`, and SB3's vector env resets without a
+    seed; drawing the seeds from a seeded generator keeps the data reproducible while each
+    episode's seed is still stored in the dataset. `recording = False` passes steps through,
+    so the learner goes on after its medium-replay data are written.
+    """
+
+    def __init__(self, env: gym.Env, seed: int):
+        super().__init__(env)
+        self._seeds = np.random.default_rng(seed)
+        self.recording = True
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        if seed is None:
+            seed = int(self._seeds.integers(2**63))
+        if not self.recording:
+            return self.env.reset(seed=seed, options=options)
+        return super().reset(seed=seed, options=options)
+
+    def step(self, action):
+        if not self.recording:
+            return self.env.step(action)
+        return super().step(action)
+
+    def write(self, dataset_id: str, description: str, generation: GenerationConfig, reference: tuple[float, float] | None):
+        """Write what was recorded as a Minari dataset (an unfinished episode is cut as truncated)."""
+        extra = {} if reference is None else _reference_metadata(reference, generation)
+        with warnings.catch_warnings():
+            warnings.filterwarnings("ignore", message=r"`(author_email|code_permalink)` is set to None")
+            self.create_dataset(
+                dataset_id=dataset_id,
+                eval_env=self.env.spec,
+                algorithm_name=generation.algorithm,
+                author="sdmb-bench",
+                description=description,
+                requirements=[f"{name}=={importlib.metadata.version(name)}" for name in ("gymnasium", "mujoco")],
+                **extra,
+            )
+
+
+class _Evaluator:
+    """Mean return of a policy over the same seeded episodes each time, so checkpoints compare fairly."""
+
+    def __init__(self, task: Task, generation: GenerationConfig):
+        self.env = make_env(task)
+        self.episodes = generation.eval_episodes
+        self.seed = _derived_seed(generation.seed, "evaluation")
+        self.deterministic = generation.deterministic_eval
+
+    def __call__(self, model: BaseAlgorithm) -> list[float]:
+        act = lambda obs: model.predict(obs, deterministic=self.deterministic)[0]  # noqa: E731
+        return _episode_returns(self.env, act, self.episodes, self.seed)
+
+
+class _Checkpoints(BaseCallback):
+    """Evaluates the learner periodically: keeps the first medium-level and the best checkpoint.
+
+    At the medium point it also writes the medium-replay dataset (everything recorded so far)
+    and stops recording. If the threshold is never reached, the best checkpoint stands in for
+    medium and the replay holds everything the learner collected; training.json says so.
+    """
+
+    def __init__(
+        self, folder: Path, recorder: _Recorder, evaluate: _Evaluator, threshold: float, generation: GenerationConfig, domain: str
+    ):
+        super().__init__()
+        self.folder, self.recorder, self.evaluate, self.threshold = folder, recorder, evaluate, threshold
+        self.generation, self.domain = generation, domain
+        self.curve: list[dict[str, float]] = []
+        self.best: dict[str, Any] = {"step": 0, "return": -np.inf}
+        self.medium: dict[str, Any] | None = None
+        self.next_eval = generation.eval_every
+        desc = f"behaviour {domain} ({generation.algorithm})"
+        self.bar = tqdm(total=generation.total_timesteps, desc=desc, unit="step", mininterval=2)
+
+    def _on_step(self) -> bool:
+        self.bar.update(self.num_timesteps - self.bar.n)
+        if self.num_timesteps >= self.next_eval:
+            self.next_eval += self.generation.eval_every
+            self._checkpoint()
+        return True
+
+    def _checkpoint(self) -> None:
+        returns = self.evaluate(self.model)
+        mean = float(np.mean(returns))
+        self.curve.append({"step": self.num_timesteps, "return": mean, "return_std": float(np.std(returns))})
+        self.bar.set_postfix(ret=f"{mean:.0f}", best=f"{max(mean, self.best['return']):.0f}")
+        if mean > self.best["return"]:
+            self.best = {"step": self.num_timesteps, "return": mean}
+            self.model.save(self.folder / "expert.zip")
+        if self.medium is None and mean >= self.threshold:
+            self.medium = {"step": self.num_timesteps, "return": mean, "reached": True}
+            self.model.save(self.folder / "medium.zip")
+            self._write_replay()
+
+    def finish(self) -> None:
+        """Evaluate the final policy too, then settle medium if the threshold was never reached."""
+        self.bar.close()
+        if not self.curve or self.curve[-1]["step"] != self.num_timesteps:
+            self._checkpoint()
+        if self.medium is None:
+            self.medium = {**self.best, "reached": False}
+            shutil.copyfile(self.folder / "expert.zip", self.folder / "medium.zip")
+            self._write_replay()
+
+    def _write_replay(self) -> None:
+        algorithm = self.generation.algorithm.upper()
+        description = f"Every transition the {algorithm} learner collected up to its medium checkpoint (D4RL's medium-replay)."
+        self.recorder.write(generated_id(self.domain, "medium-replay"), description, self.generation, reference=None)
+        self.recorder.recording = False
+
+
+def _rollout(home: Path, part: str, training: dict[str, Any], folder: Path, generation: GenerationConfig) -> None:
+    """Record `dataset_steps` steps of the saved `part` policy, acting stochastically as D4RL does."""
+    dataset_id = generated_id(training["domain"], part)
+    seed = _derived_seed(generation.seed, part)
+    with minari_root(folder), _torch_threads(generation.torch_threads):
+        set_random_seed(seed)
+        model = ALGORITHMS[generation.algorithm].load(home / f"{part}.zip", device="cpu")
+        recorder = _Recorder(make_env(_domain_task(training["domain"])), seed=seed)
+        try:
+            obs, _ = recorder.reset()
+            for _ in tqdm(range(generation.dataset_steps), desc=dataset_id, unit="step", mininterval=2.0):
+                obs, _, terminated, truncated, _ = recorder.step(model.predict(obs, deterministic=False)[0])
+                if terminated or truncated:
+                    obs, _ = recorder.reset()
+            algorithm = generation.algorithm.upper()
+            description = f"{generation.dataset_steps} steps of the {part} {algorithm} policy, acting stochastically (D4RL)."
+            recorder.write(dataset_id, description, generation, reference=tuple(training["reference"]))
+        finally:
+            recorder.close()
+
+
+def _random_returns(task: Task, generation: GenerationConfig) -> list[float]:
+    env = make_env(task)
+    env.action_space.seed(generation.seed)
+    act = lambda obs: env.action_space.sample()  # noqa: E731
+    return _episode_returns(env, act, generation.random_episodes, _derived_seed(generation.seed, "random"))
+
+
+def _episode_returns(env: gym.Env, act: Callable[[np.ndarray], np.ndarray], episodes: int, seed: int) -> list[float]:
+    returns = []
+    for episode in range(episodes):
+        obs, _ = env.reset(seed=seed + episode)
+        total, done = 0.0, False
+        while not done:
+            obs, reward, terminated, truncated, _ = env.step(act(obs))
+            total += float(reward)
+            done = terminated or truncated
+        returns.append(total)
+    return returns
+
+
+def _reference_metadata(reference: tuple[float, float], generation: GenerationConfig) -> dict[str, Any]:
+    # Minari's names, so that minari.get_normalized_score works on the dataset.
+    low, high = reference
+    return {"ref_min_score": float(low), "ref_max_score": float(high), "num_episodes_average_score": generation.random_episodes}
+
+
+def _domain_task(domain: str) -> Task:
+    """Any task of the domain: they share the environment and its episode length."""
+    for task in TASKS.values():
+        if task.domain == domain:
+            return task
+    domains = sorted({t.domain for t in TASKS.values()})
+    raise UserError(f"unknown domain '{domain}': choose one of {', '.join(domains)}.")
+
+
+def _derived_seed(seed: int, purpose: str) -> int:
+    """A seed for one purpose (evaluation, each rollout), independent of the others."""
+    return int(np.random.SeedSequence([seed, zlib.crc32(purpose.encode())]).generate_state(1)[0])
+
+
+@contextlib.contextmanager
+def _torch_threads(threads: int) -> Iterator[None]:
+    saved = torch.get_num_threads()
+    torch.set_num_threads(threads)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(saved)
+
+
+def _versions() -> dict[str, str]:
+    return {name: importlib.metadata.version(name) for name in ("stable-baselines3", "torch", "gymnasium", "mujoco", "minari")}

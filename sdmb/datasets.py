@@ -1,0 +1,321 @@
+"""Finding, downloading, loading and hashing the Minari datasets of a task.
+
+Each task's data lives in `data/<task>/`, a Minari datasets folder (it is
+MINARI_DATASETS_PATH while Minari runs) holding one or more Minari datasets plus
+`dataset.json`, written last, which records where the data came from, its hash, its size and
+the reference returns of the normalised score. Whatever the source (a local copy, Minari's
+published datasets, local generation), loading is the same `minari.load_dataset` path.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import hashlib
+import importlib.metadata
+import importlib.util
+import logging
+import os
+import socket
+import threading
+from dataclasses import dataclass
+from pathlib import Path
+from typing import TYPE_CHECKING, Any, Iterator
+from urllib.parse import urlparse
+
+import minari
+import numpy as np
+
+from sdmb.errors import UserError
+from sdmb.io import atomic_path, read_json, sha256_of, write_json
+from sdmb.tasks import Task, get_task
+
+if TYPE_CHECKING:
+    from sdmb.behaviour import GenerationConfig
+
+log = logging.getLogger(__name__)
+
+INFO_FILE = "dataset.json"
+SOURCES = ("local", "minari", "generate")
+# How long to wait for huggingface.co before treating the machine as offline.
+REACHABILITY_TIMEOUT_S = 3.0
+
+
+@dataclass
+class LoadedDataset:
+    """A task's episodes as numpy arrays, ready for the trainers."""
+
+    trajectories: list[dict[str, np.ndarray]]  # observations [L, S], actions [L, A], rewards, terminations, truncations [L]
+    info: dict[str, Any]  # the dataset.json record
+    observation_low: np.ndarray
+    observation_high: np.ndarray
+    action_low: np.ndarray
+    action_high: np.ndarray
+
+    @property
+    def observation_dim(self) -> int:
+        return int(self.observation_low.shape[0])
+
+    @property
+    def action_dim(self) -> int:
+        return int(self.action_low.shape[0])
+
+    @property
+    def num_steps(self) -> int:
+        return sum(len(t["rewards"]) for t in self.trajectories)
+
+    @property
+    def reference(self) -> tuple[float, float]:
+        low, high = self.info["reference"]
+        return float(low), float(high)
+
+
+class _Unavailable(Exception):
+    """A source cannot supply the dataset; the message says why (it ends up in the UserError)."""
+
+
+def task_dir(task: Task | str, data_root: Path) -> Path:
+    """`data_root/<task>`; a `data_root` that is already the task's own folder is taken as it is."""
+    data_root = Path(data_root)
+    name = _as_task(task).name
+    return data_root if data_root.name == name else data_root / name
+
+
+@contextlib.contextmanager
+def minari_root(path: Path, offline: bool = False) -> Iterator[Path]:
+    """Point Minari at `path` (MINARI_DATASETS_PATH) for the block; optionally force Hugging Face offline.
+
+    Minari reads the variable at call time (and DataCollector in its constructor), so every
+    Minari call that reads or writes a task's data must run inside this block.
+    """
+    path = Path(path)
+    path.mkdir(parents=True, exist_ok=True)
+    overrides = {"MINARI_DATASETS_PATH": str(path.resolve())}
+    if offline:
+        overrides["HF_HUB_OFFLINE"] = "1"
+    saved = {key: os.environ.get(key) for key in overrides}
+    os.environ.update(overrides)
+    try:
+        yield path
+    finally:
+        for key, value in saved.items():
+            if value is None:
+                os.environ.pop(key, None)
+            else:
+                os.environ[key] = value
+
+
+def dataset_hash(folder: Path, minari_ids: list[str]) -> str:
+    """One content hash over the task's Minari datasets (their ids, file names and bytes)."""
+    return _combined_hash({i: sha256_of(Path(folder) / i) for i in minari_ids})
+
+
+def _combined_hash(part_hashes: dict[str, str]) -> str:
+    return hashlib.sha256("".join(f"{i}:{h}\n" for i, h in part_hashes.items()).encode()).hexdigest()
+
+
+def record_dataset(
+    task: Task | str,
+    folder: Path,
+    minari_ids: list[str],
+    source: str,
+    reference: tuple[float, float] | None = None,
+    generation: dict[str, Any] | None = None,
+) -> dict[str, Any]:
+    """Describe the Minari datasets in `folder` and write `dataset.json` (last, atomically).
+
+    `reference` is needed only when the task has no D4RL reference returns; it is then the
+    dataset's own (random-policy mean return, best behaviour-policy return).
+    """
+    task = _as_task(task)
+    if task.reference is not None:
+        reference, reference_source = task.reference, "d4rl"
+    elif reference is not None:
+        reference_source = "dataset"
+    else:
+        raise ValueError(f"task {task.name} has no D4RL reference returns: pass the dataset's own")
+    parts = []
+    with minari_root(folder):
+        for dataset_id in minari_ids:
+            data = minari.load_dataset(dataset_id)
+            digest = sha256_of(Path(folder) / dataset_id)
+            parts.append({"id": dataset_id, "sha256": digest, "episodes": data.total_episodes, "steps": data.total_steps})
+    info = {
+        "task": task.name,
+        "source": source,
+        "ids": list(minari_ids),
+        "sha256": _combined_hash({p["id"]: p["sha256"] for p in parts}),
+        "episodes": sum(p["episodes"] for p in parts),
+        "steps": sum(p["steps"] for p in parts),
+        "reference": [float(reference[0]), float(reference[1])],
+        "reference_source": reference_source,
+        "parts": parts,
+        "generation": generation,
+        "versions": {name: importlib.metadata.version(name) for name in ("minari", "gymnasium", "mujoco")},
+    }
+    write_json(Path(folder) / INFO_FILE, info)
+    return info
+
+
+def load_dataset(task: Task | str, data_root: Path) -> LoadedDataset:
+    """Load every episode of the task's Minari datasets, in the order dataset.json lists them.
+
+    medium-expert lists medium then expert, so its episodes are the two concatenated, as in D4RL.
+    """
+    task = _as_task(task)
+    folder = task_dir(task, data_root)
+    info_path = folder / INFO_FILE
+    if not info_path.exists():
+        raise UserError(
+            f"the dataset of task '{task.name}' is missing ({info_path} does not exist): make it with `sdmb dataset {task.name}`."
+        )
+    info = read_json(info_path)
+    trajectories: list[dict[str, np.ndarray]] = []
+    spaces = []
+    with minari_root(folder):
+        for dataset_id in info["ids"]:
+            try:
+                data = minari.load_dataset(dataset_id)
+            except (FileNotFoundError, ValueError) as error:
+                raise UserError(
+                    f"the dataset of task '{task.name}' is incomplete ({error}): remake it with `sdmb dataset {task.name}`."
+                ) from error
+            spaces.append((data.observation_space, data.action_space))
+            trajectories.extend(_episode_arrays(episode) for episode in data.iterate_episodes())
+    observation_space, action_space = spaces[0]
+    if any(s != spaces[0] for s in spaces[1:]):
+        raise ValueError(f"the Minari datasets of {task.name} have different spaces: {spaces}")
+    return LoadedDataset(
+        trajectories=trajectories,
+        info=info,
+        observation_low=np.asarray(observation_space.low),
+        observation_high=np.asarray(observation_space.high),
+        action_low=np.asarray(action_space.low),
+        action_high=np.asarray(action_space.high),
+    )
+
+
+def _episode_arrays(episode: minari.EpisodeData) -> dict[str, np.ndarray]:
+    # Minari stores L + 1 observations (the last next-observation); the trainers want one per action.
+    return {
+        "observations": np.asarray(episode.observations)[:-1],
+        "actions": np.asarray(episode.actions),
+        "rewards": np.asarray(episode.rewards),
+        "terminations": np.asarray(episode.terminations),
+        "truncations": np.asarray(episode.truncations),
+    }
+
+
+def prepare_dataset(
+    task: Task | str,
+    data_root: Path,
+    sources: list[str],
+    generation: GenerationConfig,
+    behaviour_root: Path,
+) -> dict[str, Any]:
+    """Make sure `data/<task>/` holds the task's data, trying `sources` in order; return dataset.json.
+
+    "local": a complete copy is already there (dataset.json present and its hash matches);
+    "minari": Minari's published datasets (found in the folder, else downloaded into it);
+    "generate": the D4RL protocol run here (sdmb.behaviour), when the task allows it.
+    """
+    task = _as_task(task)
+    unknown = [s for s in sources if s not in SOURCES]
+    if unknown or not sources:
+        raise UserError(f"unknown dataset sources {unknown or sources}: choose from {', '.join(SOURCES)}.")
+    folder = task_dir(task, data_root)
+    attempts = {"local": _from_local, "minari": _from_minari, "generate": _from_generation}
+    reasons = []
+    for source in sources:
+        try:
+            return attempts[source](task, folder, generation, Path(behaviour_root))
+        except _Unavailable as why:
+            log.info("%s: source %s unavailable: %s", task.name, source, why)
+            reasons.append(f"{source}: {why}")
+    raise UserError(
+        f"no source could supply the dataset of task '{task.name}' ({'; '.join(reasons)}): "
+        f"{fetch_hint(task, Path(data_root))} and rerun `sdmb dataset {task.name}`."
+    )
+
+
+def fetch_hint(task: Task, data_root: Path) -> str:
+    """The command that fetches the task's data on a machine that is online."""
+    if not task.minari_ids:
+        return f"allow the 'generate' source for {task.name} (Minari publishes no {task.quality} dataset)"
+    folder = task_dir(task, data_root)
+    downloads = " && ".join(f"minari download {i}" for i in task.minari_ids)
+    return f'fetch it with `pip install "minari[hf]" && export MINARI_DATASETS_PATH={folder} && {downloads}`'
+
+
+def _from_local(task: Task, folder: Path, generation: GenerationConfig, behaviour_root: Path) -> dict[str, Any]:
+    info_path = folder / INFO_FILE
+    if not info_path.exists():
+        raise _Unavailable(f"{info_path} does not exist")
+    info = read_json(info_path)
+    ids = info.get("ids", [])
+    if not all((folder / i).is_dir() for i in ids):
+        raise _Unavailable(f"{folder} lacks some of {ids}")
+    if dataset_hash(folder, ids) != info.get("sha256"):
+        log.warning("%s: the data in %s no longer match dataset.json; preparing it again", task.name, folder)
+        raise _Unavailable(f"the data in {folder} do not match the hash in dataset.json")
+    if info.get("source") == "generated" and info["generation"]["config"] != generation.as_dict():
+        raise _Unavailable(f"{folder} was generated with different generation settings")
+    return info
+
+
+def _from_minari(task: Task, folder: Path, generation: GenerationConfig, behaviour_root: Path) -> dict[str, Any]:
+    if not task.minari_ids:
+        raise _Unavailable(f"Minari publishes no {task.quality} dataset of {task.domain}")
+    missing = [i for i in task.minari_ids if not (folder / i / "data").is_dir()]
+    offline = False
+    if missing:
+        if importlib.util.find_spec("huggingface_hub") is None:
+            raise _Unavailable('downloading needs `pip install "minari[hf]"`')
+        offline = not minari_reachable()
+        if offline:
+            raise _Unavailable("huggingface.co cannot be reached")
+    with minari_root(folder, offline=offline):
+        for dataset_id in task.minari_ids:
+            try:
+                minari.load_dataset(dataset_id, download=True)
+            except Exception as error:  # network, hub and version errors all mean "not from here"
+                raise _Unavailable(f"minari could not supply {dataset_id}: {error}") from error
+    return record_dataset(task, folder, list(task.minari_ids), source="minari" if missing else "local")
+
+
+def _from_generation(task: Task, folder: Path, generation: GenerationConfig, behaviour_root: Path) -> dict[str, Any]:
+    if not task.generatable:
+        raise _Unavailable(f"{task.quality} data derive from human demonstrations and cannot be generated")
+    from sdmb.behaviour import generate_task_datasets  # behaviour builds on this module
+
+    with atomic_path(folder) as tmp:
+        made = generate_task_datasets(task, tmp, behaviour_root, generation)
+        info = record_dataset(task, tmp, made["ids"], "generated", made["reference"], made["generation"])
+    return info
+
+
+def minari_reachable(timeout: float = REACHABILITY_TIMEOUT_S) -> bool:
+    """Whether Minari's remote, the Hugging Face hub, answers a TCP connection within `timeout` seconds.
+
+    Checked up front because a blocked machine otherwise waits ~23 s in huggingface_hub's
+    retries; the DNS lookup runs in a thread so that it, too, is bounded by `timeout`.
+    """
+    if os.environ.get("HF_HUB_OFFLINE", "").lower() in ("1", "true", "yes"):
+        return False
+    host = urlparse(os.environ.get("HF_ENDPOINT", "https://huggingface.co")).hostname or "huggingface.co"
+    answer: list[bool] = []
+
+    def connect() -> None:
+        try:
+            socket.create_connection((host, 443), timeout=timeout).close()
+            answer.append(True)
+        except OSError:
+            answer.append(False)
+
+    probe = threading.Thread(target=connect, daemon=True)
+    probe.start()
+    probe.join(timeout)
+    return bool(answer and answer[0])
+
+
+def _as_task(task: Task | str) -> Task:
+    return task if isinstance(task, Task) else get_task(task)

@@ -1,0 +1,168 @@
+"""Everything the tables, figures and appendix show, computed once from the files the stages wrote.
+
+`assemble_report` is deterministic (the bootstrap has a fixed seed), so `sdmb tables` and
+`sdmb appendix` print the same numbers even when run separately.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from typing import Any
+
+import pandas as pd
+
+from sdmb.reports.collect import PROTOCOLS, Plan, RunRecord, collect_runs, load_datasets, order_methods, scores_frame
+from sdmb.reports.paper import Reported
+from sdmb.reports.statistics import DEFAULT_REPS, DEFAULT_SEED, Aggregates, compute_aggregates
+from sdmb.reports.tables import EnergyTable, ScoreTable, energy_tables, score_tables
+
+
+@dataclass
+class DatasetInfo:
+    """What the header says about one task's dataset."""
+
+    task: str
+    source: str | None = None
+    ids: list[str] = field(default_factory=list)
+    sha256: str | None = None
+    episodes: int | None = None
+    steps: int | None = None
+    reference: list[float] | None = None
+    reference_source: str | None = None
+    origin: str = ""  # "dataset.json", "metrics.json" or why there is none
+
+
+@dataclass
+class Report:
+    profile_name: str
+    profile_config: Mapping[str, Any]
+    plan: Plan
+    records: list[RunRecord]
+    datasets: dict[str, DatasetInfo]
+    warnings: list[str]
+    scores: pd.DataFrame  # task, method, seed, protocol, score
+    tables: list[ScoreTable]
+    energy: list[EnergyTable]
+    aggregates: dict[str, Aggregates]  # protocol -> statistics
+    settings: dict[str, dict[str, str]]  # method -> setting -> value (from the runs' config)
+    eval_episodes: list[int]
+    bootstrap_reps: int
+    bootstrap_seed: int
+
+    def table(self, key: str) -> ScoreTable | None:
+        return next((t for t in self.tables if t.key == key), None)
+
+    @property
+    def seeds(self) -> list[int]:
+        return self.plan.seeds
+
+
+def assemble_report(
+    runs_root: str | os.PathLike,
+    data_root: str | os.PathLike,
+    plan: Any,
+    profile_name: str,
+    profile_config: Mapping[str, Any] | None,
+    reported_csv: str | os.PathLike,
+    bootstrap_reps: int = DEFAULT_REPS,
+    bootstrap_seed: int = DEFAULT_SEED,
+) -> Report:
+    plan = Plan.discover(runs_root) if plan is None else Plan.coerce(plan)
+    reported = Reported.from_csv(reported_csv)
+    records = collect_runs(runs_root, plan)
+    datasets, warnings = dataset_infos(records, load_datasets(data_root, plan.tasks), plan.tasks)
+    scores = scores_frame(records)
+    aggregates = {p: compute_aggregates(scores, p, bootstrap_reps, bootstrap_seed) for p in PROTOCOLS} if len(scores) else {}
+    return Report(
+        profile_name=profile_name,
+        profile_config=dict(profile_config or {}),
+        plan=plan,
+        records=records,
+        datasets=datasets,
+        warnings=warnings,
+        scores=scores,
+        tables=score_tables(records, plan, reported, profile_name),
+        energy=energy_tables(records, plan, reported),
+        aggregates=aggregates,
+        settings=run_settings(records),
+        eval_episodes=sorted({int(r.metrics["protocol"]["eval_episodes"]) for r in records
+                              if r.ok and "eval_episodes" in (r.metrics.get("protocol") or {})}),
+        bootstrap_reps=bootstrap_reps,
+        bootstrap_seed=bootstrap_seed,
+    )
+
+
+def dataset_infos(records: list[RunRecord], files: dict[str, dict | None], tasks: list[str]) -> tuple[dict[str, DatasetInfo], list[str]]:
+    """Each task's dataset from data/<task>/dataset.json, else from a run's metrics; and every mismatch."""
+    infos, warnings = {}, []
+    for task in tasks:
+        data = files.get(task)
+        runs = [r for r in records if r.task == task and r.ok]
+        if data is not None:
+            info = DatasetInfo(task, data.get("source"), list(data.get("ids") or []), data.get("sha256"),
+                               data.get("episodes"), data.get("steps"), data.get("reference"),
+                               data.get("reference_source"), "dataset.json")
+        elif runs:
+            d = runs[0].metrics.get("dataset") or {}
+            ids = d.get("id")
+            info = DatasetInfo(task, d.get("source"), ids if isinstance(ids, list) else [ids] if ids else [],
+                               d.get("sha256"), reference=d.get("reference"),
+                               reference_source=d.get("reference_source"), origin="metrics.json")
+        else:
+            info = DatasetInfo(task, origin="no dataset.json and no run")
+        infos[task] = info
+        for r in runs:
+            used = (r.metrics.get("dataset") or {}).get("sha256")
+            if info.sha256 and used and used != info.sha256:
+                warnings.append(f"{r.key} was evaluated on dataset sha256 {used[:12]}, but data/{task}/dataset.json "
+                                f"says {info.sha256[:12]}: rerun it on the current dataset.")
+            ref = (r.metrics.get("dataset") or {}).get("reference")
+            if info.reference and ref and [float(x) for x in ref] != [float(x) for x in info.reference]:
+                warnings.append(f"{r.key} normalised with reference {ref}, dataset.json says {info.reference}.")
+    return infos, warnings
+
+
+def run_settings(records: list[RunRecord]) -> dict[str, dict[str, str]]:
+    """Per method, every setting of the runs' config (flattened), with 'varies' where runs differ."""
+    values: dict[str, dict[str, list[str]]] = {}
+    for r in records:
+        if not r.ok:
+            continue
+        mine = values.setdefault(r.method, {})
+        flat = {"steps": (r.metrics.get("train") or {}).get("steps")}
+        flat.update(flatten(r.metrics.get("config") or {}))
+        for key, value in flat.items():
+            if value is not None:
+                seen = mine.setdefault(key, [])
+                if format_value(value) not in seen:
+                    seen.append(format_value(value))
+    return {
+        m: {k: v[0] if len(v) == 1 else "varies: " + " / ".join(v) for k, v in values[m].items()}
+        for m in order_methods(values)
+    }
+
+
+def flatten(config: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
+    """{"model": {"embed_dim": 128}} -> {"model.embed_dim": 128}."""
+    out = {}
+    for key, value in config.items():
+        name = f"{prefix}{key}"
+        if isinstance(value, Mapping) and value:
+            out.update(flatten(value, f"{name}."))
+        else:
+            out[name] = value
+    return out
+
+
+def format_value(value: Any) -> str:
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, float):
+        return f"{value:g}"
+    if isinstance(value, (list, tuple)):
+        return "[" + ", ".join(format_value(v) for v in value) + "]"
+    if isinstance(value, Mapping):
+        return "{}" if not value else str(dict(value))
+    return str(value)

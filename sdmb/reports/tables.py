@@ -1,0 +1,373 @@
+"""What tables 1-4 hold: reproduced numbers beside the paper's, row by row, and their CSV form.
+
+The rows are format-free (numbers and sentences); `markdown.py` and `appendix.py` render the
+same rows, so tables.md, tables.csv and the LaTeX appendix cannot disagree.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import pandas as pd
+
+from sdmb.reports.collect import PROTOCOLS, Plan, PlannedRun, RunRecord, order_methods
+from sdmb.reports.paper import (
+    ENERGY_COMPONENTS,
+    ENERGY_TASK,
+    PAPER_ENERGY_REDUCTION_PCT,
+    PAPER_ONLY_METHODS,
+    SUITE_MEAN_TASK,
+    PaperValue,
+    Reported,
+)
+from sdmb.reports.statistics import Aggregates, Summary, summarize
+from sdmb.tasks import TASKS
+
+MEAN_ROW = "mean"
+ABLATION_METHODS = ("sdmb", "sdmb-noentropy", "pssa")
+ABLATION_TASKS = ("door-expert", "door-human", "door-cloned")  # table 3 of the paper
+NOT_IN_PAPER = "not in the paper"
+PAPER_METHODS = ("bc", "dt", "pssa", "sdmb")  # the reproduced methods of the paper's tables 1 and 2
+
+
+@dataclass
+class ScoreRow:
+    """One task (or the mean over tasks) and one method, under both protocols."""
+
+    task: str
+    method: str
+    planned: int | None  # seeds the plan asked for; None: the profile does not run it
+    per_seed: dict[str, dict[int, float]]  # protocol -> seed -> normalised score
+    paper: PaperValue | None
+    paper_note: str = ""  # said instead of a paper value
+    note: str = ""  # why some or all seeds have no result
+    is_mean: bool = False
+    summaries: dict[str, Summary | None] = field(default_factory=dict)  # protocol -> over seeds
+
+    def __post_init__(self):
+        for protocol in PROTOCOLS:
+            self.summaries.setdefault(protocol, summarize(self.per_seed.get(protocol, {}).values()))
+
+    @property
+    def seeds(self) -> list[int]:
+        return sorted(self.per_seed.get("last", {}))
+
+    @property
+    def last(self) -> Summary | None:
+        return self.summaries["last"]
+
+    @property
+    def best(self) -> Summary | None:
+        return self.summaries["best"]
+
+    def summary(self, protocol: str) -> Summary | None:
+        return self.summaries[protocol]
+
+    def difference(self, protocol: str) -> float | None:
+        summary = self.summary(protocol)
+        if summary is None or self.paper is None or self.paper.mean is None:
+            return None
+        return summary.mean - self.paper.mean
+
+
+@dataclass
+class ScoreTable:
+    key: str  # "1", "2", "3" or "extra"
+    title: str
+    caption: str
+    rows: list[ScoreRow]
+    footnotes: list[str] = field(default_factory=list)
+    # Paper-only baselines (CQL, FCNet, ...) on this table's tasks: task -> method -> value.
+    paper_only: dict[str, dict[str, PaperValue | None]] = field(default_factory=dict)
+
+
+@dataclass
+class EnergyCell:
+    summary: Summary | None  # µJ over seeds
+    paper: PaperValue | None  # the paper's hopper-medium-replay value
+    note: str = ""
+
+    def difference(self, comparable: bool) -> float | None:
+        if not comparable or self.summary is None or self.paper is None or self.paper.mean is None:
+            return None
+        return self.summary.mean - self.paper.mean
+
+
+@dataclass
+class EnergyTable:
+    """Table 4 for one task: µJ per component and method, and SDMB's reduction vs PSSA."""
+
+    task: str
+    methods: list[str]
+    cells: dict[tuple[str, str], EnergyCell]  # (component, method) -> cell
+    notes: dict[str, str]  # method -> why its energy is missing or partial
+    reduction: Summary | None  # % over seeds, paired by seed: 100 * (1 - SDMB total / PSSA total)
+    paper_reduction_from_table: float | None  # the same from the paper's table 4 totals
+
+    @property
+    def comparable(self) -> bool:
+        """Whether the paper reports this very task (table 4 is hopper-medium-replay only)."""
+        return self.task == ENERGY_TASK
+
+
+# ------------------------------------------------------------------------------ score tables
+def score_tables(records: list[RunRecord], plan: Plan, reported: Reported, profile: str) -> list[ScoreTable]:
+    """Tables 1, 2 and 3 and the tasks the paper does not have."""
+    by_run = _group(records)
+    planned_tasks = plan.tasks
+    methods = plan.methods
+    tables = []
+    for number, title, caption in (
+        (1, "Table 1: MuJoCo", "Normalised scores on MuJoCo (D4RL), beside the paper's table 1."),
+        (2, "Table 2: Adroit", "Normalised scores on Adroit (D4RL), beside the paper's table 2."),
+    ):
+        paper_tasks = reported.tasks(number)
+        tasks = [t for t in paper_tasks if t in planned_tasks]
+        # The paper's methods always, so its numbers stand beside whatever the profile ran.
+        shown = order_methods(set(methods) | {m for m in PAPER_METHODS if reported.get(number, paper_tasks[0], m)})
+        rows = _task_rows(by_run, plan, reported, number, tasks, shown, not_planned=f"not in profile '{profile}'")
+        rows += _mean_rows(rows, reported, number, tasks, shown, paper_tasks)
+        footnotes = []
+        skipped = [t for t in paper_tasks if t not in planned_tasks]
+        if skipped:
+            footnotes.append(f"Paper tasks not in profile '{profile}': {', '.join(skipped)}.")
+        paper_only = {t: {m: reported.get(number, t, m) for m in PAPER_ONLY_METHODS} for t in tasks}
+        tables.append(ScoreTable(str(number), title, caption, rows, footnotes, paper_only))
+    tables.append(_ablation_table(by_run, plan, reported, profile))
+    extra = [t for t in planned_tasks if TASKS.get(t) is None or TASKS[t].paper_table is None]
+    if extra:
+        rows = _task_rows(by_run, plan, reported, None, extra, methods)
+        rows += _mean_rows(rows, reported, None, extra, methods, []) if len(extra) > 1 else []
+        tables.append(ScoreTable(
+            "extra", "Tasks not in the paper",
+            "Normalised scores on tasks this harness adds (smoke and quick profiles); the paper has no numbers for them.",
+            rows,
+        ))
+    return tables
+
+
+def _ablation_table(by_run, plan: Plan, reported: Reported, profile: str) -> ScoreTable:
+    """Table 3 on the tasks the ablation ran, plus the paper's door tasks beside them."""
+    methods = list(ABLATION_METHODS)
+    ran = [t for t in plan.tasks if any(r.method == "sdmb-noentropy" and r.task == t for r in plan.runs)]
+    ran += [t for t in plan.unavailable if t in ABLATION_TASKS and t not in ran]
+    tasks = ran + [t for t in ABLATION_TASKS if t not in ran]
+    rows = _task_rows(by_run, plan, reported, 3, tasks, methods, not_planned=f"not in profile '{profile}'")
+    rows += _mean_rows(rows, reported, 3, [t for t in tasks if t in ran], methods, list(ABLATION_TASKS))
+    footnotes = []
+    if not ran:
+        footnotes.append(f"Profile '{profile}' runs no ablation (SDMB w/o entropy); the paper's numbers are shown alone.")
+    if any(t not in ABLATION_TASKS for t in ran):
+        footnotes.append("The paper's ablation covers the door tasks only; other tasks are labelled 'not in the paper's ablation'.")
+    return ScoreTable(
+        "3", "Table 3: ablation of the entropy term",
+        "SDMB, SDMB without the entropy term (lambda = 0) and PSSA, beside the paper's table 3 (door tasks).",
+        rows, footnotes,
+    )
+
+
+def _group(records: list[RunRecord]) -> dict[tuple[str, str], list[RunRecord]]:
+    out: dict[tuple[str, str], list[RunRecord]] = {}
+    for r in records:
+        out.setdefault((r.task, r.method), []).append(r)
+    return out
+
+
+def _task_rows(by_run, plan: Plan, reported: Reported, table: int | None, tasks, methods, not_planned: str = "") -> list[ScoreRow]:
+    rows = []
+    for task in tasks:
+        for method in methods:
+            runs = by_run.get((task, method), [])
+            paper, paper_note = _paper_value(reported, table, task, method)
+            done = [r for r in runs if r.ok]
+            planned = len(runs)
+            if not runs:
+                if task in plan.unavailable:  # `sdmb plan` lists no runs for such a task
+                    note, planned = f"dataset unavailable: {plan.unavailable[task]}", len(plan.seeds)
+                elif not_planned:
+                    note, planned = not_planned, None
+                else:
+                    continue  # the profile does not run this method on this task
+            else:
+                note = _missing_note(runs)
+            per_seed = {p: {r.seed: r.score(p) for r in done} for p in PROTOCOLS}
+            rows.append(ScoreRow(task, method, planned, per_seed, paper, paper_note, note))
+    return rows
+
+
+def _missing_note(runs: list[RunRecord]) -> str:
+    """Why some or all of a (task, method)'s seeds have no result, in one sentence."""
+    missing = [r for r in runs if not r.ok]
+    if not missing:
+        return ""
+    if any(r.unavailable for r in missing):
+        return next(r.note for r in missing if r.unavailable)  # the task's dataset reason
+    seeds = ", ".join(f"seed{r.seed}" for r in missing)
+    note = f"missing run: no metrics.json for {seeds} in {missing[0].metrics_path.parent.parent}"
+    return note if len(missing) == len(runs) else f"{len(runs) - len(missing)} of {len(runs)} seeds; {note}"
+
+
+def _paper_value(reported: Reported, table: int | None, task: str, method: str) -> tuple[PaperValue | None, str]:
+    if table is None:
+        return None, NOT_IN_PAPER
+    value = reported.get(table, task, method)
+    if value is None:
+        if table == 3 and task not in ABLATION_TASKS:
+            return None, "not in the paper's ablation"
+        return None, NOT_IN_PAPER
+    if value.mean is None:
+        return None, "blank in the paper"
+    return value, ""
+
+
+def _mean_rows(rows: list[ScoreRow], reported: Reported, table: int | None, tasks, methods, paper_tasks: list[str]) -> list[ScoreRow]:
+    """Per method, the mean over the tasks it has results on, beside the paper's mean over the same tasks.
+
+    The mean is the mean of the per-task means, as the paper's mean rows; the std is over seeds
+    of the per-seed mean across those tasks, for the seeds that every one of them has.
+    """
+    out = []
+    for method in methods:
+        mine = [r for r in rows if r.method == method and r.task in tasks and r.last is not None]
+        if not mine:
+            continue
+        names = [r.task for r in mine]
+        common = sorted(set.intersection(*(set(r.seeds) for r in mine)))
+        per_seed = {p: {s: float(np.mean([r.per_seed[p][s] for r in mine])) for s in common} for p in PROTOCOLS}
+        summaries = {}
+        for p in PROTOCOLS:
+            spread = summarize(per_seed[p].values())
+            summaries[p] = Summary(float(np.mean([r.summary(p).mean for r in mine])),
+                                   spread.std if spread else float("nan"), len(common))
+        paper, paper_note, source = _paper_mean(reported, table, names, method, paper_tasks)
+        label = f"mean over {len(names)} task{'s' if len(names) != 1 else ''} ({', '.join(names)})"
+        label += f"; paper: {source}" if source else ""
+        out.append(ScoreRow(MEAN_ROW, method, max(r.planned or 0 for r in mine), per_seed, paper, paper_note,
+                            label, is_mean=True, summaries=summaries))
+    return out
+
+
+def _paper_mean(reported: Reported, table: int | None, tasks: list[str], method: str,
+                paper_tasks: list[str]) -> tuple[PaperValue | None, str, str]:
+    """The paper's mean comparable with ours: (value, note instead of a value, where the value comes from)."""
+    if table is None:
+        return None, NOT_IN_PAPER, ""
+    suite = reported.get(table, SUITE_MEAN_TASK[table], method)
+    if set(tasks) == set(paper_tasks) and suite is not None and suite.mean is not None:
+        return PaperValue(suite.mean, None), "", f"its reported mean over all {len(paper_tasks)} tasks"
+    values = [reported.get(table, t, method) for t in tasks]
+    if any(v is None for v in values):
+        return None, NOT_IN_PAPER if all(v is None for v in values) else "the paper lacks some of these tasks", ""
+    if any(v.mean is None for v in values):
+        return None, "the paper leaves one of these cells blank", ""
+    return PaperValue(float(np.mean([v.mean for v in values])), None), "", "the mean of its values on the same tasks"
+
+
+# ------------------------------------------------------------------------------ energy table
+def energy_tables(records: list[RunRecord], plan: Plan, reported: Reported) -> list[EnergyTable]:
+    """Table 4 per task that has energy runs; the paper's numbers are hopper-medium-replay's."""
+    expected = [r for r in records if plan.expects_energy(PlannedRun(r.task, r.method, r.seed))]
+    tasks = list(dict.fromkeys(r.task for r in expected))
+    paper_methods = [m for m in ("dt", "pssa", "sdmb") if reported.energy("total", m) is not None]
+    paper_pssa, paper_sdmb = reported.energy("total", "pssa"), reported.energy("total", "sdmb")
+    paper_reduction = None
+    if paper_pssa and paper_sdmb and paper_pssa.mean and paper_sdmb.mean is not None:
+        paper_reduction = 100.0 * (1.0 - paper_sdmb.mean / paper_pssa.mean)
+    out = []
+    for task in tasks or [ENERGY_TASK]:
+        runs = [r for r in expected if r.task == task]
+        methods = order_methods({r.method for r in runs} | set(paper_methods))
+        cells, notes = {}, {}
+        for method in methods:
+            mine = [r for r in runs if r.method == method]
+            done = [r for r in mine if r.energy is not None]
+            missing = [r for r in mine if r.energy is None]
+            if not mine:
+                notes[method] = "not run by this profile" if tasks else "the profile has no energy runs"
+            elif missing:
+                notes[method] = _missing_energy_note(mine, missing)
+            for component in ENERGY_COMPONENTS:
+                values = [float(r.energy["components"][component]) for r in done if component in r.energy["components"]]
+                cells[(component, method)] = EnergyCell(summarize(values), reported.energy(component, method))
+        out.append(EnergyTable(task, methods, cells, notes, _reduction(runs), paper_reduction))
+    return out
+
+
+def _missing_energy_note(runs: list[RunRecord], missing: list[RunRecord]) -> str:
+    prefix = "" if len(missing) == len(runs) else f"{len(runs) - len(missing)} of {len(runs)} seeds; "
+    if any(not r.ok for r in missing):  # no metrics either: say why the run is missing
+        return prefix + _missing_note(missing)
+    seeds = ", ".join(f"seed{r.seed}" for r in missing)
+    return f"{prefix}missing energy: no energy.json for {seeds} in {missing[0].energy_path.parent.parent}"
+
+
+def _reduction(runs: list[RunRecord]) -> Summary | None:
+    """SDMB's total energy below PSSA's, in %, paired by seed."""
+    totals = {(r.method, r.seed): float(r.energy["components"]["total"]) for r in runs if r.energy is not None}
+    seeds = sorted({s for m, s in totals if m == "sdmb"} & {s for m, s in totals if m == "pssa"})
+    return summarize(100.0 * (1.0 - totals[("sdmb", s)] / totals[("pssa", s)]) for s in seeds)
+
+
+# ------------------------------------------------------------------------------ CSV
+CSV_COLUMNS = [
+    "table", "task", "component", "statistic", "method", "protocol", "n_seeds", "n_planned",
+    "mean", "std", "ci_low", "ci_high", "paper_mean", "paper_std", "difference", "paper_note", "note",
+]
+
+
+def tables_frame(scores: list[ScoreTable], energy: list[EnergyTable], aggregates: dict[str, Aggregates]) -> pd.DataFrame:
+    """results/tables.csv: every number of tables.md in long form, one row per cell."""
+    rows = []
+    for table in scores:
+        for row in table.rows:
+            for protocol in PROTOCOLS:
+                summary = row.summary(protocol)
+                rows.append({
+                    "table": table.key, "task": row.task, "method": row.method, "protocol": protocol,
+                    "statistic": "mean over tasks" if row.is_mean else "mean over seeds",
+                    "n_seeds": len(row.seeds), "n_planned": row.planned,
+                    "mean": _get(summary, "mean"), "std": _get(summary, "std"),
+                    "paper_mean": _get(row.paper, "mean"), "paper_std": _get(row.paper, "std"),
+                    "difference": row.difference(protocol), "paper_note": row.paper_note, "note": row.note,
+                })
+    for table in energy:
+        paper_note = "" if table.comparable else f"paper value is {ENERGY_TASK}'s"
+        for (component, method), cell in table.cells.items():
+            rows.append({
+                "table": "4", "task": table.task, "component": component, "statistic": "energy (uJ)",
+                "method": method, "n_seeds": _get(cell.summary, "n") or 0,
+                "mean": _get(cell.summary, "mean"), "std": _get(cell.summary, "std"),
+                "paper_mean": _get(cell.paper, "mean"), "paper_std": _get(cell.paper, "std"),
+                "difference": cell.difference(table.comparable), "paper_note": paper_note if cell.paper else NOT_IN_PAPER,
+                "note": table.notes.get(method, ""),
+            })
+        rows.append({
+            "table": "4", "task": table.task, "component": "total", "statistic": "reduction vs PSSA (%)",
+            "method": "sdmb", "n_seeds": _get(table.reduction, "n") or 0,
+            "mean": _get(table.reduction, "mean"), "std": _get(table.reduction, "std"),
+            "paper_mean": PAPER_ENERGY_REDUCTION_PCT,
+            "difference": None if table.reduction is None else table.reduction.mean - PAPER_ENERGY_REDUCTION_PCT,
+            "paper_note": "abstract and section 5.3", "note": "",
+        })
+    for protocol, agg in aggregates.items():
+        for method, estimates in agg.estimates.items():
+            for name, interval in estimates.items():
+                rows.append({
+                    "table": "aggregate", "task": f"{len(agg.tasks)} tasks", "statistic": name, "method": method,
+                    "protocol": protocol, "n_seeds": agg.runs_per_task[method],
+                    "mean": interval.point, "ci_low": interval.low, "ci_high": interval.high,
+                    "note": ", ".join(agg.tasks),
+                })
+        for (x, y), interval in agg.improvement.items():
+            rows.append({
+                "table": "aggregate", "task": f"{len(agg.tasks)} tasks", "statistic": "P(X > Y)",
+                "method": f"{x} > {y}", "protocol": protocol,
+                "mean": interval.point, "ci_low": interval.low, "ci_high": interval.high,
+                "note": ", ".join(agg.tasks),
+            })
+    return pd.DataFrame(rows, columns=CSV_COLUMNS)
+
+
+def _get(obj, name):
+    return None if obj is None else getattr(obj, name)

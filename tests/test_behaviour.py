@@ -1,0 +1,135 @@
+"""D4RL-protocol generation of the smoke domain, for real, with a very small PPO budget."""
+
+import dataclasses
+import os
+import time
+
+import minari
+import numpy as np
+import pytest
+
+from sdmb.behaviour import SMOKE, GenerationConfig, generated_id, train_behaviour
+from sdmb.datasets import load_dataset, minari_root, prepare_dataset, task_dir
+from sdmb.errors import UserError
+from sdmb.io import read_json
+from sdmb.tasks import get_task
+
+TINY = dataclasses.replace(
+    SMOKE,
+    total_timesteps=3_000,
+    eval_every=1_000,
+    eval_episodes=3,
+    expert_return=15.0,  # threshold 5, about a random policy's return: reached at once, leaving room for a better expert
+    dataset_steps=300,
+    random_episodes=5,
+    hyperparameters={"n_steps": 500, "batch_size": 100, "n_epochs": 4},
+)
+SOURCES = ["local", "minari", "generate"]
+QUALITIES = ("medium", "medium-expert", "medium-replay")
+
+
+@pytest.fixture(scope="module")
+def generated(tmp_path_factory):
+    root = tmp_path_factory.mktemp("generation")
+    seconds = {}
+    for quality in QUALITIES:
+        started = time.perf_counter()
+        prepare_dataset(f"pendulum-{quality}", root / "data", SOURCES, TINY, root / "behaviour")
+        seconds[quality] = time.perf_counter() - started
+    return root, read_json(root / "behaviour" / "pendulum" / "training.json"), seconds
+
+
+def test_training_keeps_the_first_medium_and_the_best_checkpoint(generated):
+    root, training, _ = generated
+    home = root / "behaviour" / "pendulum"
+    assert {"medium.zip", "expert.zip", "training.json"} <= {p.name for p in home.iterdir()}
+    curve = training["curve"]
+    assert [c["step"] for c in curve[:3]] == [1_000, 2_000, 3_000]
+    best = max(curve, key=lambda c: c["return"])
+    assert training["expert"] == {"step": best["step"], "return": best["return"]}
+    reached = [c for c in curve if c["return"] >= training["medium_threshold"]]
+    assert training["medium_threshold"] == pytest.approx(5.0) and reached
+    assert training["medium"] == {"step": reached[0]["step"], "return": reached[0]["return"], "reached": True}
+    assert training["reference"] == [training["random_return"], best["return"]]
+    assert training["config"] == TINY.training_dict()
+
+
+def test_medium_replay_is_every_learner_transition_up_to_the_medium_point(generated):
+    root, training, _ = generated
+    replay = load_dataset("pendulum-medium-replay", root / "data")
+    assert replay.num_steps == training["medium"]["step"] == training["replay"]["steps"] < training["steps"]
+    assert replay.info["ids"] == [generated_id("pendulum", "medium-replay")]
+    # the episode running at the medium point is cut there, as a truncation
+    assert replay.trajectories[-1]["truncations"][-1] or replay.trajectories[-1]["terminations"][-1]
+
+
+def test_medium_and_expert_are_stochastic_rollouts_and_medium_expert_joins_them(generated):
+    root, training, _ = generated
+    medium = load_dataset("pendulum-medium", root / "data")
+    both = load_dataset("pendulum-medium-expert", root / "data")
+    assert medium.num_steps == TINY.dataset_steps and both.num_steps == 2 * TINY.dataset_steps
+    assert [p["steps"] for p in both.info["parts"]] == [TINY.dataset_steps] * 2
+    assert medium.info["parts"][0]["sha256"] == both.info["parts"][0]["sha256"]  # the same seeded rollout
+    for got, want in zip(both.trajectories, medium.trajectories):
+        np.testing.assert_array_equal(got["actions"], want["actions"])
+    actions = np.concatenate([t["actions"] for t in both.trajectories])
+    assert actions.min() >= -3.0 and actions.max() <= 3.0 and np.unique(actions).size > 10
+    for data in (medium, both):
+        assert data.info["source"] == "generated" and data.info["reference_source"] == "dataset"
+        assert data.info["reference"] == training["reference"]
+        assert data.info["generation"]["algorithm"] == "ppo"
+        assert data.info["generation"]["config"] == TINY.as_dict()
+
+
+def test_minari_normalises_with_the_same_reference(generated):
+    root, training, _ = generated
+    low, high = training["reference"]
+    for quality in QUALITIES:
+        task = get_task(f"pendulum-{quality}")
+        with minari_root(task_dir(task, root / "data")):
+            for dataset_id in read_json(task_dir(task, root / "data") / "dataset.json")["ids"]:
+                scores = minari.get_normalized_score(minari.load_dataset(dataset_id), np.array([low, high]))
+                np.testing.assert_allclose(scores, [0.0, 1.0])
+
+
+def test_everything_is_reused_once_made(generated):
+    root, training, _ = generated
+    files = [p for p in root.rglob("*") if p.is_file()]
+    stamps = {p: os.stat(p).st_mtime_ns for p in files}
+    started = time.perf_counter()
+    assert train_behaviour("pendulum", root / "behaviour", TINY) == training
+    for quality in QUALITIES:
+        assert prepare_dataset(f"pendulum-{quality}", root / "data", SOURCES, TINY, root / "behaviour")["source"] == "generated"
+    assert time.perf_counter() - started < 5
+    assert {p: os.stat(p).st_mtime_ns for p in root.rglob("*") if p.is_file()} == stamps
+
+
+def test_a_never_reached_threshold_is_recorded_and_medium_falls_back_to_the_best(tmp_path):
+    unreachable = dataclasses.replace(TINY, total_timesteps=1_000, eval_every=500, expert_return=1e6)
+    training = train_behaviour("pendulum", tmp_path, unreachable)
+    assert training["medium"] == {**training["expert"], "reached": False}
+    assert training["replay"]["steps"] == training["steps"]  # the replay is the learner's whole history
+    assert [c["step"] for c in training["curve"]] == [500, 1_000]
+
+
+def test_other_training_settings_are_refused_not_silently_reused(generated):
+    root, _, _ = generated
+    with pytest.raises(UserError, match="delete it to train again"):
+        train_behaviour("pendulum", root / "behaviour", dataclasses.replace(TINY, seed=1))
+
+
+def test_offline_minari_falls_back_to_generation(generated, tmp_path, monkeypatch):
+    root, _, _ = generated
+    monkeypatch.setenv("HF_HUB_OFFLINE", "1")
+    task = dataclasses.replace(get_task("pendulum-medium"), minari_ids=("mujoco/invertedpendulum/medium-v0",))
+    info = prepare_dataset(task, tmp_path, ["local", "minari", "generate"], TINY, root / "behaviour")
+    assert info["source"] == "generated"
+    assert info["sha256"] == read_json(root / "data" / "pendulum-medium" / "dataset.json")["sha256"]  # reproducible
+
+
+def test_settings_are_checked(tmp_path):
+    with pytest.raises(UserError, match="unknown behaviour algorithm"):
+        GenerationConfig(algorithm="dqn")
+    with pytest.raises(UserError, match="expert_return"):
+        train_behaviour("pendulum", tmp_path, dataclasses.replace(TINY, expert_return=None))
+    assert not (tmp_path / "pendulum").exists()

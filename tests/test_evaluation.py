@@ -1,0 +1,85 @@
+"""Online evaluation: batched rollouts equal one-at-a-time rollouts, seeded, normalised."""
+
+import numpy as np
+import pytest
+import torch
+
+from baselines.bc import BC, BCConfig
+from sdmb.envs import make_env
+from sdmb.evaluation import EvalSettings, rollout
+from sdmb.methods import Dims, PolicyModel
+from sdmb.tasks import get_task
+from sdmb.trajectories import Normalization
+
+TASK = get_task("pendulum-medium")
+REFERENCE = (0.0, 200.0)
+
+
+def _normalization():
+    return Normalization(
+        state_mean=np.zeros(4, np.float32), state_std=np.ones(4, np.float32),
+        action_low=np.array([-3.0], np.float32), action_high=np.array([3.0], np.float32),
+    )
+
+
+def _policy(seed=0) -> BC:
+    torch.manual_seed(seed)
+    return BC(BCConfig(hidden_dim=16), Dims(4, 1, TASK.max_episode_steps))
+
+
+def _single_episode(model, seed):
+    env = make_env(TASK)
+    obs, _ = env.reset(seed=seed)
+    total, steps, done = 0.0, 0, False
+    while not done:
+        with torch.no_grad():
+            action = model(torch.as_tensor(obs, dtype=torch.float32)[None])[0].numpy()
+        obs, reward, terminated, truncated, _ = env.step(3.0 * action)
+        total, steps, done = total + reward, steps + 1, terminated or truncated
+    return total, steps
+
+
+def test_batched_rollout_equals_one_episode_at_a_time():
+    model = _policy()
+    results = rollout(model, TASK, _normalization(), [None], EvalSettings(episodes=4, seed=7), REFERENCE)
+    expected = [_single_episode(model, 7 + i) for i in range(4)]
+    assert results[0]["returns"] == pytest.approx([r for r, _ in expected])
+    assert results[0]["lengths"] == [n for _, n in expected]
+    assert results[0]["normalized"] == pytest.approx([100 * r / 200.0 for r, _ in expected])
+
+
+def test_rollouts_are_seeded_and_one_result_per_target():
+    model = _policy()
+    a = rollout(model, TASK, _normalization(), [200.0, 100.0], EvalSettings(episodes=3, seed=1), REFERENCE)
+    b = rollout(model, TASK, _normalization(), [200.0, 100.0], EvalSettings(episodes=3, seed=1), REFERENCE)
+    assert [r["target"] for r in a] == [200.0, 100.0]
+    assert a == b
+    assert all(len(r["returns"]) == 3 for r in a)
+
+
+class _ContextProbe(PolicyModel):
+    """Records the windows it is given; acts with zeros."""
+
+    context_length = 3
+
+    def __init__(self):
+        super().__init__()
+        self.calls = []
+
+    def act(self, states, actions, returns_to_go, timesteps, mask):
+        self.calls.append((returns_to_go.clone(), timesteps.clone(), mask.clone(), actions.clone()))
+        return torch.zeros(states.shape[0], 1)
+
+
+def test_context_windows_are_left_padded_and_returns_to_go_decrease():
+    probe = _ContextProbe()
+    rollout(probe, TASK, _normalization(), [150.0], EvalSettings(episodes=2, seed=0), REFERENCE)
+    rtg0, t0, mask0, _ = probe.calls[0]
+    assert mask0.tolist() == [[0, 0, 1]] * 2
+    assert rtg0[:, -1, 0].tolist() == pytest.approx([1.5, 1.5])  # 150 / return scale 100
+    rtg2, t2, mask2, actions2 = probe.calls[2]
+    assert mask2.tolist() == [[1, 1, 1]] * 2
+    assert t2.tolist() == [[0, 1, 2]] * 2
+    # InvertedPendulum pays 1 per step alive: the return-to-go drops by 1/100 per step.
+    assert rtg2[0, :, 0].tolist() == pytest.approx([1.5, 1.49, 1.48])
+    assert torch.all(actions2[:, -1] == 0)  # the current step's action is not known yet
