@@ -32,26 +32,51 @@ methods:
   bc:
     model: {hidden_dim: 256, n_hidden: 2}
     train: {batch_size: 256, lr: 1.0e-3, weight_decay: 0.0, schedule: constant, grad_clip: 0.0}
-  dt:
-    model: {}   # DTConfig defaults: K 20, embed 128, 3 layers, 1 head, dropout 0.1
+  dt:          # Chen et al. 2021, reference code gym/: K 20, embed 128, 3 layers, 1 head, dropout 0.1
+    model: {context_length: 20, embed_dim: 128, n_layer: 3, n_head: 1, dropout: 0.1}
     train: {batch_size: 64, lr: 1.0e-4, weight_decay: 1.0e-4, schedule: linear-warmup, warmup_fraction: 0.1, grad_clip: 0.25}
+  pssa:        # DSFormer (Huang et al. 2025), reference code gym/models/: embed 256, T 4, PTNorm, band 7
+    model: &pssa_model {context_length: 20, embed_dim: 256, n_layer: 3, time_steps: 4, attn_band: 7}
+    train: &spiking_train {batch_size: 64, lr: 1.0e-4, weight_decay: 1.0e-4, schedule: cosine, warmup_fraction: 0.1,
+                           grad_clip: 0.25}
+  sdmb:        # PSSA + the bottleneck (eqs. 6-11); the paper gives none of these coefficients: docs/SDMB.md
+    model: &sdmb_model
+      <<: *pssa_model
+      alpha: 2.0                              # Renyi order (2: no eigendecomposition)
+      beta: 0.01                              # weight of I_alpha([S_t, A_t]; Z_t) (eq. 6's beta)
+      reward_weight: 1.0                      # weight of -log p(R_t | Z_t), i.e. of I(Z_t; R_t) (eq. 11's beta)
+      lam: 0.001                              # weight of -H_alpha(Z_t) (eq. 9's lambda)
+      bottleneck_layer: "blocks.{last}.mlp.lif2"
+      bottleneck_tokens: null                 # null: the last real token of each window (n = batch size)
+      input_width: 1.0                        # Gaussian kernel width for [s, a], times sqrt(dim)
+      rate_width: 0.25                        # Gaussian kernel width for firing rates, times sqrt(dim)
+      reward_target: return_to_go
+    train: *spiking_train
+  sdmb-noentropy:   # table 3's ablation: SDMB with lam = 0, nothing else changed
+    model:
+      <<: *sdmb_model
+      lam: 0.0
+    train: *spiking_train
 
 profiles:
   smoke:        # CI: one tiny task made locally in seconds, one seed, every method, minutes on 2 cores
     tasks: [pendulum-medium]
     seeds: [0]
-    methods: [bc, dt]
+    methods: [bc, dt, pssa, sdmb, sdmb-noentropy]
     dataset_sources: [local, generate]
-    train: {steps: 300, eval_every: 150, eval_episodes: 3, log_every: 50}
+    train: {steps: 300, eval_every: 150, eval_episodes: 3, log_every: 50, lr: 1.0e-3}
     evaluation: {episodes: 5}
     overrides:
-      dt: {model: {embed_dim: 32, n_layers: 1, context_length: 10}}
+      dt: {model: {embed_dim: 32, n_layer: 1, context_length: 10}}
+      pssa: {model: &smoke_spiking {embed_dim: 32, n_layer: 1, context_length: 10}}
+      sdmb: {model: *smoke_spiking}
+      sdmb-noentropy: {model: *smoke_spiking}
     bootstrap_reps: 200
 
   quick:        # default: a real but CPU-sized run, locally generated data, ~1-2 h on 2 cores
     tasks: [hopper-medium, hopper-medium-replay]
     seeds: [0, 1, 2]
-    methods: [bc, dt]
+    methods: [bc, dt, pssa, sdmb, sdmb-noentropy]
     dataset_sources: [local, generate]
     generation:
       domains:
@@ -68,7 +93,7 @@ profiles:
             pen-expert, pen-human, pen-cloned, door-expert, door-human, door-cloned,
             hammer-expert, hammer-human, hammer-cloned, relocate-expert, relocate-human, relocate-cloned]
     seeds: [0, 1, 2, 3, 4]
-    methods: [bc, dt]
+    methods: [bc, dt, pssa, sdmb, sdmb-noentropy]
     dataset_sources: [local, minari, generate]
     train: {steps: 100000, eval_every: 10000, eval_episodes: 10}
     evaluation: {episodes: 10}

@@ -22,8 +22,9 @@ Where this departs from the reference (mathematics unchanged unless said):
 - Padded keys are dropped by folding the key mask into P ([B, K, K]), as the reference masks pos_bias.
 - a_{t-1} of the first real step is 0 (the reference feeds the padding value: -10 in training,
   0 at evaluation). Our sampler and evaluator both pad with zeros, so this is only a guarantee.
-- `bn_real_tokens_only` (default on): BatchNorm statistics over real tokens only; the reference
-  includes padded slots. Off reproduces the reference.
+- `bn_real_tokens_only` (default off, as the reference): on, BatchNorm's batch statistics come
+  from real tokens only, so padded slots can never reach a real token; it gathers and scatters
+  rows in every norm, ~15% of a training step, for ~1-5% of tokens that are padding.
 - The reference builds `embed_timestep` but never adds it; `timestep_embedding` (default off) adds it.
 """
 
@@ -53,7 +54,7 @@ class PSSAConfig:
     lif_threshold: float = 0.5
     surrogate_width: float = 0.5  # rectangular surrogate on |u - threshold| < width, height 1/(2 width)
     timestep_embedding: bool = False  # the reference builds it but never adds it
-    bn_real_tokens_only: bool = True  # BN statistics skip padded slots (reference: False)
+    bn_real_tokens_only: bool = False  # True: BN statistics skip padded slots (the reference counts them)
 
 
 class Masks:

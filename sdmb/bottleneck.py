@@ -74,7 +74,7 @@ def bottleneck_token_indices(mask: torch.Tensor, n: int | None) -> torch.Tensor:
     None: the last real token of each window (n = B). Windows are drawn independently, so these
     are close to i.i.d. samples, and the last token is the one whose action is taken at
     evaluation. An int: that many real tokens drawn without replacement (n fixed whatever the
-    padding), which needs at least n real tokens.
+    padding); a batch with fewer real tokens is a setting to fix, hence UserError.
     """
     B, K = mask.shape
     real = mask > 0  # [B, K]
@@ -85,7 +85,7 @@ def bottleneck_token_indices(mask: torch.Tensor, n: int | None) -> torch.Tensor:
         return torch.arange(B, device=mask.device) * K + last
     flat = real.reshape(-1).nonzero().squeeze(1)  # [R]
     if flat.numel() < n:
-        raise ValueError(f"the batch has {flat.numel()} real tokens, fewer than bottleneck_tokens = {n}")
+        raise UserError(f"a batch has {flat.numel()} real tokens, fewer than SDMB's bottleneck_tokens ({n}): lower it or use null.")
     return flat[torch.randperm(flat.numel(), device=mask.device)[:n]]
 
 

@@ -4,8 +4,8 @@ The estimator never forms a density. A batch of n samples gives a Gaussian Gram 
 [n, n]; A = K / tr(K) is positive semi-definite with unit trace, so its eigenvalues act as a
 probability vector and
 
-    S_alpha(A)    = 1/(1 - alpha) log2 sum_i lambda_i(A)^alpha          (their eq. 3.1)
-    S_alpha(A, B) = S_alpha(A o B / tr(A o B))                          (Hadamard product, eq. 3.8)
+    S_alpha(A)    = 1/(1 - alpha) log2 sum_i lambda_i(A)^alpha
+    S_alpha(A, B) = S_alpha(A o B / tr(A o B))                          (joint: Hadamard product)
     I_alpha(A; B) = S_alpha(A) + S_alpha(B) - S_alpha(A, B)
 
 in bits. This is how SDMB measures I_alpha([S_t, A_t]; Z_t) and H(Z_t) (paper eqs. 8-11).

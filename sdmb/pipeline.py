@@ -277,7 +277,8 @@ def stage_appendix(params: dict, profile: Profile, paths: Paths):
     used = {
         "profile": profile.raw,
         "methods": {m: run_settings(params, profile, m) for m in profile.methods},
-        "generation": {d: generation_settings(params, profile, d) for d in plan(profile, paths)["behaviour_domains"]},
+        "generation": {d: generation_settings(params, profile, d)
+                       for d in sorted({get_task(t).domain for t in profile.tasks if get_task(t).generatable})},
         "energy": params.get("energy", {}),
     }
     return build_appendix(figures_dir=paths.results / "figures", out_path=paths.paper / "appendix.tex",

@@ -22,7 +22,7 @@ from torch import nn
 # LIF neuron
 
 
-def _lif_forward(x: torch.Tensor, decay: float, threshold: float) -> tuple[torch.Tensor, torch.Tensor]:
+def lif_forward(x: torch.Tensor, decay: float, threshold: float) -> tuple[torch.Tensor, torch.Tensor]:
     """Membrane potentials and spikes of eqs. 1-3 over the leading (time) dim.
 
     u[0] = x[0]; u[t] = decay * u[t-1] * (1 - s[t-1]) + x[t]; s[t] = (u[t] > threshold).
@@ -57,7 +57,7 @@ class _LIFFunction(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, x, decay: float, threshold: float, width: float):
-        u, s = _lif_forward(x, decay, threshold)
+        u, s = lif_forward(x, decay, threshold)
         ctx.save_for_backward(u)
         ctx.constants = (decay, threshold, width)
         return s
@@ -106,7 +106,7 @@ class LIF(nn.Module):
     def forward(self, x: torch.Tensor) -> torch.Tensor:  # [T, ...] -> [T, ...]
         if torch.is_grad_enabled() and x.requires_grad:
             return _LIFFunction.apply(x, self.decay, self.threshold, self.surrogate_width)
-        return _lif_forward(x, self.decay, self.threshold)[1]
+        return lif_forward(x, self.decay, self.threshold)[1]
 
     def extra_repr(self) -> str:
         return f"decay={self.decay}, threshold={self.threshold}, surrogate_width={self.surrogate_width}"

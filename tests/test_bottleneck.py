@@ -125,7 +125,7 @@ def test_token_selection_takes_a_fixed_number_of_real_tokens():
     subset = bottleneck_token_indices(mask, 12)
     assert subset.numel() == 12 and subset.unique().numel() == 12
     assert bool(mask.reshape(-1)[subset].all())
-    with pytest.raises(ValueError, match="fewer than"):
+    with pytest.raises(UserError, match="fewer than"):
         bottleneck_token_indices(mask, 20)
 
 

@@ -69,7 +69,7 @@ def test_mutual_information_with_itself_is_the_entropy(alpha):
 @pytest.mark.parametrize("alpha", ALPHAS)
 def test_mutual_information_with_itself_is_at_most_the_entropy(alpha):
     # A Gaussian kernel is not idempotent (K o K is K at sigma / sqrt 2), and S(A, B) >= S(A)
-    # (Giraldo et al. 2014, prop. 4.1), so I(X; X) <= S(X) for continuous data.
+    # (Giraldo et al. 2014), so I(X; X) <= S(X) for continuous data.
     torch.manual_seed(1)
     a = gram_matrix(torch.randn(32, 4), sigma=scaled_width(4))
     assert mutual_information(a, a, alpha).item() <= renyi_entropy(a, alpha).item() + 1e-5

@@ -45,7 +45,7 @@ def _check_tables(workdir: Path):
 @pytest.fixture(scope="module")
 def snakemake_run(tmp_path_factory):
     workdir = _workspace(tmp_path_factory.mktemp("snakemake"))
-    _run(["snakemake", "--cores", "2", "--config", "profile=smoke", "results/tables.md"], workdir)
+    _run(["snakemake", "--cores", "2", "results/tables.md", "--config", "profile=smoke"], workdir)
     return workdir
 
 
@@ -54,7 +54,7 @@ def test_snakemake_smoke_builds_the_tables(snakemake_run):
 
 
 def test_second_snakemake_invocation_does_nothing(snakemake_run):
-    result = _run(["snakemake", "--cores", "2", "--config", "profile=smoke", "-n", "results/tables.md"], snakemake_run)
+    result = _run(["snakemake", "--cores", "2", "-n", "results/tables.md", "--config", "profile=smoke"], snakemake_run)
     assert "Nothing to be done" in result.stdout + result.stderr
 
 
