@@ -12,9 +12,11 @@ paths:
   checkpoints: checkpoints    # checkpoints/<task>/<method>/seed<k>/model.pt
   results: results            # results/runs/<task>/<method>/seed<k>/metrics.json, tables
 
-energy:
+energy:           # paper eq. 14; docs/ENERGY.md
   e_mac_pj: 4.6   # 45 nm, 32-bit float multiply-accumulate (Horowitz 2014)
   e_ac_pj: 0.9    # 45 nm, 32-bit float accumulate
+  episodes: 2     # evaluation rollouts whose context windows (and firing rates) the counts are measured on
+  max_steps: 200  # policy calls sampled from those rollouts
 
 # Behaviour policies for locally generated datasets (D4RL protocol; sdmb/behaviour.py).
 # The defaults follow D4RL (SAC, 1M steps, 1M-step datasets); GenerationConfig documents each knob.

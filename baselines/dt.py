@@ -139,13 +139,13 @@ class DecisionTransformer(PolicyModel):
             (self.embed_return(returns_to_go) + time, self.embed_state(states) + time, self.embed_action(actions) + time),
             dim=2,
         ).reshape(B, 3 * L, D)  # [B, 3L, D]: (R_1, s_1, a_1, R_2, ...)
-        x = self.drop(self.embed_ln(tokens)).float()  # float32 residual stream under bf16 autocast
+        x = self.drop(self.embed_ln(tokens)).to(self.ln_f.weight.dtype)  # float32 residual stream under bf16 autocast
         attn_mask = self.attention_mask(mask)  # autocast casts it with q, k, v
         for block in self.blocks:
             x = block(x, attn_mask)
         x = self.ln_f(x).reshape(B, L, 3, D)[:, :, 1]  # s_t's token: a_t sees R_<=t, s_<=t, a_<t
         with torch.autocast(x.device.type, enabled=False):  # the head (tiny) in float32 under autocast
-            return torch.tanh(self.predict_action(x.float()))
+            return torch.tanh(self.predict_action(x.to(self.predict_action.weight.dtype)))
 
     def predict_actions(self, batch: Batch) -> torch.Tensor:  # [B, K, A]
         return self(batch.states, batch.actions, batch.returns_to_go, batch.timesteps, batch.mask)

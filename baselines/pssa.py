@@ -195,8 +195,8 @@ class PSSA(PolicyModel):
         tokens = self.embed(torch.cat([states, previous, returns_to_go], dim=-1))  # [B, L, D]
         if self.embed_timestep is not None:
             tokens = tokens + self.embed_timestep(timesteps.clamp(0, self.max_timestep - 1))
-        x = self.embed_ln(tokens).float().expand(T, *tokens.shape)  # [T, B, L, D]: the same input at every T
-        # (.float(): under bf16 autocast the residual stream stays float32; matmuls read exact bf16 spikes)
+        x = self.embed_ln(tokens).to(self.head.weight.dtype)  # under bf16 autocast the residual stream stays float32
+        x = x.expand(T, *tokens.shape)  # [T, B, L, D]: the same input at every time step
         masks = Masks(mask, T, self.config.bn_real_tokens_only and self.training)
         for block in self.blocks:
             x = block(x, masks)
@@ -205,7 +205,7 @@ class PSSA(PolicyModel):
     def forward(self, states, actions, returns_to_go, timesteps, mask) -> torch.Tensor:  # [B, L, A] in [-1, 1]
         features = self.encode(states, actions, returns_to_go, timesteps, mask)
         with torch.autocast(features.device.type, enabled=False):  # the head (tiny) in float32 under autocast
-            return torch.tanh(self.head(features.float()))
+            return torch.tanh(self.head(features.to(self.head.weight.dtype)))
 
     def predict_actions(self, batch: Batch) -> torch.Tensor:  # [B, K, A] post-tanh
         return self(batch.states, batch.actions, batch.returns_to_go, batch.timesteps, batch.mask)

@@ -30,7 +30,7 @@ from baselines.dt import CausalSelfAttention, DecisionTransformer
 from baselines.pssa import PSSA, PositionalSpikingAttention
 from sdmb.evaluation import EvalSettings, rollout
 from sdmb.methods import PolicyModel
-from sdmb.spiking import LIF, FiringRateRecorder, PTNorm, lif_layers
+from sdmb.spiking import FiringRateRecorder, PTNorm, lif_layers
 from sdmb.tasks import Task
 from sdmb.trajectories import Normalization
 
@@ -224,19 +224,19 @@ def analytic_counts(model: nn.Module, context_length: int, rates: dict[str, floa
         return None
     s = _symbols(model, context_length)
     D, N, K, T, r, layers = s["D"], s["N"], s["K"], s["T"], s["mlp_ratio"], s["layers"]
-    rows = {"embedding": {"formula": "D_src D K", "mac": s["D_src"] * D * K, "sop": 0.0}}
+    rows = {"embedding": {"formula": "D_src D K", "mac": float(s["D_src"] * D * K), "sop": 0.0}}
     block_rates: dict[str, dict[str, float]] = {}
     if isinstance(model, DecisionTransformer):
         H = s["heads"]
         per_block = {"qkv": 3 * D * D * N, "f_qkv": (2 * D + 3 * H) * N * N, "attn_linear": D * D * N,
                      "mlp_linear1": r * D * D * N, "mlp_linear2": r * D * D * N}
-        formulas = {"qkv": "3 D^2 N", "f_qkv": "(2D + 3) N^2 (3H N^2 with H heads)", "attn_linear": "D^2 N",
-                    "mlp_linear1": "4 D^2 N", "mlp_linear2": "4 D^2 N"}
+        formulas = {"qkv": "3 D^2 N", "f_qkv": "(2D + 3H) N^2 (table 5: H = 1)", "attn_linear": "D^2 N",
+                    "mlp_linear1": f"{r} D^2 N", "mlp_linear2": f"{r} D^2 N"}
         for row, ops in per_block.items():
             rows[row] = {"formula": f"{formulas[row]}, x {layers} blocks", "mac": float(layers * ops), "sop": 0.0}
     else:
         formulas = {"qkv": "T 3 D^2 N R_m", "f_qkv": "T D N^2 R_hat", "f_qkv_gating": "T D N (R_k + R_q)",
-                    "attn_linear": "T D^2 N R_m", "mlp_linear1": "T 4 D^2 N R_m", "mlp_linear2": "T 4 D^2 N R_m"}
+                    "attn_linear": "T D^2 N R_m", "mlp_linear1": f"T {r} D^2 N R_m", "mlp_linear2": f"T {r} D^2 N R_m"}
         sops = dict.fromkeys(formulas, 0.0)
         for i in range(layers):
             a, m = f"blocks.{i}.attn", f"blocks.{i}.mlp"
@@ -253,7 +253,6 @@ def analytic_counts(model: nn.Module, context_length: int, rates: dict[str, floa
         for row, value in sops.items():
             rows[row] = {"formula": f"{formulas[row]}, summed over {layers} blocks", "mac": 0.0, "sop": value}
     rows["prediction_head"] = {"formula": "D_tgt D K", "mac": float(s["D_tgt"] * D * K), "sop": 0.0}
-    rows["embedding"]["mac"] = float(rows["embedding"]["mac"])
     return {"model": "dt" if isinstance(model, DecisionTransformer) else "pssa", "symbols": s,
             "rates": block_rates, "rows": {row: rows[row] for row in ROWS if row in rows}}
 

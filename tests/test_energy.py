@@ -11,7 +11,7 @@ from sdmb.checkpoints import load_checkpoint, save_checkpoint
 from sdmb.energy import E_AC_PJ, E_MAC_PJ, classify, collect_contexts, measure_energy
 from sdmb.evaluation import EvalSettings, rollout
 from sdmb.methods import Batch, Dims, PolicyModel
-from sdmb.spiking import LIF, capture_spikes, set_progress
+from sdmb.spiking import LIF, PTNorm, capture_spikes, set_progress
 from sdmb.tasks import get_task
 from sdmb.trajectories import Normalization
 
@@ -57,8 +57,8 @@ def tiny_context(states, batch: int = 3):
 
 
 def test_counts_on_a_tiny_model_equal_hand_computed_numbers():
-    # states [[1, 0], [0, 0]]: embed gives [[1, 0, 1], [0, 0, 0]] -> 2 spiking neurons x T = 2 steps = 4 spikes
-    result = measure_energy(Tiny(time_steps=2), [tiny_context([[1.0, 0.0], [0.0, 0.0]])])
+    # states [[1, .1], [.1, .1]]: embed gives [[1, .1, 1.1], [.1, .1, .2]] -> 2 neurons fire at both steps: 4 spikes
+    result = measure_energy(Tiny(time_steps=2), [tiny_context([[1.0, 0.1], [0.1, 0.1]])])
     layers = result["per_layer"]
     assert layers["embed"] == pytest.approx({**layers["embed"], "input": "real", "mac": 2 * 2 * 3, "sop": 0.0})
     fc1 = layers["blocks.0.mlp.fc1"]
@@ -74,9 +74,9 @@ def test_counts_on_a_tiny_model_equal_hand_computed_numbers():
 
 def test_silent_spikes_cost_nothing_and_doubling_the_rate_doubles_the_sops():
     model = Tiny(time_steps=2)
-    silent = measure_energy(model, [tiny_context([[-1.0, 0.0], [0.0, -1.0]])])  # embed < 0.5 everywhere: no spike
-    once = measure_energy(model, [tiny_context([[1.0, 0.0], [0.0, 0.0]])])  # 2 neurons x 2 steps fire
-    twice = measure_energy(model, [tiny_context([[1.0, 0.0], [1.0, 0.0]])])  # 4 neurons x 2 steps fire
+    silent = measure_energy(model, [tiny_context([[-1.0, 0.1], [0.1, -1.0]])])  # embed < 0.5 everywhere: no spike
+    once = measure_energy(model, [tiny_context([[1.0, 0.1], [0.1, 0.1]])])  # 2 neurons x 2 steps fire
+    twice = measure_energy(model, [tiny_context([[1.0, 0.1], [1.0, 0.1]])])  # 4 neurons x 2 steps fire
     fc1 = lambda r: r["per_layer"]["blocks.0.mlp.fc1"]  # noqa: E731
     assert fc1(silent)["input"] == "spikes" and fc1(silent)["sop"] == 0 and silent["components"]["mlp"] == 0.0
     assert fc1(twice)["input_rate"] == pytest.approx(2 * fc1(once)["input_rate"])
@@ -88,7 +88,7 @@ def test_one_real_valued_call_makes_a_layer_a_mac_layer():
     """The binary check is over every call: a layer is a spike layer only if all its inputs were 0/1."""
     model = Tiny()
     real = tiny_context([[0.3, 0.0], [0.0, 0.0]])
-    result = measure_energy(model, [tiny_context([[1.0, 0.0], [0.0, 0.0]]), real])
+    result = measure_energy(model, [tiny_context([[1.0, 0.0], [0.0, 1.0]]), real])
     assert result["per_layer"]["blocks.0.mlp.fc1"]["input"] == "spikes"  # LIF output: binary on both calls
     zeros = (torch.zeros(3, 2, 2), *real[1:])  # an all-zero (binary) embedding input on one call only
     result = measure_energy(model, [zeros, real])
@@ -124,19 +124,22 @@ def through_checkpoint(tmp_path, method, model, config):
 
 
 def calibrated_pssa(config: PSSAConfig) -> PSSA:
-    """A random PSSA whose BatchNorm statistics come from data (train-mode forwards, no optimiser).
+    """A random PSSA whose BatchNorm statistics are those of data (one train-mode forward, no optimiser).
 
-    With the initial statistics (mean 0, var 1) Q, K and V never fire; calibrated, they fire
-    at ~15%, so the attention function's SOPs are really exercised.
+    With the initial statistics (mean 0, var 1) Q, K and V of a random PSSA almost never fire;
+    calibrated, they fire at ~15%, so the attention function's SOPs are really exercised.
     """
     torch.manual_seed(0)
     model = PSSA(config, DIMS)
     set_progress(model, 1.0)  # BN only
+    norms = [m.bn for m in model.modules() if isinstance(m, PTNorm)]
+    for bn in norms:
+        bn.momentum = 1.0  # running statistics := this batch's
     model.train()
     with torch.no_grad():
-        for _ in range(10):
-            for batch in random_contexts(seed=1):
-                model.predict_actions(batch)
+        model.predict_actions(random_contexts(calls=1, batch=32, seed=1)[0])
+    for bn in norms:
+        bn.momentum = 0.1
     return model.eval()
 
 
@@ -236,3 +239,14 @@ def test_contexts_are_the_evaluation_windows_and_rates_are_the_rollouts():
 
     sampled = collect_contexts(model, TASK, norm, max_steps=5, **settings)
     assert len(sampled) == 5 and measure_energy(model, sampled)["agreement"]["agree"]
+
+
+def test_sdmb_costs_what_its_pssa_network_costs():
+    """SDMB's inference network is PSSA's: the reward head is training-only and never counted."""
+    from sdmb.bottleneck import SDMB, SDMBConfig
+
+    torch.manual_seed(0)
+    model = SDMB(SDMBConfig(context_length=K, embed_dim=16, n_layer=1), DIMS)
+    result = measure_energy(model, random_contexts(calls=1))
+    assert not any(name.startswith("reward_head") for name in result["per_layer"])
+    assert result["analytic"]["model"] == "pssa" and result["agreement"]["agree"]

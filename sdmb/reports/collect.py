@@ -240,7 +240,7 @@ def runs_frame(records: Iterable[RunRecord]) -> pd.DataFrame:
             rows.append({
                 "task": r.task, "method": r.method, "seed": r.seed, "status": "ok", "note": "",
                 "profile": m.get("profile"), "step": ev["step"], "target": ev["target"],
-                "primary_target": primary is not None and float(ev["target"]) == float(primary),
+                "primary_target": _same_target(ev["target"], primary) if targets else True,
                 "is_last": _same_point(ev, last), "is_best": _same_point(ev, best),
                 "normalized_mean": ev["normalized_mean"],
                 "normalized_std": float(normalized.std()) if normalized.size else None,
@@ -253,14 +253,19 @@ def runs_frame(records: Iterable[RunRecord]) -> pd.DataFrame:
     return pd.DataFrame(rows, columns=RUNS_COLUMNS)
 
 
+def _same_target(a, b) -> bool:
+    """Targets are floats, or None for an unconditioned policy (BC)."""
+    return (a is None and b is None) or (a is not None and b is not None and float(a) == float(b))
+
+
 def _same_point(evaluation: Mapping, point: Mapping) -> bool:
-    return evaluation["step"] == point.get("step") and float(evaluation["target"]) == float(point.get("target", "nan"))
+    return evaluation["step"] == point.get("step") and _same_target(evaluation["target"], point.get("target"))
 
 
 def learning_curve(metrics: Mapping) -> tuple[list[int], list[float]]:
     """Steps and normalised scores of the primary (first) target, in step order."""
     targets = (metrics.get("protocol") or {}).get("targets") or []
     evaluations = metrics["evaluations"]
-    primary = float(targets[0]) if targets else float(evaluations[0]["target"])
-    points = sorted((e["step"], e["normalized_mean"]) for e in evaluations if float(e["target"]) == primary)
+    primary = targets[0] if targets else evaluations[0]["target"]
+    points = sorted((e["step"], e["normalized_mean"]) for e in evaluations if _same_target(e["target"], primary))
     return [s for s, _ in points], [v for _, v in points]

@@ -1,0 +1,244 @@
+"""The LIF neuron, spike capture, the firing-rate recorder and PTNorm (sdmb/spiking.py)."""
+
+import pytest
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from sdmb.spiking import LIF, FiringRateRecorder, PTNorm, capture_spikes, lif_forward, ptnorm_lambda, set_progress
+
+
+def naive_lif(x: torch.Tensor, decay=0.25, threshold=0.5, width=0.5) -> torch.Tensor:
+    """DSFormer's LIFNode + ActFun, step by step with autograd (the reference to match)."""
+
+    class Act(torch.autograd.Function):
+        @staticmethod
+        def forward(ctx, u):
+            ctx.save_for_backward(u)
+            return (u > threshold).to(u.dtype)
+
+        @staticmethod
+        def backward(ctx, g):
+            (u,) = ctx.saved_tensors
+            return g * ((u - threshold).abs() < width).to(g.dtype) / (2 * width)
+
+    mem = x[0]
+    spike = Act.apply(mem)
+    out = [spike]
+    for t in range(1, x.shape[0]):
+        mem = mem * decay * (1 - spike.detach()) + x[t]
+        spike = Act.apply(mem)
+        out.append(spike)
+    return torch.stack(out)
+
+
+@pytest.fixture(autouse=True)
+def one_thread():
+    """Tiny tensors: one thread is fastest, and immune to a busy machine's OpenMP spinning."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+# ---------------------------------------------------------------------------------------------- LIF
+
+
+def test_lif_reproduces_equations_1_to_3_by_hand():
+    # two neurons over T = 4; decay 0.25, threshold 0.5, hard reset to 0
+    x = torch.tensor([[0.3, 0.6], [0.3, 0.6], [0.6, 0.2], [0.1, 0.48]], dtype=torch.float64)  # [T, 2]
+    # neuron 0: u = 0.3 | 0.25*0.3 + 0.3 = 0.375 | 0.25*0.375 + 0.6 = 0.69375 (fires) | 0 + 0.1 (reset)
+    # neuron 1: u = 0.6 (fires) | 0 + 0.6 (fires) | 0 + 0.2 | 0.25*0.2 + 0.48 = 0.53 (fires)
+    u_expected = torch.tensor([[0.3, 0.6], [0.375, 0.6], [0.69375, 0.2], [0.1, 0.53]], dtype=torch.float64)
+    s_expected = torch.tensor([[0, 1], [0, 1], [1, 0], [0, 1]], dtype=torch.float64)
+    u, s = lif_forward(x, decay=0.25, threshold=0.5)
+    torch.testing.assert_close(u, u_expected, rtol=0, atol=1e-12)
+    torch.testing.assert_close(s, s_expected, rtol=0, atol=0)
+    torch.testing.assert_close(LIF()(x), s_expected, rtol=0, atol=0)
+    torch.testing.assert_close(LIF()(x.requires_grad_()), s_expected, rtol=0, atol=0)  # autograd path
+
+
+def test_lif_threshold_is_strict_and_decay_is_a_parameter():
+    x = torch.tensor([[0.5], [0.2]], dtype=torch.float64)
+    u, s = lif_forward(x, decay=0.5, threshold=0.5)
+    assert s[0].item() == 0.0  # u == threshold does not fire
+    assert u[1].item() == pytest.approx(0.5 * 0.5 + 0.2)  # no spike: the potential leaks with decay 0.5
+
+
+def test_surrogate_gradient_is_rectangular_on_the_open_interval():
+    u = torch.tensor([[-0.2, 0.0, 0.01, 0.5, 0.99, 1.0, 1.3]], dtype=torch.float64, requires_grad=True)  # T = 1
+    LIF()(u).sum().backward()
+    assert u.grad.tolist() == [[0.0, 0.0, 1.0, 1.0, 1.0, 0.0, 0.0]]
+    u.grad = None
+    LIF(surrogate_width=0.25)(u).sum().backward()  # height 1 / (2 * 0.25) = 2 on (0.25, 0.75)
+    assert u.grad.tolist() == [[0.0, 0.0, 0.0, 2.0, 0.0, 0.0, 0.0]]
+
+
+def test_gradient_through_the_leak_but_not_through_the_reset():
+    # x0 = 0.2: no spike at t = 0, u1 = 0.25 * 0.2 + 0.5 = 0.55 -> d s1 / d x0 = surrogate(u1) * decay = 0.25
+    # x0 = 0.7: spike at t = 0, the reset blocks the path -> d s1 / d x0 = 0; d s0 / d x0 = 1
+    x = torch.tensor([[0.2, 0.7], [0.5, 0.5]], dtype=torch.float64, requires_grad=True)
+    s = LIF()(x)
+    (grad_s1,) = torch.autograd.grad(s[1].sum(), x, retain_graph=True)
+    assert grad_s1.tolist() == [[0.25, 0.0], [1.0, 1.0]]
+    (grad_s0,) = torch.autograd.grad(s[0].sum(), x)
+    assert grad_s0.tolist() == [[1.0, 1.0], [0.0, 0.0]]
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_lif_matches_the_step_by_step_reference(dtype):
+    torch.manual_seed(0)
+    x = torch.randn(4, 3, 7, 33, dtype=dtype, requires_grad=True)
+    weights = torch.randn(4, 3, 7, 33, dtype=dtype)
+    ours = LIF()(x)
+    (grad_ours,) = torch.autograd.grad((ours * weights).sum(), x)
+    reference = naive_lif(x)
+    (grad_reference,) = torch.autograd.grad((reference * weights).sum(), x)
+    assert torch.equal(ours, reference)
+    torch.testing.assert_close(grad_ours, grad_reference, rtol=0, atol=1e-6)
+    assert 0.05 < ours.mean().item() < 0.6  # a test that fires
+
+
+def test_lif_accepts_strided_views_and_bf16():
+    torch.manual_seed(0)
+    fused = torch.randn(4, 5, 3 * 8, requires_grad=True)
+    q = fused[..., :8]  # a chunk of a fused projection, not contiguous
+    assert not q.is_contiguous()
+    s = LIF()(q)
+    assert torch.equal(s, naive_lif(q.detach()))
+    s.sum().backward()
+    assert fused.grad[..., 8:].abs().sum() == 0 and fused.grad[..., :8].abs().sum() > 0
+    spikes = LIF()(torch.randn(4, 10, dtype=torch.bfloat16))
+    assert spikes.dtype == torch.bfloat16 and set(spikes.unique().tolist()) <= {0.0, 1.0}
+
+
+# ------------------------------------------------------------------------------ capture and recording
+
+
+class Tiny(nn.Module):
+    """x -> LIF -> Linear -> LIF, on [T, B, D]."""
+
+    def __init__(self):
+        super().__init__()
+        self.a = LIF()
+        self.fc = nn.Linear(3, 2)
+        self.b = LIF()
+
+    def forward(self, x):
+        return self.b(self.fc(self.a(x)))
+
+
+def test_capture_spikes_keeps_gradients_and_names_layers():
+    torch.manual_seed(0)
+    model = Tiny()
+    x = torch.rand(4, 5, 3) * 1.5
+    with capture_spikes(model, ["b"]) as spikes:
+        model(x)
+    assert list(spikes) == ["b"] and len(spikes["b"]) == 1 and spikes["b"][0].shape == (4, 5, 2)
+    rates = spikes["b"][0].mean(0)  # firing rates [B, D], as SDMB reads them
+    rates.sum().backward()
+    assert model.fc.weight.grad is not None
+    with capture_spikes(model) as everything:  # names=None: every LIF layer
+        model(x)
+        model(x)
+    assert sorted(everything) == ["a", "b"] and len(everything["a"]) == 2
+    model(x)  # hooks are gone after the block
+    assert len(everything["a"]) == 2
+    with pytest.raises(KeyError, match="no LIF layer named fc"):
+        with capture_spikes(model, ["fc"]):
+            pass
+
+
+def test_firing_rate_recorder_counts_what_a_hand_count_gives():
+    torch.manual_seed(0)
+    model = Tiny()
+    inputs = [torch.rand(4, 5, 3) * 1.5, torch.rand(4, 2, 3) * 1.5]  # two calls, different batch sizes
+    with torch.no_grad():
+        by_hand = {"a": [], "b": []}
+        for x in inputs:
+            sa = naive_lif(x)
+            by_hand["a"].append(sa)
+            by_hand["b"].append(naive_lif(model.fc(sa)))
+        with FiringRateRecorder(model) as recorder:
+            for x in inputs:
+                model(x)
+        model(inputs[0])  # after the block: not counted
+    rates = recorder.rates()
+    for name, spikes in by_hand.items():
+        counts = sum(s.sum(dim=(1, 2)).double() for s in spikes)  # [T]
+        elements = sum(s[0].numel() for s in spikes)
+        assert rates[name]["per_timestep"] == pytest.approx((counts / elements).tolist(), abs=1e-12)
+        assert rates[name]["rate"] == pytest.approx(counts.sum().item() / (4 * elements), abs=1e-12)
+    assert 0 < rates["a"]["rate"] < 1
+
+
+# ------------------------------------------------------------------------------------------ PTNorm
+
+
+def test_ptnorm_lambda_schedule():
+    assert ptnorm_lambda(0.0, 0.1) == 1.0
+    assert ptnorm_lambda(0.05, 0.1) == pytest.approx(0.5)
+    assert ptnorm_lambda(0.1, 0.1) == 0.0
+    assert ptnorm_lambda(0.7, 0.1) == 0.0
+    assert ptnorm_lambda(0.3, 0.0) == 0.0  # no warm-up: BN throughout
+
+
+def _reference_norms(norm: PTNorm, x: torch.Tensor, running: tuple[torch.Tensor, torch.Tensor]):
+    flat = x.reshape(-1, norm.dim)
+    ln = F.layer_norm(x, (norm.dim,), norm.ln_weight, norm.ln_bias, norm.eps)
+    mean, var = running[0].clone(), running[1].clone()
+    bn = F.batch_norm(flat, mean, var, norm.bn.weight, norm.bn.bias, True, 0.1, norm.eps).view(x.shape)
+    return ln, bn, (mean, var)
+
+
+def test_ptnorm_blends_ln_and_bn_on_its_schedule_and_is_bn_at_eval():
+    torch.manual_seed(0)
+    norm = PTNorm(6, warmup_fraction=0.1)
+    with torch.no_grad():
+        norm.ln_weight.uniform_(0.5, 1.5), norm.bn.weight.uniform_(0.5, 1.5), norm.bn.bias.uniform_(-1, 1)
+    x = torch.randn(4, 3, 5, 6) * 2 + 1  # [T, B, K, D]
+    for progress, lam in [(0.0, 1.0), (0.03, 0.7), (0.1, 0.0), (0.5, 0.0)]:
+        running = (norm.bn.running_mean.clone(), norm.bn.running_var.clone())
+        ln, bn, updated = _reference_norms(norm, x, running)
+        set_progress(norm, progress)
+        assert norm.lam == pytest.approx(lam)
+        torch.testing.assert_close(norm(x), lam * ln + (1 - lam) * bn)
+        torch.testing.assert_close(norm.bn.running_mean, updated[0])  # running statistics track even at lambda = 1
+        torch.testing.assert_close(norm.bn.running_var, updated[1])
+    norm.eval()
+    set_progress(norm, 0.0)  # the schedule does not matter at eval
+    expected = F.batch_norm(x.reshape(-1, 6), norm.bn.running_mean, norm.bn.running_var, norm.bn.weight, norm.bn.bias, False)
+    torch.testing.assert_close(norm(x), expected.view(x.shape))
+    other = x.clone()
+    other[:, 1:] = 100.0  # at eval each token is normalised on its own
+    torch.testing.assert_close(norm(other)[:, 0], norm(x)[:, 0])
+
+
+def test_ptnorm_groups_equal_separate_layer_norms():
+    torch.manual_seed(0)
+    fused = PTNorm(12, groups=3)
+    with torch.no_grad():
+        fused.ln_weight.uniform_(0.5, 1.5), fused.ln_bias.uniform_(-1, 1)
+    x = torch.randn(2, 4, 12)
+    expected = torch.cat(
+        [F.layer_norm(c, (4,), w, b, 1e-5) for c, w, b in zip(x.chunk(3, -1), fused.ln_weight.chunk(3), fused.ln_bias.chunk(3))],
+        dim=-1,
+    )
+    set_progress(fused, 0.0)
+    torch.testing.assert_close(fused(x), expected)
+
+
+def test_ptnorm_rows_take_batch_statistics_from_real_tokens_only():
+    torch.manual_seed(0)
+    norm = PTNorm(5)
+    set_progress(norm, 1.0)  # pure BN
+    x = torch.randn(4, 3, 6, 5)  # [T, B, K, D]
+    rows = torch.arange(x.numel() // 5).view(4, 18)[:, 4:].reshape(-1)  # the first 4 slots of every step are padding
+    y = norm(x, rows)
+    real = x.reshape(-1, 5)[rows]
+    expected = F.batch_norm(real, torch.zeros(5), torch.ones(5), norm.bn.weight, norm.bn.bias, True)
+    torch.testing.assert_close(y.reshape(-1, 5)[rows], expected)
+    assert torch.all(y.reshape(-1, 5)[torch.arange(4)] == 0)
+    x2 = x.clone()
+    x2.reshape(-1, 5)[torch.arange(4)] = 1e3  # padding changes nothing real
+    torch.testing.assert_close(norm(x2, rows).reshape(-1, 5)[rows], expected)
