@@ -84,8 +84,13 @@ profiles:
       domains:
         hopper: {algorithm: ppo, total_timesteps: 300000, eval_every: 20000, eval_episodes: 5, dataset_steps: 100000,
                  random_episodes: 20}
-    train: {steps: 2000, eval_every: 1000, eval_episodes: 5}
+    train: {steps: 4000, eval_every: 1000, eval_episodes: 5, log_every: 100}
     evaluation: {episodes: 10}
+    overrides:    # CPU-sized models (the paper profile uses the reference sizes above)
+      dt: {model: {embed_dim: 64, n_layer: 2, context_length: 10}}
+      pssa: {model: &quick_spiking {embed_dim: 64, n_layer: 2, context_length: 10}}
+      sdmb: {model: *quick_spiking}
+      sdmb-noentropy: {model: *quick_spiking}
     bootstrap_reps: 2000
 
   paper:        # the paper's protocol: all 21 tasks, reference sizes and steps; for a GPU or a cluster

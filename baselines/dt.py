@@ -151,14 +151,14 @@ class DecisionTransformer(PolicyModel):
         return self(batch.states, batch.actions, batch.returns_to_go, batch.timesteps, batch.mask)
 
     def loss(self, batch: Batch, progress: float) -> tuple[torch.Tensor, dict[str, float]]:
-        predicted = self.predict_actions(batch).float()
+        predicted = self.predict_actions(batch)
         loss = masked_mse(predicted, batch.actions, batch.mask)
         return loss, {"action_loss": loss.item()}
 
     @torch.no_grad()
     def act(self, states, actions, returns_to_go, timesteps, mask) -> torch.Tensor:  # [N, A]
         with eval_mode(self):
-            return self(states, actions, returns_to_go, timesteps, mask)[:, -1].float()
+            return self(states, actions, returns_to_go, timesteps, mask)[:, -1]
 
 
 def masked_mse(predicted: torch.Tensor, target: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:

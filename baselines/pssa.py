@@ -57,6 +57,10 @@ class PSSAConfig:
     bn_real_tokens_only: bool = False  # True: BN statistics skip padded slots (the reference counts them)
 
 
+def make_lif(config: PSSAConfig) -> LIF:
+    return LIF(config.lif_decay, config.lif_threshold, config.surrogate_width)
+
+
 class Masks:
     """Padding, prepared once per forward for every layer: key mask for P, real rows for BN."""
 
@@ -78,12 +82,11 @@ class PositionalSpikingAttention(nn.Module):
     def __init__(self, config: PSSAConfig):
         super().__init__()
         D, K = config.embed_dim, config.context_length
-        lif = lambda: LIF(config.lif_decay, config.lif_threshold, config.surrogate_width)  # noqa: E731
-        self.first_lif = lif()
+        self.first_lif = make_lif(config)
         self.qkv = nn.Linear(D, 3 * D)  # q_m | k_m | v_m
         self.qkv_norm = PTNorm(3 * D, config.norm_warmup_fraction, groups=3)  # q_ln | k_ln | v_ln
-        self.q_lif, self.k_lif, self.v_lif = lif(), lif(), lif()
-        self.attn_lif = lif()
+        self.q_lif, self.k_lif, self.v_lif = make_lif(config), make_lif(config), make_lif(config)
+        self.attn_lif = make_lif(config)
         self.proj = nn.Linear(D, D)  # last_m
         self.proj_norm = PTNorm(D, config.norm_warmup_fraction)  # last_ln
         self.proj_norm.is_shortcut = True  # feeds the residual: init scale threshold / sqrt(2)
@@ -108,10 +111,10 @@ class SpikingMLP(nn.Module):
     def __init__(self, config: PSSAConfig):
         super().__init__()
         D, H = config.embed_dim, config.mlp_ratio * config.embed_dim
-        self.lif1 = LIF(config.lif_decay, config.lif_threshold, config.surrogate_width)
+        self.lif1 = make_lif(config)
         self.fc1 = nn.Linear(D, H)
         self.norm1 = PTNorm(H, config.norm_warmup_fraction)  # ln1
-        self.lif2 = LIF(config.lif_decay, config.lif_threshold, config.surrogate_width)  # hidden: SDMB's default Z
+        self.lif2 = make_lif(config)  # the hidden layer: SDMB's default bottleneck Z
         self.fc2 = nn.Linear(H, D)
         self.norm2 = PTNorm(D, config.norm_warmup_fraction)  # ln2
         self.norm2.is_shortcut = True  # feeds the residual: init scale threshold / sqrt(2)
@@ -211,7 +214,7 @@ class PSSA(PolicyModel):
         return self(batch.states, batch.actions, batch.returns_to_go, batch.timesteps, batch.mask)
 
     def action_loss(self, predicted: torch.Tensor, batch: Batch) -> torch.Tensor:
-        return masked_mse(predicted.float(), batch.actions, batch.mask)
+        return masked_mse(predicted, batch.actions, batch.mask)
 
     def loss(self, batch: Batch, progress: float) -> tuple[torch.Tensor, dict[str, float]]:
         self.set_progress(progress)
@@ -221,7 +224,7 @@ class PSSA(PolicyModel):
     @torch.no_grad()
     def act(self, states, actions, returns_to_go, timesteps, mask) -> torch.Tensor:  # [N, A]
         with eval_mode(self):
-            return self(states, actions, returns_to_go, timesteps, mask)[:, -1].float()
+            return self(states, actions, returns_to_go, timesteps, mask)[:, -1]
 
 
 register(

@@ -31,6 +31,14 @@ def fmt_summary(summary) -> str:
     return f"{summary.mean:.1f} ± {summary.std:.1f}"
 
 
+def fmt_energy(summary) -> str:
+    """Like fmt_summary, but 3 significant digits below 1 µJ: CPU-sized models cost far less than the paper's."""
+    if summary is None or abs(summary.mean) >= 1 or summary.mean == 0:
+        return fmt_summary(summary)
+    std = "" if math.isnan(summary.std) else f" ± {summary.std:.2g}"
+    return f"{summary.mean:.3g}{std}"
+
+
 def fmt_paper(value, note: str = "") -> str:
     if value is None or value.mean is None:
         return note or NOT_IN_PAPER
@@ -164,7 +172,7 @@ def energy_cells(table: EnergyTable, component: str) -> list[str]:
     cells = [component]
     for method in table.methods:
         cell = table.cells[(component, method)]
-        cells += [fmt_summary(cell.summary), fmt_paper(cell.paper), fmt(cell.difference(table.comparable), signed=True)]
+        cells += [fmt_energy(cell.summary), fmt_paper(cell.paper), fmt(cell.difference(table.comparable), signed=True)]
     return cells
 
 
