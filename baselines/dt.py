@@ -5,6 +5,9 @@ Tokens (R_1, s_1, a_1, R_2, s_2, a_2, ...): 3K tokens, a learned timestep embedd
 each, LayerNorm on the embeddings, causal pre-LN GPT-2 blocks, the action predicted from each
 state token with tanh, MSE on the real (unpadded) steps. The blocks are written here in
 nanoGPT's size with `scaled_dot_product_attention` (no `transformers` dependency).
+
+Under the trainer's bf16 autocast (`TrainConfig.bf16`) the matmuls and attention run in bf16;
+the residual stream and the head stay float32.
 """
 
 from __future__ import annotations

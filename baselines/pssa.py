@@ -26,6 +26,12 @@ Where this departs from the reference (mathematics unchanged unless said):
   from real tokens only, so padded slots can never reach a real token; it gathers and scatters
   rows in every norm, ~15% of a training step, for ~1-5% of tokens that are padding.
 - The reference builds `embed_timestep` but never adds it; `timestep_embedding` (default off) adds it.
+
+Speed (same function as the straightforward port, checked in tests/benchmarks): LIF is one
+autograd Function with fused kernels (sdmb/spiking.py); norms act on the last dim (no permute
+copies) and skip the branch whose weight is 0; Linear layers see [T*B*K, D] in one matmul; the
+positional attention is one batched [K, K] @ [K, D] matmul. Under the trainer's bf16 autocast
+(`TrainConfig.bf16`; spikes are exact in bf16) the residual stream and the head stay float32.
 """
 
 from __future__ import annotations

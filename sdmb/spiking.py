@@ -41,9 +41,10 @@ def lif_forward(x: torch.Tensor, decay: float, threshold: float) -> tuple[torch.
     return u, s
 
 
-def _next_up(value: float) -> float:
-    """The smallest float32 above value (for bf16/fp16 too: comparisons run in float32)."""
-    return torch.nextafter(torch.tensor(value), torch.tensor(float("inf"))).item()
+def _next_up(value: float, dtype: torch.dtype) -> float:
+    """The next float above value in the precision comparisons run in (float32 for bf16/fp16)."""
+    precision = torch.float64 if dtype == torch.float64 else torch.float32
+    return torch.nextafter(torch.tensor(value, dtype=precision), torch.tensor(float("inf"), dtype=precision)).item()
 
 
 class _LIFFunction(torch.autograd.Function):
@@ -51,8 +52,9 @@ class _LIFFunction(torch.autograd.Function):
 
     d s / d u = 1 / (2 * width) on the open interval (threshold - width, threshold + width)
     (DSFormer: |u - threshold| < width with threshold 0.5, width 0.5, i.e. 1 on (0, 1); the two
-    differ only within float rounding of the interval's ends). As in DSFormer's LIFNode the reset term uses the detached spike, so the
-    gradient flows through the leak (decay * (1 - s[t-1])) but not through the reset decision.
+    differ only within float rounding of the interval's ends). As in DSFormer's LIFNode the reset
+    uses the detached spike: the gradient flows through the leak decay * (1 - s[t-1]), not
+    through the reset decision.
     """
 
     @staticmethod
@@ -68,7 +70,7 @@ class _LIFFunction(torch.autograd.Function):
         decay, threshold, width = ctx.constants
         # hardtanh_backward(g, u, lo, hi) = g where lo < u < hi, else 0: one fused pass per mask
         window = torch.ops.aten.hardtanh_backward
-        below = _next_up(threshold)  # u < below  <=>  u <= threshold  <=>  s = 0
+        below = _next_up(threshold, u.dtype)  # u < below  <=>  u <= threshold  <=>  s = 0
         grad_s = grad_s.contiguous()
         grad_x = torch.empty_like(u)
         carry = torch.empty_like(u[0])
@@ -233,7 +235,7 @@ class PTNorm(nn.Module):
     running statistics (no gradient); with lambda = 0 the LN branch is skipped.
     """
 
-    def __init__(self, dim: int, warmup_fraction: float = 0.1, groups: int = 1, eps: float = 1e-5, momentum: float = 0.1):
+    def __init__(self, dim: int, warmup_fraction: float = 0.1, groups: int = 1, eps: float = 1e-5, momentum=0.1):
         super().__init__()
         assert dim % groups == 0, f"dim {dim} is not a multiple of groups {groups}"
         self.dim, self.groups, self.eps = dim, groups, eps
@@ -251,19 +253,16 @@ class PTNorm(nn.Module):
             return F.layer_norm(x, (self.dim,), self.ln_weight, self.ln_bias, self.eps)
         chunks = x.unflatten(-1, (self.groups, self.dim // self.groups))
         y = F.layer_norm(chunks, (self.dim // self.groups,), eps=self.eps).flatten(-2)
-        return torch.addcmul(self.ln_bias, y, self.ln_weight)
+        return torch.addcmul(self.ln_bias, y, self.ln_weight).to(x.dtype)
 
     def batch_norm(self, x: torch.Tensor, rows: torch.Tensor | None) -> torch.Tensor:
         flat = x.reshape(-1, self.dim)  # [N, dim]: BatchNorm1d's channels are the last dim, no permute
         bn = self.bn
-        if rows is None:
-            y = F.batch_norm(flat, bn.running_mean, bn.running_var, bn.weight, bn.bias, self.training, bn.momentum, bn.eps)
-        elif not self.training:
-            y = F.batch_norm(flat, bn.running_mean, bn.running_var, bn.weight, bn.bias, False, 0.0, bn.eps)
-        else:
-            real = F.batch_norm(
-                flat.index_select(0, rows), bn.running_mean, bn.running_var, bn.weight, bn.bias, True, bn.momentum, bn.eps
-            )
+        stats = (bn.running_mean, bn.running_var, bn.weight, bn.bias)
+        if rows is None or not self.training:
+            y = F.batch_norm(flat, *stats, self.training, bn.momentum, bn.eps)
+        else:  # batch statistics (and running statistics) from the real rows; padded rows -> 0
+            real = F.batch_norm(flat.index_select(0, rows), *stats, True, bn.momentum, bn.eps)
             y = flat.new_zeros(flat.shape).index_copy(0, rows, real)
         if self.training and bn.num_batches_tracked is not None:
             bn.num_batches_tracked.add_(1)
@@ -279,7 +278,8 @@ class PTNorm(nn.Module):
             return self.layer_norm(x)
         if lam <= 0.0:
             return self.batch_norm(x, rows)
-        return torch.lerp(self.batch_norm(x, rows), self.layer_norm(x), lam)  # lam * LN + (1 - lam) * BN
+        bn = self.batch_norm(x, rows)
+        return torch.lerp(bn, self.layer_norm(x).to(bn.dtype), lam)  # lam * LN + (1 - lam) * BN
 
 
 def set_progress(model: nn.Module, progress: float) -> None:

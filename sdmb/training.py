@@ -89,6 +89,7 @@ def train(
         optimizer.load_state_dict(state["optimizer"])
         scheduler.load_state_dict(state["scheduler"])
         generator.set_state(state["generator"])
+        torch.set_rng_state(state["torch_rng"])  # dropout and any in-model sampling
         history, step = state["history"], state["step"]
 
     autocast = (
@@ -138,6 +139,7 @@ def _save_state(path, model, optimizer, scheduler, generator, history, step) -> 
         "optimizer": optimizer.state_dict(),
         "scheduler": scheduler.state_dict(),
         "generator": generator.get_state(),
+        "torch_rng": torch.get_rng_state(),
         "history": history,
         "step": step,
     }

@@ -175,12 +175,13 @@ def test_loss_is_the_masked_mse_and_pssa_schedules_ptnorm():
 
 
 @pytest.mark.parametrize("name", MODELS)
-def test_bf16_autocast_trains_and_predicts_float32(name):
+@pytest.mark.parametrize("progress", [0.0, 0.05, 0.5])  # PTNorm: pure LN, blended, pure BN
+def test_bf16_autocast_trains_and_predicts_float32(name, progress):
     torch.manual_seed(0)
     model = MODELS[name]()
-    batch = make_batch(dtype=torch.float32)
+    batch = make_batch(padded=3, dtype=torch.float32)
     with torch.autocast("cpu", dtype=torch.bfloat16):
-        loss, _ = model.loss(batch, progress=0.5)
+        loss, _ = model.loss(batch, progress=progress)
         predicted = model.predict_actions(batch)
     loss.backward()
     assert predicted.dtype == torch.float32 and torch.isfinite(loss)

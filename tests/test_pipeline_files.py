@@ -1,0 +1,63 @@
+"""params.yaml, dvc.yaml and the Snakefile describe one pipeline."""
+
+from pathlib import Path
+
+import yaml
+
+from sdmb.config import get_profile, load_params, run_settings
+from sdmb.dvc_stages import render
+from sdmb.pipeline import Paths, plan
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _params():
+    return load_params(ROOT / "params.yaml")
+
+
+def test_committed_dvc_yaml_is_generated_from_params_yaml():
+    params = _params()
+    profile = get_profile(params)
+    expected = render(params, profile, Paths.from_params(params))
+    assert (ROOT / "dvc.yaml").read_text() == expected, "dvc.yaml is stale: run `sdmb dvc-yaml` and commit it"
+
+
+def test_dvc_stages_cover_every_run_of_the_default_profile():
+    params = _params()
+    profile = get_profile(params)
+    p = plan(profile, Paths.from_params(params))
+    stages = yaml.safe_load((ROOT / "dvc.yaml").read_text())["stages"]
+    for run in p["runs"]:
+        key = f"{run['task']}-{run['method']}-seed{run['seed']}"
+        assert f"train-{key}" in stages and f"evaluate-{key}" in stages
+    assert sum(name.startswith("energy-") for name in stages) == len(p["energy_runs"])
+    assert {"tables", "appendix"} <= set(stages)
+
+
+def test_every_profile_resolves_and_sdmb_noentropy_only_drops_the_entropy_term():
+    params = _params()
+    for name in params["profiles"]:
+        profile = get_profile(params, name)
+        sdmb = run_settings(params, profile, "sdmb")
+        ablation = run_settings(params, profile, "sdmb-noentropy")
+        assert ablation["model"]["lam"] == 0.0 and sdmb["model"]["lam"] > 0
+        assert {k: v for k, v in ablation["model"].items() if k != "lam"} == {k: v for k, v in sdmb["model"].items() if k != "lam"}
+        assert ablation["train"] == sdmb["train"]
+
+
+def test_the_smoke_profile_runs_every_method_on_one_tiny_task():
+    profile = get_profile(_params(), "smoke")
+    assert profile.tasks == ("pendulum-medium",) and profile.seeds == (0,)
+    assert set(profile.methods) == {"bc", "dt", "pssa", "sdmb", "sdmb-noentropy"}
+
+
+def test_paper_profile_reports_adroit_human_and_cloned_as_unavailable_offline(monkeypatch, tmp_path):
+    import sdmb.datasets
+
+    monkeypatch.setattr(sdmb.datasets, "minari_reachable", lambda *a, **k: False)
+    params = _params()
+    paths = Paths(tmp_path / "data", tmp_path / "behaviour", tmp_path / "ckpt", tmp_path / "results")
+    p = plan(get_profile(params, "paper"), paths)
+    assert set(p["unavailable"]) == {f"{d}-{q}" for d in ("pen", "door", "hammer", "relocate") for q in ("human", "cloned")}
+    assert "minari download D4RL/pen/human-v2" in p["unavailable"]["pen-human"]
+    assert len(p["tasks"]) == 13
