@@ -138,10 +138,11 @@ class DecisionTransformer(PolicyModel):
         B, L, _ = states.shape
         D = self.config.embed_dim
         time = self.embed_timestep(timesteps.clamp(0, self.max_timestep - 1))  # [B, L, D]
-        tokens = torch.stack(
-            (self.embed_return(returns_to_go) + time, self.embed_state(states) + time, self.embed_action(actions) + time),
-            dim=2,
-        ).reshape(B, 3 * L, D)  # [B, 3L, D]: (R_1, s_1, a_1, R_2, ...)
+        r = self.embed_return(returns_to_go) + time  # time embeddings are added to every token, as in the reference
+        s = self.embed_state(states) + time
+        a = self.embed_action(actions) + time
+        tokens = torch.stack((r, s, a), dim=2)  # [B, L, 3, D]
+        tokens = tokens.reshape(B, 3 * L, D)  # [B, 3L, D]: (R_1, s_1, a_1, R_2, ...)
         x = self.drop(self.embed_ln(tokens)).to(self.ln_f.weight.dtype)  # float32 residual stream under bf16 autocast
         attn_mask = self.attention_mask(mask)  # autocast casts it with q, k, v
         for block in self.blocks:

@@ -24,7 +24,7 @@ Where this departs from the reference (mathematics unchanged unless said):
   0 at evaluation). Our sampler and evaluator both pad with zeros, so this is only a guarantee.
 - `bn_real_tokens_only` (default off, as the reference): on, BatchNorm's batch statistics come
   from real tokens only, so padded slots can never reach a real token; it gathers and scatters
-  rows in every norm, ~15% of a training step, for ~1-5% of tokens that are padding.
+  rows in every norm: +17% (fp32) to +23% (bf16) per training step, for ~1-5% of tokens.
 - The reference builds `embed_timestep` but never adds it; `timestep_embedding` (default off) adds it.
 
 Speed (same function as the straightforward port, checked in tests/benchmarks): LIF is one
@@ -98,7 +98,8 @@ class PositionalSpikingAttention(nn.Module):
         self.proj_norm.is_shortcut = True  # feeds the residual: init scale threshold / sqrt(2)
         self.pos_bias = nn.Parameter(torch.ones(K, K))  # P, init ones as the reference
         lag = torch.arange(K)[:, None] - torch.arange(K)[None, :]  # i - j
-        self.register_buffer("band", ((lag >= 0) & (lag <= config.attn_band)).float(), persistent=False)  # causal * local
+        band = (lag >= 0) & (lag <= config.attn_band)  # causal * local
+        self.register_buffer("band", band.float(), persistent=False)
 
     def forward(self, x: torch.Tensor, masks: Masks) -> torch.Tensor:  # [T, B, L, D]
         T, B, L, D = x.shape

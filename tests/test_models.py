@@ -63,7 +63,8 @@ def test_methods_are_registered_and_built_from_params():
     model = pssa.build(build_config(pssa, {"embed_dim": 16, "n_layer": 1}), DIMS)
     assert isinstance(model, PSSA) and model.context_length == 20
     assert DTConfig() == DTConfig(20, 128, 3, 1, 4, 0.1, "relu")
-    assert (PSSAConfig().embed_dim, PSSAConfig().time_steps, PSSAConfig().attn_band, PSSAConfig().n_layer) == (256, 4, 7, 3)
+    config = PSSAConfig()
+    assert (config.embed_dim, config.time_steps, config.attn_band, config.n_layer) == (256, 4, 7, 3)
 
 
 def test_pssa_lif_layers_are_named_and_the_bottleneck_layer_exists():

@@ -207,7 +207,8 @@ def test_ptnorm_blends_ln_and_bn_on_its_schedule_and_is_bn_at_eval():
         torch.testing.assert_close(norm.bn.running_var, updated[1])
     norm.eval()
     set_progress(norm, 0.0)  # the schedule does not matter at eval
-    expected = F.batch_norm(x.reshape(-1, 6), norm.bn.running_mean, norm.bn.running_var, norm.bn.weight, norm.bn.bias, False)
+    bn = norm.bn
+    expected = F.batch_norm(x.reshape(-1, 6), bn.running_mean, bn.running_var, bn.weight, bn.bias, False)
     torch.testing.assert_close(norm(x), expected.view(x.shape))
     other = x.clone()
     other[:, 1:] = 100.0  # at eval each token is normalised on its own
@@ -220,10 +221,8 @@ def test_ptnorm_groups_equal_separate_layer_norms():
     with torch.no_grad():
         fused.ln_weight.uniform_(0.5, 1.5), fused.ln_bias.uniform_(-1, 1)
     x = torch.randn(2, 4, 12)
-    expected = torch.cat(
-        [F.layer_norm(c, (4,), w, b, 1e-5) for c, w, b in zip(x.chunk(3, -1), fused.ln_weight.chunk(3), fused.ln_bias.chunk(3))],
-        dim=-1,
-    )
+    groups = zip(x.chunk(3, -1), fused.ln_weight.chunk(3), fused.ln_bias.chunk(3))
+    expected = torch.cat([F.layer_norm(c, (4,), w, b, 1e-5) for c, w, b in groups], dim=-1)
     set_progress(fused, 0.0)
     torch.testing.assert_close(fused(x), expected)
 

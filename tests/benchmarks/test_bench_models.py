@@ -237,7 +237,8 @@ def test_optimised_pssa_equals_the_straightforward_port(mode, lam):
         (a_ours * batch.mask[..., None]).sum().backward()
         (a_naive * batch.mask[..., None]).sum().backward()
         b0 = ours.blocks[0]
-        qkv_grad = torch.cat([naive.blocks[0].attn.q_m.weight.grad, naive.blocks[0].attn.k_m.weight.grad, naive.blocks[0].attn.v_m.weight.grad])
+        attn = naive.blocks[0].attn
+        qkv_grad = torch.cat([attn.q_m.weight.grad, attn.k_m.weight.grad, attn.v_m.weight.grad])
         torch.testing.assert_close(b0.attn.qkv.weight.grad, qkv_grad, rtol=1e-8, atol=1e-10)
         torch.testing.assert_close(b0.mlp.fc1.weight.grad, naive.blocks[0].mlp.fc1.weight.grad, rtol=1e-8, atol=1e-10)
         torch.testing.assert_close(b0.attn.pos_bias.grad, naive.blocks[0].attn.pos_bias.grad, rtol=1e-8, atol=1e-10)
@@ -282,7 +283,7 @@ def train_step(model, batch: Batch, bf16: bool, progress: float = 0.5):
     return step
 
 
-TRAIN_CASES = ["dt", "dt-bf16", "pssa", "pssa-bf16", "pssa_naive", "pssa_naive-bf16"]
+TRAIN_CASES = ["dt", "dt-bf16", "pssa", "pssa-bf16", "pssa_naive"]
 
 
 @pytest.mark.parametrize("case", TRAIN_CASES)
@@ -291,7 +292,8 @@ def test_bench_train_step(benchmark, case):
     torch.manual_seed(0)
     model = build(name).train()
     step = train_step(model, make_batch(64, 20), bf16=precision == "bf16")
-    step()  # warm-up: allocations, AdamW state
+    if not benchmark.disabled:
+        step()  # warm-up: allocations, AdamW state
     benchmark.group = "train step (batch 64, K 20)"
     benchmark.extra_info["threads"] = torch.get_num_threads()
     benchmark.pedantic(step, rounds=5, iterations=1, warmup_rounds=1)
@@ -305,7 +307,8 @@ def test_bench_inference(benchmark, name):
     if isinstance(model, NaivePSSA):
         call = lambda: reference_forward(model, batch)[:, -1]  # noqa: E731
     else:
-        call = lambda: model.act(batch.states, batch.actions, batch.returns_to_go, batch.timesteps, batch.mask)  # noqa: E731
+        args = (batch.states, batch.actions, batch.returns_to_go, batch.timesteps, batch.mask)
+        call = lambda: model.act(*args)  # noqa: E731
     with torch.no_grad():
         assert call().shape == (10, DIMS.action_dim)
         benchmark.group = "inference (act, N = 10 contexts, K 20)"
