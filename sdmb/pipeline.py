@@ -105,7 +105,9 @@ def stage_train(params: dict, profile: Profile, task_name: str, method: str, see
     eval_settings = EvalSettings(train_config.eval_episodes, _eval_seed(settings, seed))
 
     def evaluate(step: int) -> list[dict]:
-        return rollout(model, task, normalization, targets, eval_settings, reference, device)
+        rates: dict | None = {} if spec.spiking else None
+        results = rollout(model, task, normalization, targets, eval_settings, reference, device, firing_rates=rates)
+        return [{**result, "firing_rates": rates} for result in results]  # rates over all targets' episodes
 
     out_dir = paths.checkpoint_dir(task.name, method, seed)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -143,7 +145,7 @@ def stage_evaluate(params: dict, profile: Profile, task_name: str, method: str, 
                     tuple(dataset["reference"]), device, firing_rates=firing_rates)
     eval_time = time.perf_counter() - started
     steps = history["steps"]
-    evaluations = history["evaluations"] + [{"step": steps, **result} for result in final]
+    evaluations = history["evaluations"] + [{"step": steps, **result, "firing_rates": firing_rates} for result in final]
     summary = lambda e: {k: e[k] for k in ("step", "target", "normalized_mean", "return_mean")}  # noqa: E731
     metrics = {
         "task": task.name, "method": method, "seed": seed, "profile": profile.name,

@@ -106,7 +106,7 @@ def _setup(report: Report) -> str:
             f"`{info.sha256[:12]}`" if info.sha256 else "—",
             str(info.episodes) if info.episodes is not None else "—",
             str(info.steps) if info.steps is not None else "—",
-            reference, (info.reference_source or "—") + ("" if info.origin == "dataset.json" else f" (from {info.origin})"),
+            reference, info.reference_source or "—",
         ])
     lines.append(_table(["Task", "Source", "Dataset id(s)", "sha256", "Episodes", "Steps", "Reference [min, max]",
                          "Reference source"], rows))

@@ -105,11 +105,10 @@ def dataset_infos(records: list[RunRecord], files: dict[str, dict | None], tasks
                                data.get("episodes"), data.get("steps"), data.get("reference"),
                                data.get("reference_source"), "dataset.json")
         elif runs:
-            d = runs[0].metrics.get("dataset") or {}
-            ids = d.get("id")
-            info = DatasetInfo(task, d.get("source"), ids if isinstance(ids, list) else [ids] if ids else [],
-                               d.get("sha256"), reference=d.get("reference"),
-                               reference_source=d.get("reference_source"), origin="metrics.json")
+            d = runs[0].metrics.get("dataset") or {}  # the same fields as dataset.json (sdmb evaluate copies them)
+            info = DatasetInfo(task, d.get("source"), list(d.get("ids") or []), d.get("sha256"),
+                               d.get("episodes"), d.get("steps"), d.get("reference"),
+                               d.get("reference_source"), "metrics.json")
         else:
             info = DatasetInfo(task, origin="no dataset.json and no run")
         infos[task] = info

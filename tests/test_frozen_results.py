@@ -1,0 +1,34 @@
+"""The committed results/ are what the pipeline regenerates from the committed runs."""
+
+import csv
+from pathlib import Path
+
+from sdmb.config import get_profile, load_params
+from sdmb.pipeline import Paths, plan
+from sdmb.reports import build_tables
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def test_committed_tables_regenerate_from_the_committed_runs(tmp_path):
+    params = load_params(ROOT / "params.yaml")
+    profile = get_profile(params)
+    paths = Paths.from_params(params)
+    paths = Paths(*(ROOT / p for p in (paths.data, paths.behaviour, paths.checkpoints, paths.results)))
+    build_tables(
+        runs_root=paths.results / "runs", data_root=tmp_path / "no-data",  # datasets come from the runs' metrics
+        checkpoints_root=paths.checkpoints, plan=plan(profile, paths), profile_name=profile.name,
+        profile_config=profile.raw, out_dir=tmp_path, reported_csv=ROOT / "paper/reported.csv",
+        bootstrap_reps=int(profile.raw["bootstrap_reps"]),
+    )
+    assert (tmp_path / "tables.md").read_text() == (ROOT / "results/tables.md").read_text()
+    assert (tmp_path / "tables.csv").read_text() == (ROOT / "results/tables.csv").read_text()
+
+
+def test_committed_runs_are_the_default_profile_and_complete():
+    params = load_params(ROOT / "params.yaml")
+    profile = get_profile(params)
+    runs = list(csv.DictReader((ROOT / "results/runs.csv").open()))
+    assert {r["profile"] for r in runs if r["status"] == "ok"} == {profile.name}
+    done = {(r["task"], r["method"], int(r["seed"])) for r in runs if r["status"] == "ok"}
+    assert done == {(t, m, s) for t in profile.tasks for m in profile.methods for s in profile.seeds}
