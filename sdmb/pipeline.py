@@ -225,3 +225,71 @@ def _will_generate(task_name: str, profile: Profile, paths: Paths) -> bool:
         return False
     minari_first = "minari" in sources and sources.index("minari") < sources.index("generate")
     return not (minari_first and task.minari_ids)
+
+
+# ---------------------------------------------------------------------------------------- energy
+def stage_energy(params: dict, profile: Profile, task_name: str, method: str, seed: int, paths: Paths) -> Path:
+    """Energy per inference from the trained checkpoint, on contexts recorded from evaluation rollouts."""
+    from sdmb.checkpoints import load_checkpoint
+    from sdmb.energy import collect_contexts, measure_energy
+    from sdmb.runtime import pick_device, seed_everything, set_threads
+
+    set_threads()
+    seed_everything(seed)
+    task = get_task(task_name)
+    ckpt = paths.checkpoint_dir(task.name, method, seed) / "model.pt"
+    if not ckpt.exists():
+        raise UserError(f"no checkpoint at {ckpt}: run `sdmb train {task.name} {method} {seed}` first.")
+    settings = run_settings(params, profile, method)
+    energy_params = params.get("energy", {})
+    device = pick_device(settings["device"])
+    model, normalization, payload = load_checkpoint(ckpt, device)
+    target = task.targets[0] if model.uses_returns else None
+    contexts = collect_contexts(
+        model, task, normalization, target,
+        episodes=int(energy_params.get("episodes", 2)), seed=_eval_seed(settings, seed),
+        reference=tuple(payload["meta"]["dataset"]["reference"]), device=device,
+        max_steps=int(energy_params.get("max_steps", 200)),
+    )
+    result = measure_energy(model, contexts, e_mac_pj=float(energy_params.get("e_mac_pj", 4.6)),
+                            e_ac_pj=float(energy_params.get("e_ac_pj", 0.9)))
+    out = paths.run_dir(task.name, method, seed) / "energy.json"
+    write_json(out, {"task": task.name, "method": method, "seed": seed, "profile": profile.name,
+                     "firing_rates_source": "evaluation rollouts of this checkpoint", **result})
+    return out
+
+
+# --------------------------------------------------------------------------------------- reports
+REPORTED_CSV = Path("paper/reported.csv")
+
+
+def _report_inputs(params: dict, profile: Profile, paths: Paths) -> dict:
+    return {
+        "runs_root": paths.results / "runs",
+        "data_root": paths.data,
+        "plan": plan(profile, paths),
+        "profile_name": profile.name,
+        "profile_config": profile.raw,
+        "reported_csv": REPORTED_CSV,
+        "bootstrap_reps": int(profile.raw.get("bootstrap_reps", 2000)),
+    }
+
+
+def stage_tables(params: dict, profile: Profile, paths: Paths):
+    from sdmb.reports import build_tables
+
+    return build_tables(checkpoints_root=paths.checkpoints, out_dir=paths.results, **_report_inputs(params, profile, paths))
+
+
+def stage_appendix(params: dict, profile: Profile, paths: Paths):
+    from sdmb.reports import build_appendix
+
+    used = {
+        "profile": profile.raw,
+        "methods": {m: run_settings(params, profile, m) for m in profile.methods},
+        "generation": {d: generation_settings(params, profile, d)
+                       for d in sorted({get_task(t).domain for t in profile.tasks if get_task(t).generatable})},
+        "energy": params.get("energy", {}),
+    }
+    return build_appendix(figures_dir=paths.results / "figures", out_path=paths.paper / "appendix.tex",
+                          params=used, **_report_inputs(params, profile, paths))
