@@ -74,9 +74,9 @@ def _setup(params: dict, profile: Profile, task_name: str, method: str, seed: in
     settings = run_settings(params, profile, method)
     generator = seed_everything(seed)
     device = pick_device(settings["device"])
-    data = load_dataset(task, paths.data / task.name)
-    model_config = build_config(spec, settings["model"])
+    model_config = build_config(spec, settings["model"])  # a bad setting fails before any data is read
     train_config = _dataclass_from(TrainConfig, settings["train"], f"methods.{method}.train")
+    data = load_dataset(task, paths.data / task.name)
     return task, spec, settings, generator, device, data, model_config, train_config
 
 
