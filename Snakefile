@@ -4,6 +4,7 @@
 #   snakemake --cores 2 --config profile=smoke results/tables.md  # another profile
 from sdmb.config import generation_settings, get_profile, run_settings, settings_digest
 from sdmb.pipeline import Paths, plan
+from sdmb.tasks import get_task
 
 
 configfile: "params.yaml"
@@ -29,7 +30,7 @@ def _expand(pattern, runs):
 
 def _behaviour_input(wildcards):
     if wildcards.task in PLAN["generated_tasks"]:
-        return f"{PATHS.behaviour}/{wildcards.task.split('-')[0]}/training.json"
+        return f"{PATHS.behaviour}/{get_task(wildcards.task).domain}/training.json"
     return []
 
 

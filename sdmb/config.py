@@ -8,6 +8,7 @@ method's reference hyperparameters with the profile's overrides. Every problem i
 from __future__ import annotations
 
 import copy
+import dataclasses
 import hashlib
 import json
 from dataclasses import dataclass, field
@@ -83,6 +84,18 @@ def get_profile(params: dict, name: str | None = None) -> Profile:
     if bad:
         raise UserError(f"profile '{name}' lists unknown dataset source(s) {bad}: use {', '.join(SOURCES)}.")
     return Profile(name, tuple(raw["tasks"]), tuple(raw["methods"]), tuple(raw["seeds"]), tuple(sources), raw)
+
+
+def dataclass_from(cls, values: dict, where: str):
+    """`cls(**values)`, refusing keys the dataclass does not have with a sentence naming them and where."""
+    known = {f.name for f in dataclasses.fields(cls)}
+    unknown = sorted(set(values) - known)
+    if unknown:
+        raise UserError(
+            f"params.yaml sets {', '.join(unknown)} under {where}, which is not a setting there: "
+            f"use only {', '.join(sorted(known))}."
+        )
+    return cls(**values)
 
 
 def deep_merge(base: dict, override: dict) -> dict:

@@ -122,11 +122,6 @@ def get_method(name: str) -> MethodSpec:
 
 def build_config(spec: MethodSpec, params: dict[str, Any]):
     """The method's config dataclass from params.yaml values, refusing unknown keys."""
-    known = {f.name for f in dataclasses.fields(spec.config_cls)}
-    unknown = sorted(set(params) - known)
-    if unknown:
-        raise UserError(
-            f"params.yaml sets {', '.join(unknown)} for method '{spec.name}', which it does not have: "
-            f"use only {', '.join(sorted(known))}."
-        )
-    return spec.config_cls(**params)
+    from sdmb.config import dataclass_from
+
+    return dataclass_from(spec.config_cls, params, f"methods.{spec.name}.model")

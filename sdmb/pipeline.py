@@ -11,7 +11,7 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-from sdmb.config import Profile, generation_settings, get_profile, run_settings
+from sdmb.config import Profile, dataclass_from, generation_settings, get_profile, run_settings
 from sdmb.errors import UserError
 from sdmb.io import read_json, write_json
 from sdmb.methods import Dims, build_config, get_method
@@ -38,19 +38,11 @@ class Paths:
         return self.checkpoints / task / method / f"seed{seed}"
 
 
-def _dataclass_from(cls, values: dict, what: str):
-    known = {f.name for f in dataclasses.fields(cls)}
-    unknown = sorted(set(values) - known)
-    if unknown:
-        raise UserError(f"params.yaml sets {', '.join(unknown)} under {what}, which is not a setting: use {', '.join(sorted(known))}.")
-    return cls(**values)
-
-
 # --------------------------------------------------------------------------------------- dataset
 def stage_behaviour(params: dict, profile: Profile, domain: str, paths: Paths) -> dict:
     from sdmb.behaviour import GenerationConfig, train_behaviour
 
-    config = _dataclass_from(GenerationConfig, generation_settings(params, profile, domain), f"generation for '{domain}'")
+    config = dataclass_from(GenerationConfig, generation_settings(params, profile, domain), f"generation for '{domain}'")
     return train_behaviour(domain, paths.behaviour, config)
 
 
@@ -59,7 +51,7 @@ def stage_dataset(params: dict, profile: Profile, task_name: str, paths: Paths) 
     from sdmb.datasets import prepare_dataset
 
     task = get_task(task_name)
-    config = _dataclass_from(GenerationConfig, generation_settings(params, profile, task.domain), f"generation for '{task.domain}'")
+    config = dataclass_from(GenerationConfig, generation_settings(params, profile, task.domain), f"generation for '{task.domain}'")
     return prepare_dataset(task, paths.data / task.name, list(profile.dataset_sources), config, paths.behaviour)
 
 
@@ -75,7 +67,7 @@ def _setup(params: dict, profile: Profile, task_name: str, method: str, seed: in
     generator = seed_everything(seed)
     device = pick_device(settings["device"])
     model_config = build_config(spec, settings["model"])  # a bad setting fails before any data is read
-    train_config = _dataclass_from(TrainConfig, settings["train"], f"methods.{method}.train")
+    train_config = dataclass_from(TrainConfig, settings["train"], f"methods.{method}.train")
     data = load_dataset(task, paths.data / task.name)
     return task, spec, settings, generator, device, data, model_config, train_config
 
