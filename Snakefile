@@ -217,6 +217,8 @@ rule evaluate:
         PATHS.metrics(*RUN),
     log:
         PATHS.run_dir(*RUN) / "evaluate.log",
+    benchmark:
+        PATHS.run_dir(*RUN) / "evaluate.benchmark.tsv"
     threads: 1
     resources:
         mem_mb=lambda w: RES.evaluate(w.task, w.method).mem_mb,
@@ -234,6 +236,8 @@ rule energy:
         PATHS.energy(*RUN),
     log:
         PATHS.run_dir(*RUN) / "energy.log",
+    benchmark:
+        PATHS.run_dir(*RUN) / "energy.benchmark.tsv"
     threads: 1
     resources:  # rollouts, like the evaluation
         mem_mb=lambda w: RES.evaluate(w.task, w.method).mem_mb,

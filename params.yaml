@@ -41,7 +41,8 @@ methods:
   pssa:        # DSFormer (Huang et al. 2025), reference code gym/models/: embed 256, T 4, PTNorm, band 7
     model: &pssa_model {context_length: 20, embed_dim: 256, n_layer: 3, time_steps: 4, attn_band: 7}
     train: &spiking_train {batch_size: 64, lr: 1.0e-4, weight_decay: 1.0e-4, schedule: cosine, warmup_fraction: 0.1,
-                           grad_clip: 0.25}
+                           grad_clip: 0.25,
+                           bf16: auto}   # bf16 autocast where the CPU (AVX512-BF16 / AMX) or GPU runs it natively; the `precision` profile checks it
   sdmb:        # PSSA + the bottleneck (eqs. 6-11); the paper gives none of these coefficients: docs/SDMB.md
     model: &sdmb_model
       <<: *pssa_model
@@ -126,6 +127,11 @@ profiles:
     evaluation: {obs_noise: 0.1}
   noise-eval0.2: {base: noise-eval0.1, evaluation: {obs_noise: 0.2}}
   noise-eval0.5: {base: noise-eval0.1, evaluation: {obs_noise: 0.5}}
+
+  precision:    # issue 12: bf16 autocast (the spiking methods' `bf16: auto`) against float32 on the real task
+    base: quick
+    tasks: [hopper-medium]
+    methods: [pssa, pssa@bf16=false, sdmb, sdmb@bf16=false]
 
   smoke-noise:  # CI: one noisy level end to end (tests/test_noise.py makes the clean parent first; BC only: seconds)
     tasks: [pendulum-medium+obs0.2]

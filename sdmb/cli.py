@@ -38,6 +38,7 @@ def _parser() -> argparse.ArgumentParser:
     add("energy", "count MACs and SOPs of a trained checkpoint and write its energy.json", "task", "method", "seed")
     add("tables", "aggregate every run into <root>/results/tables.md, tables.csv, figures and the manifest")
     add("appendix", "write <root>/paper/appendix.tex from the same numbers")
+    add("timings", "print where the profile's time went: its jobs' benchmark files, summed per stage")
     reproduce = add("reproduce", "rerun the profile from nothing into its own tree and compare it with the frozen results")
     reproduce.add_argument("--into", default=None, help="the rerun's tree (default: reproductions/<profile>)")
     reproduce.add_argument("--cores", type=int, default=2)
@@ -99,6 +100,10 @@ def run(argv: list[str] | None = None) -> int:
         pipeline.stage_tables(params, profile, paths)
     elif args.command == "appendix":
         pipeline.stage_appendix(params, profile, paths)
+    elif args.command == "timings":
+        from sdmb.timings import timings_markdown
+
+        print(timings_markdown(paths))
     elif args.command == "reproduce":
         from sdmb.layout import Paths
         from sdmb.reproduce import run_reproduction, write_comparison

@@ -386,6 +386,8 @@ def _matches(value: Any, hint: Any) -> bool:
         return any(_matches(value, member) for member in typing.get_args(hint))
     if hint is type(None):
         return value is None
+    if origin is typing.Literal:
+        return any(value == choice and type(value) is type(choice) for choice in typing.get_args(hint))
     if hint is bool:
         return isinstance(value, bool)
     if hint is int:
@@ -413,6 +415,8 @@ def _describe(hint: Any, positive: bool, non_negative: bool) -> str:
         return "a non-negative number" if non_negative else "a number"
     if hint is bool:
         return "true or false"
+    if typing.get_origin(hint) is typing.Literal:
+        return " or ".join(repr(choice) for choice in typing.get_args(hint))
     if hint in (str, Path):
         return "a string"
     if typing.get_origin(hint) in (list, tuple):

@@ -35,6 +35,18 @@ def pick_device(requested: str = "auto") -> torch.device:
     return device
 
 
+def bf16_supported(device: torch.device | str) -> bool:
+    """Whether bfloat16 matmuls run natively here (what `train.bf16: auto` turns on).
+
+    CPU: AVX512-BF16 or AMX (emulated bf16 on older CPUs is slower than fp32); CUDA: compute
+    capability 8.0 or newer (Ampere, Hopper).
+    """
+    device = torch.device(device)
+    if device.type == "cuda":
+        return torch.cuda.is_bf16_supported(including_emulation=False)
+    return device.type == "cpu" and (torch.cpu._is_avx512_bf16_supported() or torch.cpu._is_amx_tile_supported())
+
+
 def seed_everything(seed: int) -> torch.Generator:
     """Seed python, numpy and torch; return a torch generator for the run's own sampling."""
     random.seed(seed)

@@ -16,7 +16,7 @@ import random
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Callable
+from typing import Callable, Literal
 
 import numpy as np
 import torch
@@ -25,6 +25,7 @@ from tqdm import tqdm
 from sdmb.errors import UserError
 from sdmb.io import atomic_path
 from sdmb.methods import PolicyModel
+from sdmb.runtime import bf16_supported
 from sdmb.trajectories import TrajectorySampler
 
 log = logging.getLogger(__name__)
@@ -44,7 +45,7 @@ class TrainConfig:
     eval_every: int = 10_000  # evaluation points during training (the final one is `sdmb evaluate`)
     eval_episodes: int = 10
     log_every: int = 100
-    bf16: bool = False  # autocast matmuls to bfloat16 (spikes are exact in bf16)
+    bf16: bool | Literal["auto"] = False  # autocast matmuls to bfloat16 (spikes are exact in bf16); "auto": where native (runtime.py)
 
     def __post_init__(self):
         if self.schedule not in SCHEDULES:
@@ -116,9 +117,11 @@ def train(
         elif state is not None:
             log.warning("%s was saved under other settings: training from the start", state_path)
 
+    use_bf16 = bf16_supported(device) if config.bf16 == "auto" else config.bf16
+    history["bf16"] = use_bf16  # what "auto" became on this machine: the tables say which runs used it
     autocast = (
         torch.autocast(device_type=torch.device(device).type, dtype=torch.bfloat16)
-        if config.bf16
+        if use_bf16
         else contextlib.nullcontext()
     )
     started = time.perf_counter() - history["wall_time_s"]

@@ -35,7 +35,7 @@ def test_the_committed_params_are_valid():
     # wrong types
     (lambda p: p["profiles"]["smoke"]["train"].update(steps="abc"),
      "profiles.smoke.train.steps: expected a positive integer, got 'abc'."),
-    (lambda p: p["profiles"]["smoke"]["train"].update(bf16="yes"), "profiles.smoke.train.bf16: expected true or false"),
+    (lambda p: p["profiles"]["smoke"]["train"].update(bf16="yes"), "profiles.smoke.train.bf16: expected true or false or 'auto', got 'yes'."),
     (lambda p: p["methods"]["dt"]["model"].update(n_layer=2.5), "methods.dt.model.n_layer: expected a positive integer, got 2.5"),
     (lambda p: p["profiles"]["quick"].update(seeds=[0, "one"]), "profiles.quick.seeds: expected a list of integers"),
     (lambda p: p["profiles"]["smoke"]["train"].update(lr="1e-4"), "write 1.0e-4"),  # YAML 1.1 reads 1e-4 as text

@@ -164,8 +164,10 @@ def run_settings(records: list[RunRecord]) -> dict[str, dict[str, str]]:
         if not r.ok:
             continue
         mine = values.setdefault(r.method, {})
-        flat = {"steps": (r.metrics.get("train") or {}).get("steps")}
+        trained = r.metrics.get("train") or {}
+        flat = {"steps": trained.get("steps")}
         flat.update(flatten(r.metrics.get("config") or {}))
+        flat["train.bf16 used"] = trained.get("bf16")  # what `bf16: auto` became on the machine that trained
         for key, value in flat.items():
             if value is not None:
                 seen = mine.setdefault(key, [])
