@@ -28,7 +28,7 @@ generation:
   domains:
     pendulum:   # the smoke domain: no D4RL reference, so its expert return is the maximum, 200
       {algorithm: ppo, total_timesteps: 30000, eval_every: 2000, eval_episodes: 5, calibration_episodes: 10,
-       expert_return: 200.0, dataset_steps: 10000, random_episodes: 20}
+       calibration_tolerance: 0.25, expert_return: 200.0, dataset_steps: 10000, random_episodes: 20}
 
 # Reference hyperparameters (DESIGN.md "Methods"): what the `paper` profile runs.
 methods:
@@ -84,11 +84,11 @@ profiles:
     dataset_sources: [local, generate]
     generation:
       domains:
-        hopper: {algorithm: ppo, total_timesteps: 300000, eval_every: 10000, eval_episodes: 10, calibration_episodes: 50,
+        hopper: {algorithm: ppo, total_timesteps: 500000, eval_every: 10000, eval_episodes: 10, calibration_episodes: 50,
                  dataset_steps: 100000, random_episodes: 20,
-                 # exploration std 0.37: with SB3's default 1.0 the stochastic return peaked at 1078 within 300k
-                 # steps; with 0.37 at 1154 (measured, 230k), still short of D4RL's medium 1422 (docs/DECISIONS.md)
-                 hyperparameters: {policy_kwargs: {log_std_init: -1.0}}}
+                 # exploration std 0.37 (SB3's default 1.0 peaked at 1078 stochastically) and target_kl 0.015: without
+                 # it PPO peaked at 1154 and collapsed after 250k; with it it passes D4RL's medium 1422 (docs/DECISIONS.md)
+                 hyperparameters: {target_kl: 0.015, policy_kwargs: {log_std_init: -1.0}}}
     train: {steps: 4000, eval_every: 1000, eval_episodes: 5, log_every: 100}   # intermediate points: 5 episodes per target
     evaluation: {episodes: 50}   # final evaluation, per target: DSFormer's 50 (5 seeds x 10)
     overrides:   # CPU-sized models (the paper profile uses the reference sizes above)

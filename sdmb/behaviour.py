@@ -75,6 +75,7 @@ class GenerationConfig:
     medium_fraction: float = 1 / 3  # where D4RL has no medium dataset: this fraction of the expert return
     calibration_episodes: int = 50  # fresh stochastic episodes that measure a medium candidate
     calibration_window: float = 0.25  # a checkpoint within this fraction below the target is measured
+    calibration_tolerance: float = 0.05  # the first measured checkpoint within this fraction of the target is medium
     expert_return: float | None = None  # expert target where D4RL has none (the smoke domain)
     dataset_steps: int = 1_000_000  # steps per medium / expert dataset (D4RL: 1M)
     random_episodes: int = 100  # episodes of the random policy for the reference minimum (Minari's default)
@@ -94,6 +95,8 @@ class GenerationConfig:
             raise UserError(f"generation.medium_fraction must be in (0, 1], not {self.medium_fraction}.")
         if not 0 <= self.calibration_window < 1:
             raise UserError(f"generation.calibration_window must be in [0, 1), not {self.calibration_window}.")
+        if not 0 <= self.calibration_tolerance < 1:
+            raise UserError(f"generation.calibration_tolerance must be in [0, 1), not {self.calibration_tolerance}.")
 
     def as_dict(self) -> dict[str, Any]:
         """The settings as they read back from JSON, so that stored and requested settings compare equal."""
@@ -112,6 +115,7 @@ SMOKE = GenerationConfig(
     eval_every=2_000,
     eval_episodes=5,
     calibration_episodes=10,
+    calibration_tolerance=0.25,  # InvertedPendulum's return jumps by tens between checkpoints
     expert_return=200.0,
     dataset_steps=10_000,
     random_episodes=20,
@@ -319,12 +323,12 @@ class _Checkpoints(BaseCallback):
     episodes (the curve; the best one is the expert). A checkpoint whose mean comes within
     `calibration_window` below the medium target is measured again on `calibration_episodes`
     fresh episodes: selecting on one noisy estimate and measuring with the same one would keep
-    lucky draws (the data then fall short of the target). At the first measured checkpoint at
-    or above the target, medium is whichever of it and the best measured one below is closer to
-    the target; the medium-replay dataset (everything recorded so far) is written then, and
-    recording stops. If the target is never reached, the best measured checkpoint (else the
-    best one) stands in for medium and the replay holds everything the learner collected;
-    training.json says so.
+    lucky draws (the data then fall short of the target). The first measured checkpoint within
+    `calibration_tolerance` of the target is medium (a learner's return jumps between
+    evaluations: the first one past the target can overshoot it by far); the medium-replay
+    dataset (everything recorded so far) is written then, and recording stops. If none comes
+    within tolerance, the measured checkpoint closest to the target (else the best one) is
+    medium, with `reached: false`, and the replay holds everything the learner collected.
     """
 
     def __init__(
@@ -337,7 +341,7 @@ class _Checkpoints(BaseCallback):
         self.curve: list[dict[str, float]] = []
         self.best: dict[str, Any] = {"step": 0, "return": -np.inf}
         self.medium: dict[str, Any] | None = None
-        self.candidate: dict[str, Any] | None = None  # the best measured checkpoint below the target
+        self.candidate: dict[str, Any] | None = None  # the measured checkpoint closest to the target so far
         self.next_eval = generation.eval_every
         desc = f"behaviour {domain} ({generation.algorithm})"
         self.bar = tqdm(total=generation.total_timesteps, desc=desc, unit="step", mininterval=2)
@@ -364,36 +368,38 @@ class _Checkpoints(BaseCallback):
         self.curve.append(point)
 
     def _consider(self, measured: dict[str, Any]) -> None:
-        """Settle medium at the first measured checkpoint at or above the target, or keep this one as a candidate."""
-        candidate_path = self.folder / "candidate.zip"
-        if measured["return"] < self.target:
-            if self.candidate is None or measured["return"] > self.candidate["return"]:
-                self.candidate = measured
-                self.model.save(candidate_path)
+        """Settle medium at the first measured checkpoint within tolerance of the target; else keep the closest."""
+        if self.medium is not None:
             return
-        previous = self.candidate
-        if previous is not None and abs(previous["return"] - self.target) < abs(measured["return"] - self.target):
-            candidate_path.replace(self.folder / "medium.zip")
-            self.medium = {**previous, "reached": True}
-        else:
+        gap = abs(measured["return"] - self.target)
+        if gap <= self.generation.calibration_tolerance * abs(self.target):
             self.model.save(self.folder / "medium.zip")
-            self.medium = {**measured, "reached": True}
-        candidate_path.unlink(missing_ok=True)
-        self._write_replay()
+            (self.folder / "candidate.zip").unlink(missing_ok=True)
+            self._settle({**measured, "reached": True})
+        elif self.candidate is None or gap < abs(self.candidate["return"] - self.target):
+            self.candidate = measured
+            self.model.save(self.folder / "candidate.zip")
 
     def finish(self) -> None:
-        """Evaluate the final policy too, then settle medium if the target was never reached."""
+        """Evaluate the final policy too; if no measured checkpoint came within tolerance, the closest one is medium."""
         self.bar.close()
         if not self.curve or self.curve[-1]["step"] != self.num_timesteps:
             self._checkpoint()
         if self.medium is None:
-            if self.candidate is not None:
-                (self.folder / "candidate.zip").replace(self.folder / "medium.zip")
-                self.medium = {**self.candidate, "reached": False}
-            else:
-                shutil.copyfile(self.folder / "expert.zip", self.folder / "medium.zip")
-                self.medium = {**self.best, "reached": False}
-            self._write_replay()
+            self.settle_on_closest()
+
+    def settle_on_closest(self) -> None:
+        """Medium = the measured checkpoint closest to the target (else the best one); the replay is the whole history."""
+        if self.candidate is not None:
+            (self.folder / "candidate.zip").replace(self.folder / "medium.zip")
+            self._settle({**self.candidate, "reached": False})
+        else:
+            shutil.copyfile(self.folder / "expert.zip", self.folder / "medium.zip")
+            self._settle({**self.best, "reached": False})
+
+    def _settle(self, medium: dict[str, Any]) -> None:
+        self.medium = medium
+        self._write_replay()
 
     def _write_replay(self) -> None:
         algorithm = self.generation.algorithm.upper()

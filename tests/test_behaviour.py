@@ -22,6 +22,7 @@ TINY = dataclasses.replace(
     eval_every=1_000,
     eval_episodes=3,
     expert_return=15.0,  # threshold 5, about a random policy's return: reached at once, leaving room for a better expert
+    calibration_tolerance=0.5,  # 2.5 around 5: a tiny learner's measured return lands there at once
     dataset_steps=300,
     random_episodes=5,
     hyperparameters={"n_steps": 500, "batch_size": 100, "n_epochs": 4},
@@ -52,12 +53,11 @@ def test_training_keeps_the_calibrated_medium_and_the_best_checkpoint(generated)
     assert training["expert"] == {"step": best["step"], "return": best["return"]}
     assert training["medium_target"] == pytest.approx(5.0)  # no D4RL dataset: a third of the expert return
     measured = [c for c in curve if "calibration_return" in c]
-    decided = next(i for i, c in enumerate(measured) if c["calibration_return"] >= training["medium_target"])
-    below = measured[:decided]
-    choices = [max(below, key=lambda c: c["calibration_return"])] if below else []
-    chosen = min(choices + [measured[decided]], key=lambda c: abs(c["calibration_return"] - training["medium_target"]))
-    assert training["medium"] == {"step": chosen["step"], "return": chosen["calibration_return"], "reached": True}
-    assert training["replay"]["steps"] == measured[decided]["step"]  # recorded up to the decision
+    target, tolerance = training["medium_target"], TINY.calibration_tolerance * training["medium_target"]
+    within = [c for c in measured if abs(c["calibration_return"] - target) <= tolerance]
+    chosen = within[0] if within else min(measured, key=lambda c: abs(c["calibration_return"] - target))
+    assert training["medium"] == {"step": chosen["step"], "return": chosen["calibration_return"], "reached": bool(within)}
+    assert training["replay"]["steps"] == (chosen["step"] if within else training["steps"])  # recorded up to the decision
     assert training["reference"] == [training["random_return"], best["return"]]
     assert training["config"] == TINY.training_dict()
 
@@ -123,18 +123,25 @@ class _Saver:
         Path(path).write_text(str(self.step))
 
 
-@pytest.mark.parametrize("measured, chosen", [((900.0, 1500.0), 0), ((600.0, 1100.0), 1), ((1000.0,), 0),
-                                              ((950.0, 800.0, 1500.0), 0)])
-def test_medium_is_the_measured_checkpoint_closest_to_the_target_around_its_crossing(tmp_path, measured, chosen):
+@pytest.mark.parametrize("measured, chosen, within", [
+    ((1000.0,), 0, True), ((950.0, 800.0, 1500.0), 0, True),  # within 5% of the target: settled at once
+    ((1500.0, 1030.0, 990.0), 1, True),                       # an overshoot is passed over for a closer one
+    ((900.0, 1500.0), 0, False), ((600.0, 1100.0), 1, False),  # none within: the closest measured, at the end
+])
+def test_medium_is_the_first_measured_checkpoint_within_tolerance_else_the_closest(tmp_path, measured, chosen, within):
     written = []
     recorder = SimpleNamespace(write=lambda *args, **kwargs: written.append(args[0]), recording=True)
-    checkpoints = _Checkpoints(tmp_path, recorder, None, None, 1000.0, TINY, "pendulum")
+    five_percent = dataclasses.replace(TINY, calibration_tolerance=0.05)
+    checkpoints = _Checkpoints(tmp_path, recorder, None, None, 1000.0, five_percent, "pendulum")
     checkpoints.bar.close()
     model = checkpoints.model = _Saver()
     for step, value in enumerate(measured, start=1):
         model.step = step
         checkpoints._consider({"step": step, "return": value})
-    assert checkpoints.medium == {"step": chosen + 1, "return": measured[chosen], "reached": True}
+    assert (checkpoints.medium is not None) == within
+    if not within:
+        checkpoints.settle_on_closest()
+    assert checkpoints.medium == {"step": chosen + 1, "return": measured[chosen], "reached": within}
     assert (tmp_path / "medium.zip").read_text() == str(chosen + 1)  # the chosen checkpoint's weights
     assert written == [generated_id("pendulum", "medium-replay")] and not recorder.recording
     assert not (tmp_path / "candidate.zip").exists()
@@ -168,6 +175,8 @@ def test_settings_are_checked(tmp_path):
         GenerationConfig(algorithm="dqn")
     with pytest.raises(UserError, match="calibration_window"):
         GenerationConfig(calibration_window=1.0)
+    with pytest.raises(UserError, match="calibration_tolerance"):
+        GenerationConfig(calibration_tolerance=-0.1)
     with pytest.raises(UserError, match="expert_return"):
         train_behaviour("pendulum", tmp_path, dataclasses.replace(TINY, expert_return=None))
     assert not (tmp_path / "pendulum").exists()
