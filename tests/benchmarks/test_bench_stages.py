@@ -25,6 +25,7 @@ from sdmb.config import get_profile, load_params, run_settings
 from sdmb.datasets import load_dataset, minari_root, record_dataset, task_dir
 from sdmb.evaluation import EvalSettings, rollout
 from sdmb.methods import Dims, build_config, get_method
+from sdmb.runtime import bf16_supported
 from sdmb.tasks import get_task
 from sdmb.training import TrainConfig, make_optimizer
 from sdmb.trajectories import Normalization, TrajectorySampler
@@ -75,21 +76,36 @@ def sampler_for(context_length: int, n_steps: int = 20_000) -> TrajectorySampler
 @pytest.mark.parametrize("size", ["quick", "reference"])
 @pytest.mark.parametrize("method", METHODS)
 def test_bench_training_step(benchmark, method, size):
-    """sample + loss + backward + clip + AdamW, as `sdmb.training.train` does, past PTNorm's warm-up."""
+    """sample + loss + backward + clip + AdamW, as `sdmb.training.train` does, past PTNorm's warm-up (fp32)."""
+    _bench_training_step(benchmark, method, size, bf16=False)
+
+
+@pytest.mark.parametrize("size", ["quick", "reference"])
+@pytest.mark.parametrize("method", ["dt", "pssa", "sdmb", "sdmb-noentropy"])
+def test_bench_training_step_bf16(benchmark, method, size):
+    """The same step under bf16 autocast: what `train.bf16: auto` picks where bf16 is native."""
+    if not bf16_supported("cpu"):
+        pytest.skip("this CPU has no native bf16 (AVX512-BF16 / AMX): `train.bf16: auto` stays fp32 here")
+    _bench_training_step(benchmark, method, size, bf16=True)
+
+
+def _bench_training_step(benchmark, method: str, size: str, bf16: bool) -> None:
     model = build(method, size).train()
     config = TrainConfig(steps=1000, batch_size=256 if method == "bc" else 64)
     optimizer = make_optimizer(model, config)
     sampler, generator = sampler_for(model.context_length), torch.Generator().manual_seed(0)
+    autocast = torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16)
 
     def step() -> dict:
-        loss, terms = model.loss(sampler.sample(config.batch_size, generator), progress=0.5)
+        with autocast:
+            loss, terms = model.loss(sampler.sample(config.batch_size, generator), progress=0.5)
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
         torch.nn.utils.clip_grad_norm_(model.parameters(), config.grad_clip)
         optimizer.step()
         return terms
 
-    benchmark.group = f"training step ({size} size)"
+    benchmark.group = f"training step ({size} size{', bf16' if bf16 else ''})"
     benchmark.extra_info["threads"] = torch.get_num_threads()
     rounds = 20 if size == "quick" else 3
     terms = benchmark.pedantic(step, rounds=rounds, iterations=1, warmup_rounds=2)
