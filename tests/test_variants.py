@@ -141,7 +141,7 @@ def test_the_sensitivity_report_puts_each_value_of_a_setting_in_order_beside_the
 
     records = [_record(tmp_path, m, s, score + s, beta) for s in (0, 1, 2)
                for m, score, beta in (("pssa", 40.0, 0.0), ("sdmb", 20.0, 0.01), ("sdmb@beta=0", 30.0, 0.0),
-                                      ("sdmb@beta=1", 5.0, 1.0))]
+                                      ("sdmb@beta=1", 5.0, 1.0), ("pssa@bf16=false", 50.0, 0.0))]
     written = build_sensitivity(records, tmp_path)
     text = (tmp_path / "sensitivity.md").read_text()
     assert "not the paper's scale" in text and "embed_dim 64" in text and "4000 training steps" in text
@@ -149,10 +149,12 @@ def test_the_sensitivity_report_puts_each_value_of_a_setting_in_order_beside_the
     assert [r.split(" | ")[1] for r in rows] == ["0", "0.01 (default)", "1"]
     assert rows[0].split(" | ")[3].startswith("31.0 [")  # mean of 30, 31, 32 with its t-interval
     assert "| pssa | — | 3 | 41.0 [" in text
+    assert "| pssa | bf16=false | 3 | 51.0 [" in text  # a variant of the reference is its own row, not on sdmb's axes
+    assert not [line for line in text.splitlines() if line.startswith("| bf16")]
     import pandas as pd
 
     frame = pd.read_csv(tmp_path / "sensitivity.csv")
-    assert len(frame) == 12 and set(frame["base_method"]) == {"pssa", "sdmb"}
+    assert len(frame) == 15 and set(frame["base_method"]) == {"pssa", "sdmb"}
     assert frame.loc[frame["method"] == "sdmb@beta=1", "mi_input"].iloc[0] == 2.0
     for stem in ("sensitivity-score-energy", "sensitivity-terms", "sensitivity-scatter", "sensitivity-firing-rates"):
         assert (tmp_path / "figures" / f"{stem}.png") in written and (tmp_path / "figures" / f"{stem}.png").exists()

@@ -123,7 +123,7 @@ def _axes(frame: pd.DataFrame, base: str, defaults: dict) -> dict[str, list[tupl
     for setting in [s for s in dict.fromkeys(frame.loc[frame["base_method"] == base, "setting"]) if s]:
         points = [(format_value(parse(m).changes[0][1]) if "," not in setting else parse(m).label,
                    frame.index[frame["method"] == m], parse(m).changes[0][1])
-                  for m in dict.fromkeys(frame.loc[frame["setting"] == setting, "method"])]
+                  for m in dict.fromkeys(frame.loc[(frame["setting"] == setting) & (frame["base_method"] == base), "method"])]
         if len(base_rows):
             value = defaults.get(setting, "default")
             points.append((f"{format_value(value)} (default)", base_rows, value))
@@ -165,6 +165,8 @@ def build_sensitivity(records: list[RunRecord], out_dir: Path, base: str = "sdmb
     body = []
     if len(ref_rows):
         body.append(_table_row(reference, "—", frame, ref_rows))
+    for variant in dict.fromkeys(frame.loc[(frame["base_method"] == reference) & (frame["method"] != reference), "method"]):
+        body.append(_table_row(reference, parse(variant).label, frame, frame.index[frame["method"] == variant]))  # e.g. pssa, bf16=false
     axes = _axes(frame, base, base_defaults(kept, base))
     for setting, points in axes.items():
         body += [_table_row(setting, label, frame, rows) for label, rows in points]
