@@ -11,7 +11,6 @@ waits for; these sums say what it was spent on (with 2 cores, about twice the wa
 from __future__ import annotations
 
 import csv
-from collections import defaultdict
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -55,11 +54,10 @@ def _stage(path: Path, runs: Path) -> str:
 
 def stage_times(paths: Paths) -> list[StageTime]:
     """Per stage, in pipeline order, from every benchmark file in the profile's tree."""
-    stages: dict[str, StageTime] = defaultdict(lambda: StageTime(""))
+    stages: dict[str, StageTime] = {}
     for path in sorted(paths.results.rglob("*.benchmark.tsv")):
         name = _stage(path, paths.results / "runs")
-        stages[name].stage = name
-        stages[name].add(*_read(path))
+        stages.setdefault(name, StageTime(name)).add(*_read(path))
     order = ["behaviour", "dataset", "noisy_dataset", "download"]
     return sorted(stages.values(), key=lambda s: (order.index(s.stage) if s.stage in order else len(order), s.stage))
 
@@ -68,10 +66,8 @@ def timings_markdown(paths: Paths) -> str:
     rows = stage_times(paths)
     if not rows:
         return f"no benchmark files under {paths.results}: run the profile with Snakemake first."
-    lines = ["| stage | jobs | wall s, summed | longest job, s | CPU s |", "|---|---:|---:|---:|---:|"]
-    for r in rows:
-        lines.append(f"| {r.stage} | {r.jobs} | {r.wall_s:.0f} | {r.longest_s:.0f} | {r.cpu_s:.0f} |")
-    total = StageTime("all jobs", sum(r.jobs for r in rows), sum(r.wall_s for r in rows),
+    total = StageTime("**all jobs**", sum(r.jobs for r in rows), sum(r.wall_s for r in rows),
                       max(r.longest_s for r in rows), sum(r.cpu_s for r in rows))
-    lines.append(f"| **{total.stage}** | {total.jobs} | {total.wall_s:.0f} | {total.longest_s:.0f} | {total.cpu_s:.0f} |")
+    lines = ["| stage | jobs | wall s, summed | longest job, s | CPU s |", "|---|---:|---:|---:|---:|"]
+    lines += [f"| {r.stage} | {r.jobs} | {r.wall_s:.0f} | {r.longest_s:.0f} | {r.cpu_s:.0f} |" for r in [*rows, total]]
     return "\n".join(lines)

@@ -119,11 +119,12 @@ def _errorbar(ax, x, groups: list, column: str, frame: pd.DataFrame, **style) ->
 def _axes(frame: pd.DataFrame, base: str, defaults: dict) -> dict[str, list[tuple[str, pd.Index]]]:
     """Setting -> [(value label, row index)] in value order, the base method's own runs as each axis's default point."""
     base_rows = frame.index[frame["method"] == base]
+    own = frame[frame["base_method"] == base]  # the base method and its variants (the reference's variants are rows of their own)
     axes: dict[str, list[tuple[str, pd.Index]]] = {}
-    for setting in [s for s in dict.fromkeys(frame.loc[frame["base_method"] == base, "setting"]) if s]:
+    for setting in [s for s in dict.fromkeys(own["setting"]) if s]:
         points = [(format_value(parse(m).changes[0][1]) if "," not in setting else parse(m).label,
                    frame.index[frame["method"] == m], parse(m).changes[0][1])
-                  for m in dict.fromkeys(frame.loc[(frame["setting"] == setting) & (frame["base_method"] == base), "method"])]
+                  for m in dict.fromkeys(own.loc[own["setting"] == setting, "method"])]
         if len(base_rows):
             value = defaults.get(setting, "default")
             points.append((f"{format_value(value)} (default)", base_rows, value))
