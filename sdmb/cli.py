@@ -38,6 +38,7 @@ def _parser() -> argparse.ArgumentParser:
     add("energy", "count MACs and SOPs of a trained checkpoint and write its energy.json", "task", "method", "seed")
     add("tables", "aggregate every run into <root>/results/tables.md, tables.csv, figures and the manifest")
     add("appendix", "write <root>/paper/appendix.tex from the same numbers")
+    add("publish-study", "copy a study profile's reports into the frozen results/studies/<profile>/, which tables.md links")
     add("timings", "print where the profile's time went: its jobs' benchmark files, summed per stage")
     reproduce = add("reproduce", "rerun the profile from nothing into its own tree and compare it with the frozen results")
     reproduce.add_argument("--into", default=None, help="the rerun's tree (default: reproductions/<profile>)")
@@ -100,6 +101,14 @@ def run(argv: list[str] | None = None) -> int:
         pipeline.stage_tables(params, profile, paths)
     elif args.command == "appendix":
         pipeline.stage_appendix(params, profile, paths)
+    elif args.command == "publish-study":
+        from sdmb.layout import Paths
+        from sdmb.reports.published import publish_study
+
+        frozen = Paths.for_profile(params, params["paths"]["frozen_profile"])
+        written = publish_study(paths, profile.name, frozen)
+        print(f"wrote {len(written)} files to {frozen.results / 'studies' / profile.name}; rebuild the frozen tables "
+              "to link them: snakemake --cores 1 --forcerun tables results/tables.md")
     elif args.command == "timings":
         from sdmb.timings import timings_markdown
 

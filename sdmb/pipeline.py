@@ -314,9 +314,11 @@ def _report_inputs(params: dict, profile: Profile, paths: Paths) -> dict:
 
 def stage_tables(params: dict, profile: Profile, paths: Paths):
     from sdmb.reports import build_tables
+    from sdmb.reports.published import committed_studies
     from sdmb.reports.sensitivity import write_studies
 
     studies = write_studies(paths.results / "runs", _full_plan(profile, paths), paths.results)  # before tables.md links them
+    studies += committed_studies(paths.results)  # study profiles' reports published into this tree (publish-study)
     return build_tables(checkpoints_root=paths.checkpoints, out_dir=paths.results, studies=studies,
                         **_report_inputs(params, profile, paths))
 

@@ -8,6 +8,7 @@ from sdmb.config import get_profile, load_params
 from sdmb.layout import Paths
 from sdmb.pipeline import plan, stage_appendix
 from sdmb.reports import build_tables
+from sdmb.reports.published import committed_studies
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -20,7 +21,7 @@ def test_committed_tables_regenerate_from_the_committed_runs(tmp_path):
         runs_root=paths.results / "runs", data_root=tmp_path / "no-data",  # datasets come from the runs' metrics
         checkpoints_root=paths.checkpoints, plan=plan(profile, paths), profile_name=profile.name,
         profile_config=profile.raw, out_dir=tmp_path, reported_csv=ROOT / "paper/reported.csv",
-        bootstrap_reps=int(profile.raw["bootstrap_reps"]),
+        bootstrap_reps=int(profile.raw["bootstrap_reps"]), studies=committed_studies(ROOT / "results"),
     )
     assert (tmp_path / "tables.md").read_text() == (ROOT / "results/tables.md").read_text()
     assert (tmp_path / "tables.csv").read_text() == (ROOT / "results/tables.csv").read_text()

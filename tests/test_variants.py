@@ -171,3 +171,45 @@ def test_every_method_of_the_sensitivity_profile_builds_its_model():
         layers.add(getattr(model, "bottleneck_layer", None))
     assert layers == {None, "blocks.1.mlp.lif2", "blocks.1.attn.attn_lif", "blocks.1.attn.q_lif"}
 
+
+
+def test_the_findings_name_a_setting_that_meets_the_papers_claim(tmp_path):
+    from sdmb.reports.sensitivity import build_sensitivity
+
+    # sdmb@lam=0.1 scores above pssa with less energy (energy = 1 + beta in _record)
+    records = [_record(tmp_path, m, s, score + s, beta) for s in (0, 1, 2)
+               for m, score, beta in (("pssa", 40.0, 0.0), ("sdmb", 20.0, 0.01), ("sdmb@lam=0.1", 60.0, -0.5),
+                                      ("sdmb@beta=0", 30.0, 0.0), ("sdmb@beta=1", 5.0, 1.0))]
+    build_sensitivity(records, tmp_path)
+    text = (tmp_path / "sensitivity.md").read_text()
+    findings = text[text.index("## What the numbers say"):]
+    assert "**beta**: score (last) from 6.0 at 1 to 31.0 at 0" in findings
+    assert "the score falls as it grows" in findings and "the energy rises as it grows" in findings
+    assert "Best on score (last): `lam=0.1`, 61.0 [" in findings
+    assert "lowest energy: `lam=0.1`" in findings
+    assert "is met, on the means, by `lam=0.1` at this scale" in findings
+
+
+def test_a_published_study_is_copied_whole_and_linked_from_the_frozen_tables(tmp_path):
+    from sdmb.errors import UserError
+    from sdmb.layout import Paths
+    from sdmb.reports.published import committed_studies, publish_study
+    from sdmb.reports.sensitivity import build_sensitivity
+
+    study, frozen = Paths(tmp_path / "out/sensitivity"), Paths(tmp_path / "frozen")
+    with pytest.raises(UserError, match="has no study report"):
+        publish_study(study, "sensitivity", frozen)
+    records = [_record(tmp_path, m, s, 10.0 + s, beta) for s in (0, 1) for m, beta in (("sdmb", 0.01), ("sdmb@beta=0", 0.0))]
+    build_sensitivity(records, study.results)
+    (study.results / "figures/other-figure.png").write_bytes(b"not a study's")
+    written = publish_study(study, "sensitivity", frozen)
+    dest = frozen.results / "studies/sensitivity"
+    assert {p.relative_to(dest).as_posix() for p in written if p.is_file()} >= {
+        "sensitivity.md", "sensitivity.csv", "source.json", "figures/sensitivity-scatter.png"}
+    assert not (dest / "figures/other-figure.png").exists()
+    assert committed_studies(frozen.results) == ["studies/sensitivity/sensitivity"]
+    (dest / "stale.txt").write_text("from an earlier copy")
+    publish_study(study, "sensitivity", frozen)
+    assert not (dest / "stale.txt").exists()  # replaced whole
+    with pytest.raises(UserError, match="is the frozen profile"):
+        publish_study(frozen, "quick", frozen)

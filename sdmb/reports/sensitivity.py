@@ -22,16 +22,16 @@ matplotlib.use("Agg")
 import numpy as np  # noqa: E402
 import pandas as pd  # noqa: E402
 from matplotlib.figure import Figure as MplFigure  # noqa: E402
-from scipy import stats  # noqa: E402
 
 from sdmb.io import atomic_path, write_text  # noqa: E402
+from sdmb.reports.findings import findings  # noqa: E402
 from sdmb.noise import split_task_name  # noqa: E402
 from sdmb.reports.collect import RunRecord  # noqa: E402
+from sdmb.reports.statistics import t_interval as interval  # noqa: E402
 from sdmb.variants import format_value, parse  # noqa: E402
 
 TERMS = ("action_loss", "mi_input", "reward_nll", "entropy_z")  # what SDMB's train.log records per log step
 END_ENTRIES = 5  # "the end of training": the mean of the last 5 log entries (500 steps at log_every 100)
-CONFIDENCE = 0.95
 PAPER_SCALE = "embed 256, 3 blocks, K 20, T 4, 100k steps, batch 64 (DSFormer's reference)"
 FORMATS = ("png", "pdf")
 SIZE_SETTINGS = ("embed_dim", "n_layer", "context_length", "time_steps", "hidden_dim", "n_hidden")
@@ -61,18 +61,6 @@ def study_frame(records: list[RunRecord]) -> pd.DataFrame:
         }
         rows.append(row)
     return pd.DataFrame(rows)
-
-
-def interval(values) -> tuple[float, float, float]:
-    """(mean, low, high): a 95% Student-t interval over seeds; one seed gives no interval (nan bounds)."""
-    values = np.asarray([v for v in values if v is not None and not (isinstance(v, float) and math.isnan(v))], float)
-    if values.size == 0:
-        return (math.nan, math.nan, math.nan)
-    mean = float(values.mean())
-    if values.size < 2:
-        return (mean, math.nan, math.nan)
-    half = float(stats.t.ppf(0.5 + CONFIDENCE / 2, values.size - 1) * values.std(ddof=1) / math.sqrt(values.size))
-    return (mean, mean - half, mean + half)
 
 
 def fmt_interval(values, digits: int = 1) -> str:
@@ -172,6 +160,7 @@ def build_sensitivity(records: list[RunRecord], out_dir: Path, base: str = "sdmb
     for setting, points in axes.items():
         body += [_table_row(setting, label, frame, rows) for label, rows in points]
     lines += [header, "|" + "---|" * 10, *body, ""]
+    lines += findings(frame, axes, ref_rows, base, reference)
     figures = _sensitivity_figures(frame, axes, ref_rows, base, reference, figures_dir)
     for stem, caption in figures:
         lines += [f"![{caption}](figures/{stem}.png)", "", f"*{caption}*", ""]

@@ -14,12 +14,14 @@ default gamma = 1 assumes 0-1 scores and would clip every score above 1).
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
 import pandas as pd
 from rliable import metrics as rly
+from scipy.stats import t as student_t
 from scipy.stats import trim_mean
 
 from sdmb.reports.collect import order_methods
@@ -47,6 +49,18 @@ def summarize(values: Sequence[float]) -> Summary | None:
     if values.size == 0:
         return None
     return Summary(float(values.mean()), float(values.std()), int(values.size))
+
+
+def t_interval(values) -> tuple[float, float, float]:
+    """(mean, low, high): a 95% Student-t interval over seeds; one seed gives no interval (nan bounds)."""
+    values = np.asarray([v for v in values if v is not None and not (isinstance(v, float) and math.isnan(v))], float)
+    if values.size == 0:
+        return (math.nan, math.nan, math.nan)
+    mean = float(values.mean())
+    if values.size < 2:
+        return (mean, math.nan, math.nan)
+    half = float(student_t.ppf(0.5 + CONFIDENCE / 2, values.size - 1) * values.std(ddof=1) / math.sqrt(values.size))
+    return (mean, mean - half, mean + half)
 
 
 @dataclass(frozen=True)

@@ -1,0 +1,57 @@
+"""Study reports committed beside the frozen results: `results/studies/<profile>/`.
+
+A study profile (sensitivity, noise, ...) runs in its own tree (`out/<profile>/`), never over the
+frozen results. `sdmb --profile <study> publish-study` copies its reports (the .md, the per-seed
+.csv, their figures) and a `source.json` saying where and from which commit they came into the
+frozen tree, whose `tables.md` then links them (the tables stage lists what `committed_studies` finds).
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+import shutil
+import subprocess
+from pathlib import Path
+
+from sdmb.errors import UserError
+from sdmb.io import atomic_path, write_json
+from sdmb.layout import Paths
+
+REPORTS = ("sensitivity", "robustness")  # what sdmb/reports/sensitivity.py writes beside a profile's tables.md
+
+
+def committed_studies(results: Path) -> list[str]:
+    """`studies/<profile>/<report>` for every published report under `results` (the link targets, without .md)."""
+    root = Path(results) / "studies"
+    return sorted(f"studies/{md.parent.name}/{md.stem}" for name in REPORTS for md in root.glob(f"*/{name}.md"))
+
+
+def _commit() -> str | None:
+    done = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True)
+    return done.stdout.strip() if done.returncode == 0 else None
+
+
+def publish_study(study: Paths, profile: str, frozen: Paths) -> list[Path]:
+    """Copy `study`'s reports into `frozen.results/studies/<profile>/`, replacing an earlier copy whole."""
+    if study.root.resolve() == frozen.root.resolve():
+        raise UserError(f"profile '{profile}' is the frozen profile: its reports are already in {frozen.results}; "
+                        "publish a study profile instead (e.g. `sdmb --profile sensitivity publish-study`).")
+    reports = [name for name in REPORTS if (study.results / f"{name}.md").exists()]
+    if not reports:
+        raise UserError(f"{study.results} has no study report ({', '.join(f'{n}.md' for n in REPORTS)}); "
+                        f"run the profile first: snakemake --cores 2 --config profile={profile}")
+    dest = frozen.results / "studies" / profile
+    with atomic_path(dest) as tmp:
+        (tmp / "figures").mkdir(parents=True)
+        for name in reports:
+            for suffix in (".md", ".csv"):
+                if (study.results / f"{name}{suffix}").exists():
+                    shutil.copy2(study.results / f"{name}{suffix}", tmp / f"{name}{suffix}")
+            for figure in sorted((study.results / "figures").glob(f"{name}-*")):
+                shutil.copy2(figure, tmp / "figures" / figure.name)
+        write_json(tmp / "source.json", {
+            "profile": profile, "tree": study.root.as_posix(), "commit": _commit(),
+            "published": dt.datetime.now(dt.timezone.utc).replace(microsecond=0).isoformat(),
+            "reports": reports,
+        })
+    return sorted(dest.rglob("*"))
