@@ -64,19 +64,29 @@ def _cells(path: Path) -> dict[tuple, dict]:
         return {tuple(row.get(k, "") for k in CELL_KEYS): row for row in csv.DictReader(handle)}
 
 
+def _recorded(paths: Paths) -> dict:
+    """The tree's manifest (results/manifest.json): the hashes of its datasets and checkpoints even where
+    the files themselves are absent, as in a fresh clone before `dvc pull`."""
+    manifest = paths.results / "manifest.json"
+    return read_json(manifest) if manifest.exists() else {}
+
+
 def _runs(paths: Paths) -> dict[str, dict]:
+    recorded = _recorded(paths).get("runs", {})
     out = {}
     for metrics in sorted((paths.results / "runs").glob("*/*/seed*/metrics.json")):
         data = read_json(metrics)
         key = f"{data['task']}/{data['method']}/seed{data['seed']}"
         model = paths.model(data["task"], data["method"], data["seed"])
-        out[key] = {"last": data["last"]["normalized_mean"], "best": data["best"]["normalized_mean"],
-                    "checkpoint": sha256_of(model) if model.exists() else None}
+        checkpoint = sha256_of(model) if model.exists() else (recorded.get(key, {}).get("checkpoint") or {}).get("sha256")
+        out[key] = {"last": data["last"]["normalized_mean"], "best": data["best"]["normalized_mean"], "checkpoint": checkpoint}
     return out
 
 
 def _datasets(paths: Paths) -> dict[str, str | None]:
-    return {info.parent.name: read_json(info).get("sha256") for info in sorted(paths.data.glob("*/dataset.json"))}
+    found = {info.parent.name: read_json(info).get("sha256") for info in sorted(paths.data.glob("*/dataset.json"))}
+    recorded = {task: entry.get("sha256") for task, entry in _recorded(paths).get("datasets", {}).items()}
+    return {**recorded, **found}
 
 
 def compare(frozen: Paths, rerun: Paths) -> dict:
@@ -132,7 +142,9 @@ def _fmt(value) -> str:
 
 
 def render(result: dict) -> str:
-    lines = [f"# Reproduction of `{result['frozen_root']}` in `{result['rerun_root']}`", "",
+    lines = [f"# Reproduction: the rerun in `{result['rerun_root']}` against the frozen tree `{result['frozen_root']}`", "",
+             "Frozen hashes come from the files where they are present, else from the frozen tree's "
+             "results/manifest.json (a fresh clone before `dvc pull` has the records, not the files).", "",
              f"**Verdict:** {result['verdict']}", "", "## Datasets", "", "| task | frozen sha256 | rerun sha256 | equal |",
              "|---|---|---|---|"]
     lines += [f"| {t} | `{(d['frozen'] or '')[:12]}` | `{(d['rerun'] or '')[:12]}` | {'yes' if d['equal'] else 'no'} |"

@@ -135,6 +135,22 @@ def test_reproduce_reruns_the_smoke_profile_from_nothing_bit_identically(smoke_c
     assert _run(["git", "status", "--porcelain"], smoke_clone).stdout == ""
 
 
+def test_a_frozen_tree_without_its_files_compares_by_its_manifests_hashes(smoke_clone, tmp_path):
+    """A fresh clone before `dvc pull`: the frozen results and manifest, no datasets or checkpoints."""
+    from sdmb.layout import Paths
+    from sdmb.reproduce import compare
+
+    rerun = Paths(smoke_clone / "reproductions/smoke")
+    if not (rerun.results / "tables.csv").exists():
+        _run(["sdmb", "--profile", "smoke", "reproduce", "--into", "reproductions/smoke"], smoke_clone)
+    frozen = Paths(tmp_path / "frozen")
+    shutil.copytree(smoke_clone / "out/smoke/results", frozen.results)
+    result = compare(frozen, rerun)
+    assert result["verdict"].startswith("bit-identical"), result["verdict"]
+    assert result["datasets"] and all(d["equal"] for d in result["datasets"].values())
+    assert result["runs"] and all(r["checkpoint_equal"] for r in result["runs"].values())
+
+
 def test_dvc_repro_smoke_then_up_to_date(tmp_path):
     workdir = _workspace(tmp_path)
     _run(["git", "init", "-q"], workdir)
