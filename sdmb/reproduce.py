@@ -3,9 +3,10 @@
 `sdmb reproduce` runs the whole pipeline with Snakemake into `reproductions/<profile>/` (never
 over the frozen results), then `compare` writes `comparison.md` and `comparison.json` there:
 
-- per dataset: is the data's sha256 the same (generation is deterministic on CPU);
+- per dataset: is the data's sha256 the same (generation is deterministic on CPU; the manifest's record
+  where the frozen data are absent);
 - per run: last and best score, frozen and rerun, and their difference; is the checkpoint the
-  same file (when the frozen checkpoint is present, e.g. after `dvc pull`);
+  same file (the frozen file's sha256, or in a fresh clone before `dvc pull` the manifest's record);
 - per table cell (tables.csv): does the rerun's value fall inside the frozen 95% interval (the
   bootstrap interval where the table has one, else mean ± t(0.975, n-1) * std / sqrt(n) over seeds);
 - one verdict line: bit-identical, statistically consistent, or how many cells fall outside.
