@@ -80,8 +80,9 @@ def scale_sentence(records: list[RunRecord]) -> str:
         return "Scale: no run has finished yet."
     model, train = spiking.metrics["config"]["model"], spiking.metrics["config"]["train"]
     size = ", ".join(f"{k} {model[k]}" for k in SIZE_SETTINGS if k in model) or "the reference model sizes"
+    profiles = " and ".join(f"'{p}'" for p in sorted({str(r.metrics.get("profile")) for r in done}))
     return (f"Scale: {size}; {train.get('steps')} training steps, batch {train.get('batch_size')} "
-            f"(profile '{spiking.metrics.get('profile')}'). This is not the paper's scale ({PAPER_SCALE}): "
+            f"(runs made by profile {profiles}). This is not the paper's scale ({PAPER_SCALE}): "
             "read these numbers as this harness's CPU-scale behaviour, not as a test of the paper's.")
 
 
