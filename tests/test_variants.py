@@ -184,7 +184,7 @@ def test_the_findings_name_a_setting_that_meets_the_papers_claim(tmp_path):
     text = (tmp_path / "sensitivity.md").read_text()
     findings = text[text.index("## What the numbers say"):]
     assert "**beta**: score (last) from 6.0 at 1 to 31.0 at 0" in findings
-    assert "the score falls as it grows" in findings and "the energy rises as it grows" in findings
+    assert "on the means, the score falls as it grows" in findings and "the energy rises as it grows" in findings
     assert "Best on score (last): `lam=0.1`, 61.0 [" in findings
     assert "lowest energy: `lam=0.1`" in findings
     assert "is met, on the means, by `lam=0.1` at this scale" in findings

@@ -59,7 +59,7 @@ def _direction(points: list[Point], numeric: bool, noun: str) -> str:
     rho = stats.spearmanr(range(len(points)), [p.mean for p in points]).statistic
     if math.isnan(rho) or abs(rho) < TREND:
         return f"{noun} has no consistent direction along it"
-    return f"{noun} {'rises' if rho > 0 else 'falls'} as it grows (Spearman rho {rho:+.2f} over its values)"
+    return f"on the means, {noun} {'rises' if rho > 0 else 'falls'} as it grows (Spearman rho {rho:+.2f} over its values)"
 
 
 def _setting_sentence(setting: str, score: list[Point], energy: list[Point], numeric: bool) -> str:
