@@ -72,8 +72,8 @@ def _recorded(paths: Paths) -> dict:
     return read_json(manifest) if manifest.exists() else {}
 
 
-def _runs(paths: Paths) -> dict[str, dict]:
-    recorded = _recorded(paths).get("runs", {})
+def _runs(paths: Paths, manifest: dict) -> dict[str, dict]:
+    recorded = manifest.get("runs", {})
     out = {}
     for metrics in sorted((paths.results / "runs").glob("*/*/seed*/metrics.json")):
         data = read_json(metrics)
@@ -84,9 +84,9 @@ def _runs(paths: Paths) -> dict[str, dict]:
     return out
 
 
-def _datasets(paths: Paths) -> dict[str, str | None]:
+def _datasets(paths: Paths, manifest: dict) -> dict[str, str | None]:
     found = {info.parent.name: read_json(info).get("sha256") for info in sorted(paths.data.glob("*/dataset.json"))}
-    recorded = {task: entry.get("sha256") for task, entry in _recorded(paths).get("datasets", {}).items()}
+    recorded = {task: entry.get("sha256") for task, entry in manifest.get("datasets", {}).items()}
     return {**recorded, **found}
 
 
@@ -96,10 +96,11 @@ def compare(frozen: Paths, rerun: Paths) -> dict:
         raise UserError(f"no frozen tables at {frozen.results / 'tables.csv'}: build them first (`snakemake --cores 2 results/tables.md`).")
     if not (rerun.results / "tables.csv").exists():
         raise UserError(f"no rerun tables at {rerun.results / 'tables.csv'}: run `sdmb reproduce` first.")
-    frozen_data, rerun_data = _datasets(frozen), _datasets(rerun)
+    frozen_manifest, rerun_manifest = _recorded(frozen), _recorded(rerun)  # each read once
+    frozen_data, rerun_data = _datasets(frozen, frozen_manifest), _datasets(rerun, rerun_manifest)
     datasets = {task: {"frozen": frozen_data.get(task), "rerun": sha, "equal": frozen_data.get(task) == sha}
                 for task, sha in rerun_data.items()}
-    frozen_runs, rerun_runs = _runs(frozen), _runs(rerun)
+    frozen_runs, rerun_runs = _runs(frozen, frozen_manifest), _runs(rerun, rerun_manifest)
     runs = {}
     for key, new in rerun_runs.items():
         old = frozen_runs.get(key)
