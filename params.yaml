@@ -115,9 +115,11 @@ profiles:
         # default: blocks.{last}.mlp.lif2, the last block's MLP hidden layer; blocks.-1 = the last block
         bottleneck_layer: [blocks.-1.attn.attn_lif, blocks.-1.attn.q_lif]
 
-  noise:        # dataset noise: observations and actions at 0.1, 0.2, 0.5 of each dimension's std (0 = the clean task)
+  noise:        # dataset noise at 0.1, 0.2, 0.5 of each dimension's std (0 = the clean task)
+    # observations at every level, actions at 0.2: the issue's minimum, what 2 CPU cores allowed
+    # (~1.7 h); add hopper-medium+act0.1 and +act0.5 for the full action axis (~50 min more)
     tasks: [hopper-medium, hopper-medium+obs0.1, hopper-medium+obs0.2, hopper-medium+obs0.5,
-            hopper-medium+act0.1, hopper-medium+act0.2, hopper-medium+act0.5]
+            hopper-medium+act0.2]
     base: quick
     methods: [bc, dt, pssa, sdmb, sdmb-noentropy]
 
