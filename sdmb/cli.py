@@ -38,7 +38,9 @@ def _parser() -> argparse.ArgumentParser:
     add("energy", "count MACs and SOPs of a trained checkpoint and write its energy.json", "task", "method", "seed")
     add("tables", "aggregate every run into <root>/results/tables.md, tables.csv, figures and the manifest")
     add("appendix", "write <root>/paper/appendix.tex from the same numbers")
-    add("publish-study", "copy a study profile's reports into the frozen results/studies/<profile>/, which tables.md links")
+    publish = add("publish-study", "copy a study profile's reports into the frozen results/studies/<profile>/, which tables.md links")
+    publish.add_argument("--merge", nargs="+", default=[], metavar="PROFILE",
+                         help="other profiles whose runs join this one's robustness report (e.g. noise-eval0.1 noise-eval0.2)")
     add("timings", "print where the profile's time went: its jobs' benchmark files, summed per stage")
     reproduce = add("reproduce", "rerun the profile from nothing into its own tree and compare it with the frozen results")
     reproduce.add_argument("--into", default=None, help="the rerun's tree (default: reproductions/<profile>)")
@@ -106,7 +108,8 @@ def run(argv: list[str] | None = None) -> int:
         from sdmb.reports.published import publish_study
 
         frozen = Paths.for_profile(params, params["paths"]["frozen_profile"])
-        written = publish_study(paths, profile.name, frozen)
+        merged = {name: pipeline.resolve(params, name, None)[1] for name in args.merge}
+        written = publish_study(paths, profile.name, frozen, merged)
         print(f"wrote {len(written)} files to {frozen.results / 'studies' / profile.name}; rebuild the frozen tables "
               "to link them: snakemake --cores 1 --forcerun tables results/tables.md")
     elif args.command == "timings":

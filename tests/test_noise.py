@@ -178,17 +178,27 @@ def test_the_noise_profile_plans_the_parent_once_and_each_noisy_dataset_from_it(
     profile = get_profile(params, "noise")
     paths = Paths.for_profile(params, profile.name)
     planned = plan(profile, paths)
-    assert planned["dataset_tasks"][0] == "hopper-medium" and len(planned["noisy_tasks"]) == 6
-    assert planned["generated_tasks"] == ["hopper-medium"] and len(planned["runs"]) == 7 * 5 * 3
+    assert planned["dataset_tasks"][0] == "hopper-medium" and len(planned["noisy_tasks"]) == 4
+    assert planned["generated_tasks"] == ["hopper-medium"] and len(planned["runs"]) == 5 * 5 * 3
     stages = dvc_stages(params, profile, paths)["stages"]
     noisy = stages["dataset-hopper-medium_obs0_2"]
     assert noisy["cmd"].endswith("dataset hopper-medium+obs0.2")
     assert f"{paths.data}/hopper-medium" in noisy["deps"] and noisy["outs"] == [f"{paths.data}/hopper-medium+obs0.2"]
 
 
-def test_one_robustness_report_reads_several_profiles_trees(tmp_path):
+def _write_run(results, profile: str, task: str, method: str, seed: int, score: float, noise: float = 0.0) -> None:
     import json
 
+    metrics = {"task": task, "method": method, "seed": seed, "profile": profile, "evaluations": [],
+               "last": {"normalized_mean": score}, "best": {"normalized_mean": score},
+               "protocol": {"targets": [None], "obs_noise": noise}, "train": {"log": []},
+               "config": {"model": {"hidden_dim": 256, "n_hidden": 2}, "train": {"steps": 4000, "batch_size": 256}}}
+    folder = results / "runs" / task / method / f"seed{seed}"
+    folder.mkdir(parents=True, exist_ok=True)
+    (folder / "metrics.json").write_text(json.dumps(metrics))
+
+
+def test_one_robustness_report_reads_several_profiles_trees(tmp_path):
     from sdmb.reports.sensitivity import robustness_across
 
     trees = []
@@ -197,15 +207,52 @@ def test_one_robustness_report_reads_several_profiles_trees(tmp_path):
         results = tmp_path / profile / "results"
         trees.append(results)
         for seed in (0, 1):
-            metrics = {"task": task, "method": "bc", "seed": seed, "profile": profile, "evaluations": [],
-                       "last": {"normalized_mean": score + seed}, "best": {"normalized_mean": score + seed},
-                       "protocol": {"targets": [None], "obs_noise": noise}, "train": {"log": []},
-                       "config": {"model": {"hidden_dim": 256, "n_hidden": 2}, "train": {"steps": 4000, "batch_size": 256}}}
-            folder = results / "runs" / task / "bc" / f"seed{seed}"
-            folder.mkdir(parents=True, exist_ok=True)
-            (folder / "metrics.json").write_text(json.dumps(metrics))
+            _write_run(results, profile, task, "bc", seed, score + seed, noise)
     robustness_across(sorted(set(trees)), tmp_path / "all")
     text = (tmp_path / "all" / "robustness.md").read_text()
     assert "## dataset obs" in text and "## evaluation obs" in text
     assert "| bc | 50.5 [" in text and "| 40.5 [" in text and "| 30.5 [" in text
     assert (tmp_path / "all" / "figures" / "robustness-dataset-obs.png").exists()
+
+
+def test_the_robustness_findings_say_which_method_falls_and_whether_sdmb_falls_less(tmp_path):
+    from sdmb.reports.sensitivity import robustness_across
+
+    results = tmp_path / "noise" / "results"
+    for seed, jitter in enumerate((-1.0, 0.0, 1.0)):
+        for task, pssa, sdmb in (("hopper-medium", 60.0, 20.0), ("hopper-medium+obs0.5", 30.0, 18.0)):
+            _write_run(results, "noise", task, "pssa", seed, pssa + jitter)
+            _write_run(results, "noise", task, "sdmb", seed, sdmb + jitter)
+    robustness_across([results], tmp_path / "all")
+    text = (tmp_path / "all" / "robustness.md").read_text()
+    assert "### What the numbers say: dataset obs noise" in text
+    assert "**pssa**: clean 60.0 [" in text and "0.5: -30.0 (-50%); falls at 0.5." in text
+    assert "**sdmb**: clean 20.0 [" in text and "0.5: -2.0 (-10%); no level is apart from clean." in text
+    assert "sdmb loses less than pssa in points at 0.5 and keeps a larger fraction of its clean score at 0.5" in text
+    assert "below at 0.5" in text and "starts far below pssa on the clean task" in text
+
+
+def test_a_published_noise_study_merges_the_evaluation_noise_profiles_into_one_report(tmp_path):
+    import json
+
+    from sdmb.errors import UserError
+    from sdmb.layout import Paths
+    from sdmb.reports.published import publish_study
+    from sdmb.reports.sensitivity import robustness_across
+
+    noise, evaluation, frozen = Paths(tmp_path / "noise"), Paths(tmp_path / "noise-eval0.2"), Paths(tmp_path / "frozen")
+    for seed in (0, 1):
+        _write_run(noise.results, "noise", "hopper-medium", "bc", seed, 50.0 + seed)
+        _write_run(noise.results, "noise", "hopper-medium+obs0.2", "bc", seed, 40.0 + seed)
+    robustness_across([noise.results], noise.results)  # what the noise profile's tables stage writes
+    assert "## evaluation obs" not in (noise.results / "robustness.md").read_text()
+    with pytest.raises(UserError, match="has no runs"):
+        publish_study(noise, "noise", frozen, {"noise-eval0.2": evaluation})
+    for seed in (0, 1):
+        _write_run(evaluation.results, "noise-eval0.2", "hopper-medium", "bc", seed, 30.0 + seed, noise=0.2)
+    publish_study(noise, "noise", frozen, {"noise-eval0.2": evaluation})
+    dest = frozen.results / "studies" / "noise"
+    text = (dest / "robustness.md").read_text()
+    assert "## dataset obs" in text and "## evaluation obs" in text and "| 30.5 [" in text
+    assert (dest / "figures" / "robustness-evaluation-obs.png").exists()
+    assert json.loads((dest / "source.json").read_text())["merged"] == {"noise-eval0.2": evaluation.root.as_posix()}

@@ -1,5 +1,6 @@
-"""The sensitivity study's numbers read out in plain sentences: which settings move SDMB's score and energy,
-in which direction, and whether any of them meets the paper's claim against PSSA.
+"""The studies' numbers read out in plain sentences. Sensitivity: which settings move SDMB's score and
+energy, in which direction, and whether any of them meets the paper's claim against PSSA. Robustness:
+how each method's score falls with each kind of noise, and whether SDMB's falls less than PSSA's.
 
 The sentences are computed, not written by hand, so they follow the runs: a rerun with other numbers
 says other things. Two settings "differ" only where their 95% t-intervals over seeds do not overlap
@@ -105,4 +106,50 @@ def findings(frame: pd.DataFrame, axes: dict[str, list[tuple[str, pd.Index]]], r
         lines.append(f"- `{reference}`: {ref_score.text(1)}, {ref_energy.text(3)} µJ. The paper's claim ({base} at or above "
                      f"{reference} with less energy) is met, on the means, by "
                      + (", ".join(f"`{m}`" for m in meets) if meets else "no setting") + " at this scale.")
+    return lines + [""]
+
+
+# ------------------------------------------------------------------------------------ robustness
+def _drop_text(clean: Point, noisy: Point) -> str:
+    change = noisy.mean - clean.mean
+    relative = f" ({change / clean.mean:+.0%})" if clean.mean > 0 else ""
+    return f"{change:+.1f}{relative}"
+
+
+def robustness_findings(part: pd.DataFrame, kind: str, methods: list[str], levels: list[float],
+                        base: str = "sdmb", reference: str = "pssa") -> list[str]:
+    """Markdown lines for one noise kind: each method's change from clean per level, then SDMB against PSSA."""
+    lines = [f"### What the numbers say: {kind} noise", "",
+             "Change of the mean score (last) from the clean task, absolute and relative; \"falls\" means the "
+             "level's 95% t-interval lies below the clean one's.", ""]
+    per_method: dict[str, list[Point]] = {}
+    for method in methods:
+        points = [Point(f"{lv:g}", *interval(part.loc[(part["method"] == method) & (part["level"] == lv), "score_last"]))
+                  for lv in levels]
+        if math.isnan(points[0].mean) or len(points) < 2:
+            continue
+        per_method[method] = points
+        clean = points[0]
+        changes = ", ".join(f"{p.label}: {_drop_text(clean, p)}" for p in points[1:] if not math.isnan(p.mean))
+        fell = [p.label for p in points[1:] if _apart(p, clean) and p.mean < clean.mean]
+        rose = [p.label for p in points[1:] if _apart(p, clean) and p.mean > clean.mean]
+        verdict = (f"falls at {', '.join(fell)}" if fell else "no level is apart from clean") + \
+                  (f"; rises at {', '.join(rose)}" if rose else "")
+        lines.append(f"- **{method}**: clean {clean.text(1)}; change at {changes}; {verdict}.")
+    if base in per_method and reference in per_method:
+        b, r = per_method[base], per_method[reference]
+        pairs = [(lv, bp, rp) for lv, bp, rp in zip(levels[1:], b[1:], r[1:]) if not math.isnan(bp.mean + rp.mean)]
+        less_abs = [f"{lv:g}" for lv, bp, rp in pairs if bp.mean - b[0].mean > rp.mean - r[0].mean]
+        less_rel = [f"{lv:g}" for lv, bp, rp in pairs
+                    if b[0].mean > 0 and r[0].mean > 0 and bp.mean / b[0].mean > rp.mean / r[0].mean]
+        above = [f"{lv:g}" for lv, bp, rp in pairs if _apart(bp, rp) and bp.mean > rp.mean]
+        below = [f"{lv:g}" for lv, bp, rp in pairs if _apart(bp, rp) and bp.mean < rp.mean]
+        sentence = (f"- **{base} against {reference}**: {base} loses less than {reference} in points at "
+                    f"{', '.join(less_abs) or 'no level'} and keeps a larger fraction of its clean score at "
+                    f"{', '.join(less_rel) or 'no level'} (of {len(pairs)} noisy levels); its score is apart from and "
+                    f"above {reference}'s at {', '.join(above) or 'no level'}, below at {', '.join(below) or 'no level'}.")
+        if _apart(b[0], r[0]) and b[0].mean < r[0].mean:
+            sentence += (f" {base} starts far below {reference} on the clean task ({b[0].text(1)} against "
+                         f"{r[0].text(1)}), so a smaller loss in points there says little about the bottleneck.")
+        lines.append(sentence)
     return lines + [""]

@@ -16,6 +16,7 @@ from pathlib import Path
 from sdmb.errors import UserError
 from sdmb.io import atomic_path, write_json
 from sdmb.layout import Paths
+from sdmb.reports.sensitivity import robustness_across
 
 REPORTS = ("sensitivity", "robustness")  # what sdmb/reports/sensitivity.py writes beside a profile's tables.md
 
@@ -31,11 +32,21 @@ def _commit() -> str | None:
     return done.stdout.strip() if done.returncode == 0 else None
 
 
-def publish_study(study: Paths, profile: str, frozen: Paths) -> list[Path]:
-    """Copy `study`'s reports into `frozen.results/studies/<profile>/`, replacing an earlier copy whole."""
+def publish_study(study: Paths, profile: str, frozen: Paths, merged: dict[str, Paths] | None = None) -> list[Path]:
+    """Copy `study`'s reports into `frozen.results/studies/<profile>/`, replacing an earlier copy whole.
+
+    `merged` (profile -> tree) are other profiles' runs read into the same robustness report: the
+    evaluation-noise levels are one profile each, the dataset-noise study another, and a reader
+    wants them on one page. With them the robustness report is rebuilt over every tree, not copied.
+    """
+    merged = merged or {}
     if study.root.resolve() == frozen.root.resolve():
         raise UserError(f"profile '{profile}' is the frozen profile: its reports are already in {frozen.results}; "
                         "publish a study profile instead (e.g. `sdmb --profile sensitivity publish-study`).")
+    for name, tree in merged.items():
+        if not (tree.results / "runs").is_dir():
+            raise UserError(f"profile '{name}' has no runs in {tree.results / 'runs'}; "
+                            f"run it first (snakemake --cores 2 --config profile={name}) or leave it out of --merge.")
     reports = [name for name in REPORTS if (study.results / f"{name}.md").exists()]
     if not reports:
         raise UserError(f"{study.results} has no study report ({', '.join(f'{n}.md' for n in REPORTS)}); "
@@ -44,6 +55,9 @@ def publish_study(study: Paths, profile: str, frozen: Paths) -> list[Path]:
     with atomic_path(dest) as tmp:
         (tmp / "figures").mkdir(parents=True)
         for name in reports:
+            if name == "robustness" and merged:
+                robustness_across([study.results] + [tree.results for tree in merged.values()], tmp)
+                continue
             for suffix in (".md", ".csv"):
                 if (study.results / f"{name}{suffix}").exists():
                     shutil.copy2(study.results / f"{name}{suffix}", tmp / f"{name}{suffix}")
@@ -52,6 +66,6 @@ def publish_study(study: Paths, profile: str, frozen: Paths) -> list[Path]:
         write_json(tmp / "source.json", {
             "profile": profile, "tree": study.root.as_posix(), "commit": _commit(),
             "published": dt.datetime.now(dt.timezone.utc).replace(microsecond=0).isoformat(),
-            "reports": reports,
+            "reports": reports, "merged": {name: tree.root.as_posix() for name, tree in merged.items()},
         })
     return sorted(dest.rglob("*"))

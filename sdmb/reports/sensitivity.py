@@ -24,7 +24,7 @@ import pandas as pd  # noqa: E402
 from matplotlib.figure import Figure as MplFigure  # noqa: E402
 
 from sdmb.io import atomic_path, write_text  # noqa: E402
-from sdmb.reports.findings import findings  # noqa: E402
+from sdmb.reports.findings import findings, robustness_findings  # noqa: E402
 from sdmb.noise import split_task_name  # noqa: E402
 from sdmb.reports.collect import RunRecord  # noqa: E402
 from sdmb.reports.statistics import t_interval as interval  # noqa: E402
@@ -293,6 +293,7 @@ def build_robustness(records: list[RunRecord], out_dir: Path) -> list[Path]:
         caption = (f"Left: normalised score (last) against {kind} noise level per method; right: SDMB's bottleneck "
                    "terms at the end of training. Mean and 95% t-interval over seeds.")
         lines += [f"![{caption}](figures/{stem}.png)", "", f"*{caption}*", ""]
+        lines += robustness_findings(part, kind, methods, levels)
         written += [figures_dir / f"{stem}.{fmt}" for fmt in FORMATS]
     write_text(out_dir / "robustness.md", "\n".join(lines))
     return written + [out_dir / "robustness.md"]
