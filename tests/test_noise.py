@@ -147,7 +147,7 @@ def test_one_noisy_level_runs_end_to_end_through_snakemake(parent_root, tmp_path
     assert metrics["dataset"]["sha256"] == read_json(root / "data" / noisy / "dataset.json")["sha256"]
     assert metrics["protocol"]["obs_noise"] == 0.1
     tables = (root / "results" / "tables.md").read_text()
-    assert noisy in tables and "[robustness](robustness.md)" in tables
+    assert noisy in tables and "[Robustness to noise](robustness.md)" in tables
     assert "dataset obs" in (root / "results" / "robustness.md").read_text()
     again = subprocess.run(["snakemake", "-n", "--quiet", "rules", "--config", "profile=smoke-noise", f"root={root}"],
                            cwd=REPO, capture_output=True, text=True, check=True)

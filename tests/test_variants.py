@@ -213,3 +213,11 @@ def test_a_published_study_is_copied_whole_and_linked_from_the_frozen_tables(tmp
     assert not (dest / "stale.txt").exists()  # replaced whole
     with pytest.raises(UserError, match="is the frozen profile"):
         publish_study(frozen, "quick", frozen)
+
+
+def test_a_report_without_a_plan_reads_a_variants_energy_as_its_base_methods():
+    from sdmb.reports.collect import Plan, PlannedRun
+
+    plan = Plan.discover(Path("nowhere"))
+    assert plan.expects_energy(PlannedRun("hopper-medium", "sdmb@beta=0", 0))
+    assert not plan.expects_energy(PlannedRun("hopper-medium", "bc", 0))

@@ -44,10 +44,21 @@ def _write_csv(frame, path: Path) -> None:
         frame.to_csv(tmp, index=False, float_format="%.6g")
 
 
+STUDY_TITLES = {"sensitivity": "SDMB's coefficients, one at a time", "robustness": "Robustness to noise"}
+
+
+def _study_title(name: str) -> str:
+    """'studies/noise/robustness' -> 'Robustness to noise (profile `noise`)'; a report of this tree has no profile."""
+    *folders, report = name.split("/")
+    title = STUDY_TITLES.get(report, report)
+    return f"{title} (profile `{folders[-1]}`)" if folders else title
+
+
 def _study_links(studies: Sequence[str]) -> str:
     if not studies:
         return ""
-    return "\n## Studies\n\n" + "".join(f"- [{name}]({name}.md) (per-seed rows: [{name}.csv]({name}.csv))\n" for name in studies)
+    return "\n## Studies\n\n" + "".join(f"- [{_study_title(name)}]({name}.md) (per-seed rows: [{name}.csv]({name}.csv))\n"
+                                         for name in studies)
 
 
 def build_tables(

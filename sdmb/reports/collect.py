@@ -19,6 +19,7 @@ import pandas as pd
 from sdmb.errors import UserError
 from sdmb.io import read_json
 from sdmb.reports.paper import METHOD_ORDER
+from sdmb.variants import parse
 
 # How a run's learning curve becomes one score (every table, statistic and CSV row names its protocol):
 #   last   the final evaluation at the primary (first) target
@@ -89,7 +90,7 @@ class Plan:
     def expects_energy(self, run: PlannedRun) -> bool:
         if self.energy_runs is not None:
             return run in self.energy_runs
-        return run.method in ENERGY_METHODS
+        return parse(run.method).base in ENERGY_METHODS  # a variant is measured as its base method is
 
     @property
     def seeds(self) -> list[int]:

@@ -170,6 +170,14 @@ def build_sensitivity(records: list[RunRecord], out_dir: Path, base: str = "sdmb
     return written + [out_dir / "sensitivity.md"]
 
 
+def _short_label(method: str, base: str) -> str:
+    """'sdmb@bottleneck_layer=blocks.-1.attn.attn_lif' -> 'bottleneck_layer=attn_lif': the key stays one short line."""
+    if method == base or not method.startswith(f"{base}@"):
+        return method
+    return ", ".join(f"{k}={str(format_value(v)).rsplit('.', 1)[-1] if k == 'bottleneck_layer' else format_value(v)}"
+                     for k, v in parse(method).changes)
+
+
 def _table_row(setting: str, label: str, frame: pd.DataFrame, rows) -> str:
     part = frame.loc[rows]
     cells = [setting, label, str(len(part)), fmt_interval(part["score_last"]), fmt_interval(part["score_best"]),
@@ -205,19 +213,22 @@ def _sensitivity_figures(frame, axes, ref_rows, base, reference, figures_dir) ->
                     ax.set_title(setting, fontsize=9)
         _save(fig, figures_dir, stem)
         out.append((stem, caption))
-    fig = MplFigure(figsize=(5.5, 4.2))
+    fig = MplFigure(figsize=(8.0, 4.2))
     ax = fig.subplots()
     methods = list(dict.fromkeys(frame["method"]))
-    for k, method in enumerate(methods):
+    number = 0
+    for method in methods:
         part = frame[frame["method"] == method]
         x, y = interval(part["energy_uj"]), interval(part["score_last"])
         if math.isnan(x[0]) or math.isnan(y[0]):
             continue
+        number += 1  # points sit close together: a number beside each, its setting in the key (labels would overlap)
         colour = "#E69F00" if method == reference else ("#0072B2" if method == base else "#009E73")
         ax.errorbar([x[0]], [y[0]], xerr=None if math.isnan(x[1]) else [[x[0] - x[1]], [x[2] - x[0]]],
-                    yerr=None if math.isnan(y[1]) else [[y[0] - y[1]], [y[2] - y[0]]], fmt="o", color=colour, capsize=2)
-        ax.annotate(method.replace(f"{base}@", "") if method != base else base, (x[0], y[0]), fontsize=6,
-                    xytext=(3, 3), textcoords="offset points")
+                    yerr=None if math.isnan(y[1]) else [[y[0] - y[1]], [y[2] - y[0]]], fmt="o", color=colour, capsize=2,
+                    label=f"{number}  {_short_label(method, base)}")
+        ax.annotate(str(number), (x[0], y[0]), fontsize=7, xytext=(3, 3), textcoords="offset points")
+    ax.legend(fontsize=6, loc="upper left", bbox_to_anchor=(1.01, 1.0), handlelength=0.8, frameon=False)
     ax.set_xlabel("energy (µJ / inference)")
     ax.set_ylabel("normalised score, last")
     _save(fig, figures_dir, "sensitivity-scatter")
