@@ -57,6 +57,9 @@ QUALITY_PARTS = {
 }
 
 
+LATER_KNOBS = {"stop_at_medium": False}  # GenerationConfig fields newer than the frozen records, with their defaults
+
+
 @dataclass(frozen=True)
 class GenerationConfig:
     """Every knob of behaviour training and dataset generation; the defaults follow D4RL.
@@ -82,6 +85,9 @@ class GenerationConfig:
     seed: int = 0
     torch_threads: int = 1  # SB3's small MLPs run fastest on one thread; leaves the other cores free
     hyperparameters: dict[str, Any] = field(default_factory=dict)  # passed to the SB3 constructor
+    # Stop the learner once medium is settled: for profiles whose tasks need no expert data (medium and
+    # medium-replay only). The first steps are the same either way; "expert" is then the best checkpoint so far.
+    stop_at_medium: bool = False
 
     def __post_init__(self) -> None:
         if self.algorithm not in ALGORITHMS:
@@ -99,8 +105,13 @@ class GenerationConfig:
             raise UserError(f"generation.calibration_tolerance must be in [0, 1), not {self.calibration_tolerance}.")
 
     def as_dict(self) -> dict[str, Any]:
-        """The settings as they read back from JSON, so that stored and requested settings compare equal."""
-        return json.loads(json.dumps(dataclasses.asdict(self)))
+        """The settings as they read back from JSON, so that stored and requested settings compare equal.
+
+        A knob added after records were frozen appears only when set away from its default, so the
+        records made before it (which lack it) still match the settings that made them.
+        """
+        settings = json.loads(json.dumps(dataclasses.asdict(self)))
+        return {k: v for k, v in settings.items() if not (k in LATER_KNOBS and v == LATER_KNOBS[k])}
 
     def training_dict(self) -> dict[str, Any]:
         """The knobs that shape the training run (the rollout size does not)."""
@@ -161,6 +172,9 @@ def train_behaviour(domain: str, behaviour_root: Path, generation: GenerationCon
                 "delete it to train again, or restore the settings."
             )
         return record
+    if generation.stop_at_medium and domain not in D4RL_REFERENCE:
+        raise UserError(f"generation.stop_at_medium is for domains with D4RL reference returns; '{domain}' has none, "
+                        "so its normalised scores need the best return of the whole run: set stop_at_medium: false for it.")
     task = _domain_task(domain)
     target = expert_target(domain, generation)
     start = time.perf_counter()
@@ -351,7 +365,7 @@ class _Checkpoints(BaseCallback):
         if self.num_timesteps >= self.next_eval:
             self.next_eval += self.generation.eval_every
             self._checkpoint()
-        return True
+        return not (self.generation.stop_at_medium and self.medium is not None)  # False stops SB3's learn()
 
     def _checkpoint(self) -> None:
         returns = self.evaluate(self.model)

@@ -2,6 +2,8 @@
 
 import dataclasses
 import os
+import subprocess
+import sys
 import time
 from pathlib import Path
 from types import SimpleNamespace
@@ -111,6 +113,29 @@ def test_everything_is_reused_once_made(generated):
         assert prepare_dataset(f"pendulum-{quality}", root / "data", SOURCES, TINY, root / "behaviour")["source"] == "generated"
     assert time.perf_counter() - started < 5
     assert {p: os.stat(p).st_mtime_ns for p in root.rglob("*") if p.is_file()} == stamps
+
+
+def _train_in_own_process(home: Path, stop_at_medium: bool) -> dict:
+    """The pipeline trains each domain in a fresh process (a second learner in one process draws differently).
+    Pendulum is given D4RL-style fixed reference returns (0, TINY's expert 15), as Hopper has."""
+    code = ("import dataclasses, sys; sys.path.insert(0, 'tests'); from test_behaviour import TINY; "
+            "from sdmb.tasks import D4RL_REFERENCE; D4RL_REFERENCE['pendulum'] = (0.0, 15.0); "
+            "from sdmb.behaviour import train_behaviour; "
+            f"train_behaviour('pendulum', {str(home)!r}, dataclasses.replace(TINY, stop_at_medium={stop_at_medium}))")
+    subprocess.run([sys.executable, "-c", code], check=True, capture_output=True, cwd=Path(__file__).parents[1])
+    return read_json(home / "pendulum" / "training.json")
+
+
+def test_stopping_at_medium_keeps_the_same_medium_and_replay_in_fewer_steps(tmp_path):
+    assert "stop_at_medium" not in TINY.as_dict()  # records made before the knob still match
+    with pytest.raises(UserError, match="has none"):  # without fixed references the best return of the run normalises
+        train_behaviour("pendulum", tmp_path, dataclasses.replace(TINY, stop_at_medium=True))
+    full, stopped = (_train_in_own_process(tmp_path / str(stop), stop) for stop in (False, True))
+    assert stopped["config"]["stop_at_medium"] is True
+    assert full["medium"]["reached"] and stopped["medium"] == full["medium"]
+    assert stopped["steps"] == stopped["medium"]["step"] < full["steps"]
+    replay = [name for name in full["files"] if name.startswith("minari/")]
+    assert replay and {n: stopped["files"][n] for n in replay} == {n: full["files"][n] for n in replay}
 
 
 class _Saver:
