@@ -230,6 +230,7 @@ def test_the_robustness_findings_say_which_method_falls_and_whether_sdmb_falls_l
     assert "**sdmb**: clean 20.0 [" in text and "0.5: -2.0 (-10%); no level is apart from clean." in text
     assert "sdmb loses less than pssa in points at 0.5 and keeps a larger fraction of its clean score at 0.5" in text
     assert "below at 0.5" in text and "starts far below pssa on the clean task" in text
+    assert "At the strongest level, 0.5, sdmb keeps 90% of its clean score and pssa 50%." in text
 
 
 def test_a_published_noise_study_merges_the_evaluation_noise_profiles_into_one_report(tmp_path):

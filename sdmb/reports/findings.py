@@ -54,13 +54,13 @@ def _apart(a: Point, b: Point) -> bool:
     return a.low > b.high or b.low > a.high
 
 
-def _direction(points: list[Point], numeric: bool, noun: str) -> str:
+def _direction(points: list[Point], numeric: bool, noun: str, axis: str = "it", values: str = "its values") -> str:
     if not numeric or len(points) < 3:
         return ""
     rho = stats.spearmanr(range(len(points)), [p.mean for p in points]).statistic
     if math.isnan(rho) or abs(rho) < TREND:
-        return f"{noun} has no consistent direction along it"
-    return f"on the means, {noun} {'rises' if rho > 0 else 'falls'} as it grows (Spearman rho {rho:+.2f} over its values)"
+        return f"{noun} has no consistent direction along {axis}"
+    return f"on the means, {noun} {'rises' if rho > 0 else 'falls'} as {axis} grows (Spearman rho {rho:+.2f} over {values})"
 
 
 def _setting_sentence(setting: str, score: list[Point], energy: list[Point], numeric: bool) -> str:
@@ -129,13 +129,17 @@ def robustness_findings(part: pd.DataFrame, kind: str, methods: list[str], level
         if math.isnan(points[0].mean) or len(points) < 2:
             continue
         per_method[method] = points
-        clean = points[0]
-        changes = ", ".join(f"{p.label}: {_drop_text(clean, p)}" for p in points[1:] if not math.isnan(p.mean))
-        fell = [p.label for p in points[1:] if _apart(p, clean) and p.mean < clean.mean]
-        rose = [p.label for p in points[1:] if _apart(p, clean) and p.mean > clean.mean]
+        clean, noisy = points[0], [p for p in points[1:] if not math.isnan(p.mean)]
+        if not noisy:
+            lines.append(f"- **{method}**: clean {clean.text(1)}; no noisy level has a finished run yet.")
+            continue
+        changes = ", ".join(f"{p.label}: {_drop_text(clean, p)}" for p in noisy)
+        fell = [p.label for p in noisy if _apart(p, clean) and p.mean < clean.mean]
+        rose = [p.label for p in noisy if _apart(p, clean) and p.mean > clean.mean]
         verdict = (f"falls at {', '.join(fell)}" if fell else "no level is apart from clean") + \
                   (f"; rises at {', '.join(rose)}" if rose else "")
-        lines.append(f"- **{method}**: clean {clean.text(1)}; change at {changes}; {verdict}.")
+        trend = _direction([clean, *noisy], True, "the score", "the noise", "the levels")
+        lines.append(f"- **{method}**: clean {clean.text(1)}; change at {changes}; {verdict}" + (f"; {trend}" if trend else "") + ".")
     if base in per_method and reference in per_method:
         b, r = per_method[base], per_method[reference]
         pairs = [(lv, bp, rp) for lv, bp, rp in zip(levels[1:], b[1:], r[1:]) if not math.isnan(bp.mean + rp.mean)]
@@ -148,6 +152,10 @@ def robustness_findings(part: pd.DataFrame, kind: str, methods: list[str], level
                     f"{', '.join(less_abs) or 'no level'} and keeps a larger fraction of its clean score at "
                     f"{', '.join(less_rel) or 'no level'} (of {len(pairs)} noisy levels); its score is apart from and "
                     f"above {reference}'s at {', '.join(above) or 'no level'}, below at {', '.join(below) or 'no level'}.")
+        if pairs and b[0].mean > 0 and r[0].mean > 0:
+            level, bp, rp = pairs[-1]
+            sentence += (f" At the strongest level, {level:g}, {base} keeps {bp.mean / b[0].mean:.0%} of its clean score "
+                         f"and {reference} {rp.mean / r[0].mean:.0%}.")
         if _apart(b[0], r[0]) and b[0].mean < r[0].mean:
             sentence += (f" {base} starts far below {reference} on the clean task ({b[0].text(1)} against "
                          f"{r[0].text(1)}), so a smaller loss in points there says little about the bottleneck.")
