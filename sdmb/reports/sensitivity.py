@@ -281,6 +281,14 @@ def build_robustness(records: list[RunRecord], out_dir: Path) -> list[Path]:
                      for lv in levels]
             lines.append(f"| {method} | " + " | ".join(cells) + " |")
         lines.append("")
+        sdmb_part = part[(part["base_method"] == "sdmb") & (part["method"] == "sdmb")]
+        if not sdmb_part.empty:
+            lines += [f"SDMB's bottleneck terms at the end of training ({kind} noise):", "",
+                      "| term | " + " | ".join(f"{lv:g}" for lv in levels) + " |", "|---|" + "---|" * len(levels)]
+            for term in ("mi_input", "entropy_z", "reward_nll", "mean_firing_rate"):
+                cells = [fmt_interval(sdmb_part.loc[sdmb_part["level"] == lv, term].dropna(), 3) for lv in levels]
+                lines.append(f"| {term} | " + " | ".join(cells) + " |")
+            lines.append("")
         fig = MplFigure(figsize=(9, 3.4))
         score_ax, terms_ax = fig.subplots(1, 2)
         for method in methods:
