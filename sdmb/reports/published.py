@@ -47,7 +47,7 @@ def publish_study(study: Paths, profile: str, frozen: Paths, merged: dict[str, P
         if not (tree.results / "runs").is_dir():
             raise UserError(f"profile '{name}' has no runs in {tree.results / 'runs'}; "
                             f"run it first (snakemake --cores 2 --config profile={name}) or leave it out of --merge.")
-    reports = [name for name in REPORTS if (study.results / f"{name}.md").exists()]
+    reports = [name for name in REPORTS if (study.results / f"{name}.md").exists() or (name == "robustness" and merged)]
     if not reports:
         raise UserError(f"{study.results} has no study report ({', '.join(f'{n}.md' for n in REPORTS)}); "
                         f"run the profile first: snakemake --cores 2 --config profile={profile}")
