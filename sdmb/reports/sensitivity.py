@@ -291,9 +291,12 @@ def build_robustness(records: list[RunRecord], out_dir: Path) -> list[Path]:
             lines.append("")
         fig = MplFigure(figsize=(9, 3.4))
         score_ax, terms_ax = fig.subplots(1, 2)
-        for method in methods:
+        spread = 0.012 * max(levels)  # methods side by side at each level, so their intervals do not hide each other
+        for k, method in enumerate(methods):
             rows = [part.index[(part["method"] == method) & (part["level"] == lv)] for lv in levels]
-            _errorbar(score_ax, levels, rows, "score_last", part, label=method)
+            shifted = [lv + (k - (len(methods) - 1) / 2) * spread for lv in levels]
+            _errorbar(score_ax, shifted, rows, "score_last", part, label=method)
+        score_ax.set_xticks(levels, [f"{lv:g}" for lv in levels])
         score_ax.set_xlabel(f"{kind} noise (fraction of std)")
         score_ax.set_ylabel("normalised score, last")
         score_ax.legend(fontsize=7)
@@ -305,6 +308,7 @@ def build_robustness(records: list[RunRecord], out_dir: Path) -> list[Path]:
             terms_ax.legend(fontsize=7)
         else:
             terms_ax.text(0.5, 0.5, "no SDMB run at every level", ha="center", va="center", transform=terms_ax.transAxes)
+        terms_ax.set_xticks(levels, [f"{lv:g}" for lv in levels])
         terms_ax.set_xlabel(f"{kind} noise (fraction of std)")
         terms_ax.set_ylabel("SDMB's terms, end of training")
         stem = "robustness-" + re.sub(r"[^a-z0-9]+", "-", kind)
