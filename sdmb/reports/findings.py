@@ -58,7 +58,7 @@ def _direction(points: list[Point], numeric: bool, noun: str, axis: str = "it", 
     if not numeric or len(points) < 3:
         return ""
     rho = stats.spearmanr(range(len(points)), [p.mean for p in points]).statistic
-    if math.isnan(rho) or abs(rho) < TREND:
+    if math.isnan(rho) or abs(rho) < TREND - 1e-9:  # rho of ranks is a ratio of integers: -0.8 may come out as -0.7999...
         return f"{noun} has no consistent direction along {axis}"
     return f"on the means, {noun} {'rises' if rho > 0 else 'falls'} as {axis} grows (Spearman rho {rho:+.2f} over {values})"
 

@@ -283,7 +283,9 @@ def build_robustness(records: list[RunRecord], out_dir: Path) -> list[Path]:
         lines.append("")
         sdmb_part = part[(part["base_method"] == "sdmb") & (part["method"] == "sdmb")]
         if not sdmb_part.empty:
-            lines += [f"SDMB's bottleneck terms at the end of training ({kind} noise):", "",
+            same_models = (" The evaluation-noise levels evaluate the same trained models, so only the firing rate "
+                           "(measured in the evaluation episodes) can change.") if kind.startswith("evaluation") else ""
+            lines += [f"SDMB's bottleneck terms at the end of training ({kind} noise).{same_models}", "",
                       "| term | " + " | ".join(f"{lv:g}" for lv in levels) + " |", "|---|" + "---|" * len(levels)]
             for term in ("mi_input", "entropy_z", "reward_nll", "mean_firing_rate"):
                 cells = [fmt_interval(sdmb_part.loc[sdmb_part["level"] == lv, term].dropna(), 3) for lv in levels]
