@@ -116,17 +116,18 @@ def _drop_text(clean: Point, noisy: Point) -> str:
     return f"{change:+.1f}{relative}"
 
 
-def robustness_findings(part: pd.DataFrame, kind: str, methods: list[str], levels: list[float],
+def robustness_findings(part: pd.DataFrame, kind: str, rows: dict[str, list[pd.Index]], levels: list[float],
                         base: str = "sdmb", reference: str = "pssa") -> list[str]:
-    """Markdown lines for one noise kind: each method's change from clean per level, then SDMB against PSSA."""
+    """Markdown lines for one noise kind: each method's change from clean per level, then SDMB against PSSA.
+
+    `rows[method]` holds the method's rows of `part` at each of `levels` (clean first)."""
     lines = [f"### What the numbers say: {kind} noise", "",
              "Change of the mean score (last) from the clean task, absolute and relative; \"falls\" means the "
              "level's 95% t-interval lies below the clean one's.", ""]
     per_method: dict[str, list[Point]] = {}
-    for method in methods:
-        points = [Point(f"{lv:g}", *interval(part.loc[(part["method"] == method) & (part["level"] == lv), "score_last"]))
-                  for lv in levels]
-        if math.isnan(points[0].mean) or len(points) < 2:
+    for method, method_rows in rows.items():
+        points = _points(part, [(f"{lv:g}", r) for lv, r in zip(levels, method_rows)], "score_last")
+        if math.isnan(points[0].mean):
             continue
         per_method[method] = points
         clean, noisy = points[0], [p for p in points[1:] if not math.isnan(p.mean)]

@@ -276,35 +276,30 @@ def build_robustness(records: list[RunRecord], out_dir: Path) -> list[Path]:
         levels = sorted(set(part["level"]))
         lines += [f"## {kind}", "", "| method | " + " | ".join(f"{lv:g}" for lv in levels) + " |",
                   "|---|" + "---|" * len(levels)]
+        rows = {method: [part.index[(part["method"] == method) & (part["level"] == lv)] for lv in levels] for method in methods}
         for method in methods:
-            cells = [fmt_interval(part.loc[(part["method"] == method) & (part["level"] == lv), "score_last"])
-                     for lv in levels]
-            lines.append(f"| {method} | " + " | ".join(cells) + " |")
+            lines.append(f"| {method} | " + " | ".join(fmt_interval(part.loc[r, "score_last"]) for r in rows[method]) + " |")
         lines.append("")
-        sdmb_part = part[(part["base_method"] == "sdmb") & (part["method"] == "sdmb")]
-        if not sdmb_part.empty:
+        sdmb_rows = rows.get("sdmb", [])
+        if any(len(r) for r in sdmb_rows):
             same_models = (" The evaluation-noise levels evaluate the same trained models, so only the firing rate "
                            "(measured in the evaluation episodes) can change.") if kind.startswith("evaluation") else ""
             lines += [f"SDMB's bottleneck terms at the end of training ({kind} noise).{same_models}", "",
                       "| term | " + " | ".join(f"{lv:g}" for lv in levels) + " |", "|---|" + "---|" * len(levels)]
             for term in ("mi_input", "entropy_z", "reward_nll", "mean_firing_rate"):
-                cells = [fmt_interval(sdmb_part.loc[sdmb_part["level"] == lv, term].dropna(), 3) for lv in levels]
-                lines.append(f"| {term} | " + " | ".join(cells) + " |")
+                lines.append(f"| {term} | " + " | ".join(fmt_interval(part.loc[r, term].dropna(), 3) for r in sdmb_rows) + " |")
             lines.append("")
         fig = MplFigure(figsize=(9, 3.4))
         score_ax, terms_ax = fig.subplots(1, 2)
         spread = 0.012 * max(levels)  # methods side by side at each level, so their intervals do not hide each other
         for k, method in enumerate(methods):
-            rows = [part.index[(part["method"] == method) & (part["level"] == lv)] for lv in levels]
             shifted = [lv + (k - (len(methods) - 1) / 2) * spread for lv in levels]
-            _errorbar(score_ax, shifted, rows, "score_last", part, label=method)
+            _errorbar(score_ax, shifted, rows[method], "score_last", part, label=method)
         score_ax.set_xticks(levels, [f"{lv:g}" for lv in levels])
         score_ax.set_xlabel(f"{kind} noise (fraction of std)")
         score_ax.set_ylabel("normalised score, last")
         score_ax.legend(fontsize=7)
-        sdmb_rows = [part.index[(part["base_method"] == "sdmb") & (part["method"] == "sdmb") & (part["level"] == lv)]
-                     for lv in levels]
-        if all(len(r) for r in sdmb_rows):
+        if sdmb_rows and all(len(r) for r in sdmb_rows):
             for term in ("mi_input", "entropy_z", "reward_nll"):
                 _errorbar(terms_ax, levels, sdmb_rows, term, part, label=term)
             terms_ax.legend(fontsize=7)
@@ -318,7 +313,7 @@ def build_robustness(records: list[RunRecord], out_dir: Path) -> list[Path]:
         caption = (f"Left: normalised score (last) against {kind} noise level per method; right: SDMB's bottleneck "
                    "terms at the end of training. Mean and 95% t-interval over seeds.")
         lines += [f"![{caption}](figures/{stem}.png)", "", f"*{caption}*", ""]
-        lines += robustness_findings(part, kind, methods, levels)
+        lines += robustness_findings(part, kind, rows, levels)
         written += [figures_dir / f"{stem}.{fmt}" for fmt in FORMATS]
     write_text(out_dir / "robustness.md", "\n".join(lines))
     return written + [out_dir / "robustness.md"]
