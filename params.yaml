@@ -88,7 +88,8 @@ profiles:
                  dataset_steps: 100000, random_episodes: 20,
                  # exploration std 0.37 (SB3's default 1.0 peaked at 1078 stochastically) and target_kl 0.015: without
                  # it PPO peaked at 1154 and collapsed after 250k; with it it passes D4RL's medium 1422 (docs/DECISIONS.md)
-                 hyperparameters: {target_kl: 0.015, policy_kwargs: {log_std_init: -1.0}}}
+                 hyperparameters: {target_kl: 0.015, policy_kwargs: {log_std_init: -1.0}},
+                 stop_at_medium: true}   # quick uses no expert data: PPO stops once medium is settled (260k of 500k steps)
     train: {steps: 4000, eval_every: 1000, eval_episodes: 5, log_every: 100}   # intermediate points: 5 episodes per target
     evaluation: {episodes: 50}   # final evaluation, per target: DSFormer's 50 (5 seeds x 10)
     overrides:   # CPU-sized models (the paper profile uses the reference sizes above)
