@@ -8,6 +8,7 @@ in the run's history.json and checked before it is read.
 
 from __future__ import annotations
 
+import hashlib
 import pickle
 import re
 from dataclasses import asdict
@@ -54,6 +55,21 @@ def load_plain(path: Path, map_location="cpu", restore: str = "restore it with `
     except (RuntimeError, EOFError, OSError) as error:
         reason = str(error).splitlines()[0].split(". ")[0]  # torch's first sentence names the fault
         raise CorruptArtifact(f"{path} cannot be read as a checkpoint ({reason}): {restore}.") from None
+
+
+def weights_digest(path: Path) -> str:
+    """sha256 of a checkpoint's tensors alone (names, dtypes, shapes, bytes), not of its file.
+
+    Two files that differ only in their metadata (the dataset record, the settings they were made
+    under) hold the same policy exactly when this agrees: what a reproduction needs to know.
+    """
+    state = load_plain(Path(path))["state_dict"]
+    digest = hashlib.sha256()
+    for name in sorted(state):
+        tensor = state[name].detach().cpu().contiguous()
+        digest.update(f"{name}:{tensor.dtype}:{tuple(tensor.shape)};".encode())
+        digest.update(tensor.reshape(-1).view(torch.uint8).numpy().tobytes())
+    return digest.hexdigest()
 
 
 def load_checkpoint(path: Path, device: torch.device | str = "cpu", restore: str = "restore it with `dvc pull`"):

@@ -6,7 +6,9 @@ over the frozen results), then `compare` writes `comparison.md` and `comparison.
 - per dataset: is the data's sha256 the same (generation is deterministic on CPU; the manifest's record
   where the frozen data are absent);
 - per run: last and best score, frozen and rerun, and their difference; is the checkpoint the
-  same file (the frozen file's sha256, or in a fresh clone before `dvc pull` the manifest's record);
+  same file, and does it hold the same weights (`sdmb.checkpoints.weights_digest`: a file also
+  records the dataset and settings it was made from, which can change while the policy does
+  not); from the frozen files, or in a fresh clone before `dvc pull` the manifest's records;
 - per table cell (tables.csv): does the rerun's value fall inside the frozen 95% interval (the
   bootstrap interval where the table has one, else mean ± t(0.975, n-1) * std / sqrt(n) over seeds);
 - one verdict line: bit-identical, statistically consistent, or how many cells fall outside.
@@ -22,10 +24,12 @@ from pathlib import Path
 
 from scipy import stats
 
+from sdmb.checkpoints import weights_digest
 from sdmb.errors import UserError
 from sdmb.io import read_json, sha256_of, write_json, write_text
 from sdmb.layout import Paths
 
+YES_NO = {None: "n/a", True: "yes", False: "no"}
 CELL_KEYS = ("table", "task", "component", "statistic", "method", "protocol")
 
 
@@ -79,8 +83,10 @@ def _runs(paths: Paths, manifest: dict) -> dict[str, dict]:
         data = read_json(metrics)
         key = f"{data['task']}/{data['method']}/seed{data['seed']}"
         model = paths.model(data["task"], data["method"], data["seed"])
-        checkpoint = sha256_of(model) if model.exists() else (recorded.get(key, {}).get("checkpoint") or {}).get("sha256")
-        out[key] = {"last": data["last"]["normalized_mean"], "best": data["best"]["normalized_mean"], "checkpoint": checkpoint}
+        entry = recorded.get(key, {}).get("checkpoint") or {}
+        out[key] = {"last": data["last"]["normalized_mean"], "best": data["best"]["normalized_mean"],
+                    "checkpoint": sha256_of(model) if model.exists() else entry.get("sha256"),
+                    "weights": weights_digest(model) if model.exists() else entry.get("weights_sha256")}
     return out
 
 
@@ -110,8 +116,8 @@ def compare(frozen: Paths, rerun: Paths) -> dict:
         runs[key] = {
             **{f"{p}_{side}": run[p] for p in ("last", "best") for side, run in (("frozen", old), ("rerun", new))},
             **{f"{p}_difference": new[p] - old[p] for p in ("last", "best")},
-            "checkpoint_equal": None if old["checkpoint"] is None or new["checkpoint"] is None
-            else old["checkpoint"] == new["checkpoint"],
+            "checkpoint_equal": _same(old["checkpoint"], new["checkpoint"]),  # the file
+            "weights_equal": _same(old["weights"], new["weights"]),  # its tensors: the policy itself
         }
     frozen_cells, rerun_cells = _cells(frozen.results / "tables.csv"), _cells(rerun.results / "tables.csv")
     cells = []
@@ -124,6 +130,10 @@ def compare(frozen: Paths, rerun: Paths) -> dict:
                       "low": interval[0], "high": interval[1], "inside": interval[0] - 1e-9 <= value <= interval[1] + 1e-9})
     return {"frozen_root": str(frozen.root), "rerun_root": str(rerun.root), "datasets": datasets, "runs": runs,
             "cells": cells, "verdict": _verdict(datasets, runs, cells)}
+
+
+def _same(old: str | None, new: str | None) -> bool | None:
+    return None if old is None or new is None else old == new
 
 
 def _verdict(datasets: dict, runs: dict, cells: list[dict]) -> str:
@@ -152,15 +162,15 @@ def render(result: dict) -> str:
     lines += [f"| {t} | `{(d['frozen'] or '')[:12]}` | `{(d['rerun'] or '')[:12]}` | {'yes' if d['equal'] else 'no'} |"
               for t, d in result["datasets"].items()]
     lines += ["", "## Runs (normalised score)", "",
-              "| run | last frozen | last rerun | diff | best frozen | best rerun | diff | checkpoint equal |",
-              "|---|---|---|---|---|---|---|---|"]
+              "| run | last frozen | last rerun | diff | best frozen | best rerun | diff | same checkpoint file | same weights |",
+              "|---|---|---|---|---|---|---|---|---|"]
     for key, r in result["runs"].items():
         if r.get("frozen", True) is None:
-            lines.append(f"| {key} | not in the frozen tree | | | | | | |")
+            lines.append(f"| {key} | not in the frozen tree | | | | | | | |")
             continue
         lines.append("| " + " | ".join([key] + [_fmt(r[k]) for k in (
             "last_frozen", "last_rerun", "last_difference", "best_frozen", "best_rerun", "best_difference")]
-            + [{None: "n/a", True: "yes", False: "no"}[r["checkpoint_equal"]]]) + " |")
+            + [YES_NO[r["checkpoint_equal"]], YES_NO[r.get("weights_equal")]]) + " |")
     lines += ["", "## Table cells", "", "| table | task | component | statistic | method | protocol | frozen | rerun | frozen 95% interval | inside |",
               "|---|---|---|---|---|---|---|---|---|---|"]
     lines += ["| " + " | ".join([c[k] for k in CELL_KEYS] + [_fmt(c["frozen"]), _fmt(c["rerun"]),

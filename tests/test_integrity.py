@@ -299,3 +299,26 @@ def _sampler():
              for i in (0, 50)]
     return TrajectorySampler(trajs, compute_normalization(trajs, [-1.0], [1.0]), context_length=1, return_scale=1.0,
                              max_timestep=100)
+
+
+def test_weights_digest_tells_the_same_policy_in_files_that_differ_only_in_metadata(tmp_path):
+    import numpy as np
+
+    from baselines.bc import BC, BCConfig
+    from sdmb.checkpoints import save_checkpoint, weights_digest
+    from sdmb.methods import Dims
+    from sdmb.trajectories import Normalization
+
+    torch.manual_seed(0)
+    dims, config = Dims(state_dim=3, action_dim=2, max_episode_steps=10), BCConfig(hidden_dim=8, n_hidden=1)
+    model = BC(config, dims)
+    norm = Normalization(np.zeros(3, np.float32), np.ones(3, np.float32), -np.ones(2, np.float32), np.ones(2, np.float32))
+    paths = [tmp_path / f"{name}.pt" for name in ("a", "b", "c")]
+    save_checkpoint(paths[0], "bc", model, config, dims, norm, {"dataset": {"curve": [1, 2, 3]}})
+    save_checkpoint(paths[1], "bc", model, config, dims, norm, {"dataset": {"curve": [1, 2]}})  # the record only
+    with torch.no_grad():
+        next(model.parameters()).view(-1)[0] += 1e-6  # one weight, by a hair
+    save_checkpoint(paths[2], "bc", model, config, dims, norm, {"dataset": {"curve": [1, 2, 3]}})
+    files, weights = [file_hash(p) for p in paths], [weights_digest(p) for p in paths]
+    assert files[0] != files[1] and weights[0] == weights[1]
+    assert weights[2] != weights[0]

@@ -148,7 +148,7 @@ def test_a_frozen_tree_without_its_files_compares_by_its_manifests_hashes(smoke_
     result = compare(frozen, rerun)
     assert result["verdict"].startswith("bit-identical"), result["verdict"]
     assert result["datasets"] and all(d["equal"] for d in result["datasets"].values())
-    assert result["runs"] and all(r["checkpoint_equal"] for r in result["runs"].values())
+    assert result["runs"] and all(r["checkpoint_equal"] and r["weights_equal"] for r in result["runs"].values())
 
 
 def test_dvc_repro_smoke_then_up_to_date(tmp_path):

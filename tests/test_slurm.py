@@ -41,6 +41,9 @@ def local_slurm():
     yield
     if not already_up:  # leave a cluster someone else started running
         subprocess.run(["bash", str(ROOT / "tools/slurm-local-down")], check=True)
+        # a slurm.conf with no controller behind it costs every later `snakemake` start ~9 s (tools/slurm-local-down)
+        conf = Path("/etc/slurm/slurm.conf")
+        assert not (conf.exists() and "written by sdmb-bench" in conf.read_text()), f"slurm-local-down left {conf}"
 
 
 def test_smoke_profile_runs_through_slurm(local_slurm, tmp_path):

@@ -51,6 +51,21 @@ def _file_entry(path: Path) -> dict[str, str] | None:
     return {"path": str(path), "sha256": sha256_of(path)} if path.exists() else None
 
 
+def _checkpoint_entry(path: Path) -> dict[str, str | None] | None:
+    """The file's sha256 and its weights' (sdmb.checkpoints.weights_digest; None where it cannot be read)."""
+    from sdmb.checkpoints import weights_digest
+    from sdmb.integrity import CorruptArtifact
+
+    entry = _file_entry(path)
+    if entry is None:
+        return None
+    try:
+        weights = weights_digest(path)
+    except CorruptArtifact:
+        weights = None
+    return {**entry, "weights_sha256": weights}
+
+
 def build_manifest(
     report,
     data_root: str | os.PathLike,
@@ -75,7 +90,7 @@ def build_manifest(
             "note": r.note,
             "metrics": _file_entry(r.metrics_path),
             "energy": _file_entry(r.energy_path),
-            "checkpoint": _file_entry(checkpoint),
+            "checkpoint": _checkpoint_entry(checkpoint),
             "dataset_sha256": (r.metrics.get("dataset") or {}).get("sha256") if r.ok else None,
         }
     return {

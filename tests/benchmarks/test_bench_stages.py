@@ -12,8 +12,10 @@ batch 64 (BC 256), Hopper's dimensions (11, 3), one torch thread (tests/conftest
 from __future__ import annotations
 
 import dataclasses
+import resource
 import shutil
 import subprocess
+import time
 from pathlib import Path
 
 import gymnasium as gym
@@ -193,10 +195,20 @@ def test_bench_dataset_loading(benchmark, small_dataset):
 # ------------------------------------------------------------------------------------ pipeline
 
 
+def children_cpu_time() -> float:
+    """CPU seconds of this process's finished children: the timer for a benchmark that runs a subprocess
+    (the suite's `time.process_time` sees none of a child's work: the baselines before 0003 record 0.0)."""
+    usage = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return usage.ru_utime + usage.ru_stime
+
+
+@pytest.mark.benchmark(timer=children_cpu_time)  # pedantic rounds only: a constant timer never calibrates
 def test_bench_snakemake_dry_run(benchmark, tmp_path):
     """`snakemake -n` of the default profile: parsing, the DAG and the up-to-date checks it repeats on every call.
 
     Run in a copy of the project, because planning writes the settings stamps under results/.
+    Timed by the child's CPU time; `extra_info['wall_s']` has the wall time, which a Slurm client
+    with no controller to answer adds ~9 s to (docs/CLUSTER.md).
     """
     if shutil.which("snakemake") is None:
         pytest.skip("snakemake is not installed")
@@ -204,9 +216,15 @@ def test_bench_snakemake_dry_run(benchmark, tmp_path):
     shutil.copytree(ROOT, project, ignore=shutil.ignore_patterns(".git", ".snakemake", ".benchmarks", "out", "__pycache__"))
     command = ["snakemake", "-n", "--quiet", "--cores", "2"]
 
+    walls = []
+
     def dry_run() -> subprocess.CompletedProcess:
-        return subprocess.run(command, capture_output=True, text=True, cwd=project)
+        started = time.perf_counter()
+        done = subprocess.run(command, capture_output=True, text=True, cwd=project)
+        walls.append(time.perf_counter() - started)
+        return done
 
     benchmark.group = "snakemake -n (default profile)"
     done = benchmark.pedantic(dry_run, rounds=2, iterations=1)
+    benchmark.extra_info["wall_s"] = min(walls)
     assert done.returncode == 0, done.stderr[-2000:]
