@@ -16,6 +16,9 @@ from pathlib import Path
 
 from sdmb.layout import Paths
 
+CPU_NOTE = ("CPU s comes from Snakemake's benchmark, which samples a job's processes every 0.5 s for its first ~15 s, "
+            "then every 30 s: CPU spent after a job's last sample is not counted, so it is a lower bound "
+            "(a 40 s evaluation reads ~15 s); the wall times are exact.")
 RUN_STAGES = ("train", "evaluate", "energy")  # benchmark files inside runs/<task>/<method>/seed<k>/
 
 
@@ -68,6 +71,6 @@ def timings_markdown(paths: Paths) -> str:
         return f"no benchmark files under {paths.results}: run the profile with Snakemake first."
     total = StageTime("**all jobs**", sum(r.jobs for r in rows), sum(r.wall_s for r in rows),
                       max(r.longest_s for r in rows), sum(r.cpu_s for r in rows))
-    lines = ["| stage | jobs | wall s, summed | longest job, s | CPU s |", "|---|---:|---:|---:|---:|"]
+    lines = ["| stage | jobs | wall s, summed | longest job, s | CPU s, at least |", "|---|---:|---:|---:|---:|"]
     lines += [f"| {r.stage} | {r.jobs} | {r.wall_s:.0f} | {r.longest_s:.0f} | {r.cpu_s:.0f} |" for r in [*rows, total]]
-    return "\n".join(lines)
+    return "\n".join(lines + ["", CPU_NOTE])
