@@ -77,10 +77,11 @@ def test_smoke_command_builds_the_smoke_tables_in_its_own_tree(smoke_clone):
 
 def test_timings_sum_every_expensive_job_per_stage(smoke_clone):
     out = _run([sys.executable, "-m", "sdmb.cli", "--profile", "smoke", "timings"], smoke_clone).stdout
-    rows = {line.split("|")[1].strip(): int(line.split("|")[2]) for line in out.splitlines()[2:]}
+    rows = {line.split("|")[1].strip(): int(line.split("|")[2]) for line in out.splitlines()[2:] if line.startswith("|")}
     methods = ("bc", "dt", "pssa", "sdmb", "sdmb-noentropy")
     assert rows == {"behaviour": 1, "dataset": 1, **{f"train ({m})": 1 for m in methods}, "evaluate": 5, "energy": 4,
                     "**all jobs**": 16}
+    assert "lower bound" in out.splitlines()[-1]  # the CPU column's caveat follows the table
 
 
 def test_smoke_command_leaves_every_committed_file_untouched(smoke_clone):
