@@ -170,7 +170,7 @@ def render(result: dict) -> str:
             continue
         lines.append("| " + " | ".join([key] + [_fmt(r[k]) for k in (
             "last_frozen", "last_rerun", "last_difference", "best_frozen", "best_rerun", "best_difference")]
-            + [YES_NO[r["checkpoint_equal"]], YES_NO[r.get("weights_equal")]]) + " |")
+            + [YES_NO[r["checkpoint_equal"]], YES_NO[r["weights_equal"]]]) + " |")
     lines += ["", "## Table cells", "", "| table | task | component | statistic | method | protocol | frozen | rerun | frozen 95% interval | inside |",
               "|---|---|---|---|---|---|---|---|---|---|"]
     lines += ["| " + " | ".join([c[k] for k in CELL_KEYS] + [_fmt(c["frozen"]), _fmt(c["rerun"]),
