@@ -26,6 +26,9 @@ Where this departs from the reference (mathematics unchanged unless said):
   from real tokens only, so padded slots can never reach a real token; it gathers and scatters
   rows in every norm: +17% (fp32) to +23% (bf16) per training step, for ~1-5% of tokens.
 - The reference builds `embed_timestep` but never adds it; `timestep_embedding` (default off) adds it.
+- `train_neurons` (default off: DSFormer's released LIF has the constants decay 0.25, threshold 0.5)
+  trains each LIF layer's decay and threshold with the weights, as the SDMB paper's Algorithm 1
+  does (sdmb.spiking.LIF); it starts from the constants, so step 0 is the same model.
 
 Speed (same function as the straightforward port, checked in tests/benchmarks): LIF is one
 autograd Function with fused kernels (sdmb/spiking.py); norms act on the last dim (no permute
@@ -59,12 +62,13 @@ class PSSAConfig:
     lif_decay: float = 0.25
     lif_threshold: float = 0.5
     surrogate_width: float = 0.5  # rectangular surrogate on |u - threshold| < width, height 1/(2 width)
+    train_neurons: bool = False  # Algorithm 1: each LIF layer's decay and threshold trained from the values above
     timestep_embedding: bool = False  # the reference builds it but never adds it
     bn_real_tokens_only: bool = False  # True: BN statistics skip padded slots (the reference counts them)
 
 
 def make_lif(config: PSSAConfig) -> LIF:
-    return LIF(config.lif_decay, config.lif_threshold, config.surrogate_width)
+    return LIF(config.lif_decay, config.lif_threshold, config.surrogate_width, trainable=config.train_neurons)
 
 
 class Masks:

@@ -1,6 +1,7 @@
 """Spiking layers shared by PSSA and SDMB: the LIF neuron, PTNorm, and spike recording.
 
-    LIF                  multi-step leaky integrate-and-fire neuron (paper eqs. 1-3), inputs [T, ...]
+    LIF                  multi-step leaky integrate-and-fire neuron (paper eqs. 1-3), inputs [T, ...];
+                         optionally with Algorithm 1's trained decay and threshold
     capture_spikes       context manager: the (differentiable) spikes of chosen LIF layers
     FiringRateRecorder   context manager: spike counts per LIF layer and time step (eq. 7), no gradients
     PTNorm               LayerNorm -> BatchNorm blend of DSFormer ("PTBN"), scheduled by training progress
@@ -12,6 +13,7 @@ counter (`sdmb/energy.py`) find them with `model.named_modules()`.
 from __future__ import annotations
 
 import contextlib
+import math
 from typing import Iterator
 
 import torch
@@ -55,19 +57,28 @@ class _LIFFunction(torch.autograd.Function):
     differ only within float rounding of the interval's ends). As in DSFormer's LIFNode the reset
     uses the detached spike: the gradient flows through the leak decay * (1 - s[t-1]), not
     through the reset decision.
+
+    `decay` and `threshold` are numbers (DSFormer's constants) or 0-dim tensors that require a
+    gradient (Algorithm 1's trained neuron parameters, `LIF(trainable=True)`); the forward pass is
+    the same kernels with the same scalar either way, so a trained neuron at its initial values
+    spikes exactly as the constant one.
     """
 
     @staticmethod
-    def forward(ctx, x, decay: float, threshold: float, width: float):
-        u, s = lif_forward(x, decay, threshold)
+    def forward(ctx, x, decay, threshold, width: float):
+        decay_value, threshold_value = float(decay), float(threshold)
+        u, s = lif_forward(x, decay_value, threshold_value)
         ctx.save_for_backward(u)
-        ctx.constants = (decay, threshold, width)
+        ctx.constants = (decay_value, threshold_value, width)
         return s
 
     @staticmethod
     def backward(ctx, grad_s):
         (u,) = ctx.saved_tensors
         decay, threshold, width = ctx.constants
+        wants_decay, wants_threshold = ctx.needs_input_grad[1], ctx.needs_input_grad[2]
+        grad_decay = u.new_zeros((), dtype=torch.float64) if wants_decay else None
+        grad_threshold = u.new_zeros((), dtype=torch.float64) if wants_threshold else None
         # hardtanh_backward(g, u, lo, hi) = g where lo < u < hi, else 0: one fused pass per mask
         window = torch.ops.aten.hardtanh_backward
         below = _next_up(threshold, u.dtype)  # u < below  <=>  u <= threshold  <=>  s = 0
@@ -79,10 +90,14 @@ class _LIFFunction(torch.autograd.Function):
             window(grad_s[t], u[t], threshold - width, threshold + width, grad_input=grad_x[t])
             if width != 0.5:
                 grad_x[t].mul_(0.5 / width)
+            if wants_threshold:  # ds[t]/d threshold = -surrogate(u[t])
+                grad_threshold -= grad_x[t].sum(dtype=torch.float64)
             if t < u.shape[0] - 1:
                 window(grad_x[t + 1], u[t], float("-inf"), below, grad_input=carry)
+                if wants_decay:  # du[t+1]/d decay = u[t] * (1 - s[t])
+                    grad_decay += torch.sum(carry * u[t], dtype=torch.float64)
                 grad_x[t].add_(carry, alpha=decay)
-        return grad_x, None, None, None
+        return grad_x, grad_decay, grad_threshold, None
 
 
 class LIF(nn.Module):
@@ -95,23 +110,58 @@ class LIF(nn.Module):
     i.e. u[t] = decay * u[t-1] * (1 - s[t-1]) + x[t]. Defaults are DSFormer's (`LIFNode`:
     decay 0.25, threshold 0.5, surrogate width 0.5). Returns spikes [T, ...] in x's dtype.
 
+    `trainable=True` is Algorithm 1 (appendix A.4): the layer's decay and threshold are trained
+    with the weights (lambda_h <- lambda_h - r dL/dlambda_h, the same for the threshold beta_h),
+    as parameters that cannot leave their valid range and start exactly at the constants given:
+    decay = sigmoid(logit(decay) + decay_raw) in (0, 1), threshold = threshold * exp(threshold_raw)
+    > 0, both raws initialised to 0 (so no random draw, and the same spikes at step 0). Off, the
+    layer has no parameters and its state dict is empty, as DSFormer's.
+
     Hooks: `capture_spikes` and `FiringRateRecorder` read the output with forward hooks, as
     does the energy counter; nothing is stored on the module itself.
     """
 
-    def __init__(self, decay: float = 0.25, threshold: float = 0.5, surrogate_width: float = 0.5):
+    def __init__(self, decay: float = 0.25, threshold: float = 0.5, surrogate_width: float = 0.5,
+                 trainable: bool = False):
         super().__init__()
-        self.decay = decay
-        self.threshold = threshold
+        self.initial_decay, self.initial_threshold = decay, threshold
         self.surrogate_width = surrogate_width
+        self.trainable = trainable
+        if trainable:
+            self.decay_raw = nn.Parameter(torch.zeros(()))
+            self.threshold_raw = nn.Parameter(torch.zeros(()))
+
+    def _parameters_now(self) -> tuple[torch.Tensor | float, torch.Tensor | float]:
+        """(decay, threshold): the constants, or float64 0-dim tensors of the trained parameters."""
+        if not self.trainable:
+            return self.initial_decay, self.initial_threshold
+        logit = math.log(self.initial_decay / (1.0 - self.initial_decay))
+        decay = torch.sigmoid(self.decay_raw.double() + logit)
+        return decay, self.initial_threshold * torch.exp(self.threshold_raw.double())
+
+    @property
+    def decay(self) -> float:
+        return float(self._parameters_now()[0])
+
+    @property
+    def threshold(self) -> float:
+        return float(self._parameters_now()[1])
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:  # [T, ...] -> [T, ...]
-        if torch.is_grad_enabled() and x.requires_grad:
-            return _LIFFunction.apply(x, self.decay, self.threshold, self.surrogate_width)
-        return lif_forward(x, self.decay, self.threshold)[1]
+        decay, threshold = self._parameters_now()
+        if torch.is_grad_enabled() and (x.requires_grad or self.trainable):
+            return _LIFFunction.apply(x, decay, threshold, self.surrogate_width)
+        return lif_forward(x, float(decay), float(threshold))[1]
 
     def extra_repr(self) -> str:
-        return f"decay={self.decay}, threshold={self.threshold}, surrogate_width={self.surrogate_width}"
+        trained = ", trainable" if self.trainable else ""
+        return f"decay={self.decay:.6g}, threshold={self.threshold:.6g}, surrogate_width={self.surrogate_width}{trained}"
+
+
+def neuron_parameters(model: nn.Module) -> dict[str, dict[str, float]]:
+    """Each trainable LIF layer's decay and threshold now (a run records them: Algorithm 1's output)."""
+    return {name: {"decay": m.decay, "threshold": m.threshold}
+            for name, m in lif_layers(model).items() if m.trainable}
 
 
 def lif_layers(model: nn.Module, names: list[str] | None = None) -> dict[str, LIF]:

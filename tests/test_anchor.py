@@ -72,3 +72,45 @@ def test_the_reward_head_leaves_the_runs_random_stream_where_pssa_leaves_it():
     seed_everything(5)
     SDMB(SDMBConfig(**SMALL), DIMS)
     assert torch.equal(after_pssa, torch.get_rng_state())
+
+
+# ------------------------------------------------- Algorithm 1's trained neuron parameters (train_neurons)
+NEURONS = dict(train_neurons=True)
+
+
+def test_the_anchor_holds_with_trained_neuron_parameters_in_both(tmp_path):
+    pssa, _ = _trained(lambda: PSSA(PSSAConfig(**SMALL, **NEURONS), DIMS), 3, tmp_path, "pssa")
+    sdmb, _ = _trained(lambda: SDMB(SDMBConfig(**SMALL, **NEURONS, **ZERO), DIMS), 3, tmp_path, "sdmb")
+    backbone = {k: v for k, v in sdmb.state_dict().items() if not k.startswith("reward_head.")}
+    assert backbone.keys() == pssa.state_dict().keys()
+    for key, value in pssa.state_dict().items():
+        assert torch.equal(value, backbone[key]), key
+
+
+def test_trained_neuron_parameters_move_in_training_and_are_recorded(tmp_path):
+    from sdmb.spiking import neuron_parameters
+
+    model, _ = _trained(lambda: SDMB(SDMBConfig(**SMALL, **NEURONS), DIMS), 3, tmp_path, "sdmb")
+    recorded = neuron_parameters(model)
+    assert set(recorded) == {n for n, m in model.named_modules() if type(m).__name__ == "LIF"}
+    moved = [name for name, p in recorded.items() if (p["decay"], p["threshold"]) != (0.25, 0.5)]
+    assert len(moved) == len(recorded), f"unmoved: {set(recorded) - set(moved)}"
+    assert all(0 < p["decay"] < 1 and p["threshold"] > 0 for p in recorded.values())
+
+
+def test_with_the_neuron_parameters_held_the_option_trains_todays_weights(tmp_path):
+    """Trained neurons whose parameters get no update are exactly today's constant neurons, step for step."""
+
+    def held():
+        model = PSSA(PSSAConfig(**SMALL, **NEURONS), DIMS)
+        for name, parameter in model.named_parameters():
+            if name.endswith(("decay_raw", "threshold_raw")):
+                parameter.requires_grad_(False)
+        return model
+
+    today, _ = _trained(lambda: PSSA(PSSAConfig(**SMALL), DIMS), 3, tmp_path, "today")
+    option, _ = _trained(held, 3, tmp_path, "held")
+    weights = {k: v for k, v in option.state_dict().items() if not k.endswith(("decay_raw", "threshold_raw"))}
+    assert weights.keys() == today.state_dict().keys()
+    for key, value in today.state_dict().items():
+        assert torch.equal(value, weights[key]), key

@@ -241,3 +241,65 @@ def test_ptnorm_rows_take_batch_statistics_from_real_tokens_only():
     x2 = x.clone()
     x2.reshape(-1, 5)[torch.arange(4)] = 1e3  # padding changes nothing real
     torch.testing.assert_close(norm(x2, rows).reshape(-1, 5)[rows], expected)
+
+
+# ------------------------------------------------------------ Algorithm 1's trained neuron parameters
+
+
+class _Spike(torch.autograd.Function):
+    """Heaviside of v = u - threshold, rectangular surrogate of half-width 0.5: the reference below."""
+
+    @staticmethod
+    def forward(ctx, v):
+        ctx.save_for_backward(v)
+        return (v > 0).to(v.dtype)
+
+    @staticmethod
+    def backward(ctx, g):
+        (v,) = ctx.saved_tensors
+        return g * (v.abs() < 0.5).to(g.dtype)
+
+
+def test_trained_neuron_gradients_match_autograd_through_the_equations():
+    """d/d decay and d/d threshold of eqs. 1-3, step by step with autograd, against LIF(trainable=True)."""
+    torch.manual_seed(0)
+    x = torch.randn(4, 3, 5, 17, dtype=torch.float64, requires_grad=True)
+    weights = torch.randn(4, 3, 5, 17, dtype=torch.float64)
+    lif = LIF(trainable=True).double()
+    with torch.no_grad():
+        lif.decay_raw.fill_(0.3)
+        lif.threshold_raw.fill_(-0.2)
+    ours = lif(x)
+    grads = torch.autograd.grad((ours * weights).sum(), [x, lif.decay_raw, lif.threshold_raw])
+
+    decay_raw, threshold_raw = (p.detach().clone().requires_grad_() for p in (lif.decay_raw, lif.threshold_raw))
+    decay = torch.sigmoid(decay_raw + torch.logit(torch.tensor(0.25, dtype=torch.float64)))
+    threshold = 0.5 * torch.exp(threshold_raw)
+    mem = x[0]
+    spikes = [_Spike.apply(mem - threshold)]
+    for t in range(1, x.shape[0]):
+        mem = decay * mem * (1 - spikes[-1].detach()) + x[t]
+        spikes.append(_Spike.apply(mem - threshold))
+    reference = torch.stack(spikes)
+    expected = torch.autograd.grad((reference * weights).sum(), [x, decay_raw, threshold_raw])
+
+    assert torch.equal(ours, reference)
+    for got, want in zip(grads, expected):
+        torch.testing.assert_close(got, want, rtol=1e-9, atol=1e-9)
+    assert grads[1].abs() > 0 and grads[2].abs() > 0  # both neuron parameters get a gradient
+    assert lif.decay == pytest.approx(float(decay)) and lif.threshold == pytest.approx(float(threshold))
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16])
+def test_trained_neurons_start_exactly_at_the_constants(dtype):
+    torch.manual_seed(1)
+    x = torch.randn(4, 6, 32).to(dtype).requires_grad_()
+    fixed, trained = LIF(), LIF(trainable=True)
+    assert (trained.decay, trained.threshold) == (0.25, 0.5)
+    s_fixed, s_trained = fixed(x), trained(x)
+    assert torch.equal(s_fixed, s_trained)
+    weights = torch.randn_like(s_fixed)
+    (g_fixed,) = torch.autograd.grad((s_fixed * weights).sum(), x)
+    (g_trained,) = torch.autograd.grad((s_trained * weights).sum(), x)
+    assert torch.equal(g_fixed, g_trained)
+    assert dict(fixed.named_parameters()) == {}  # off: no parameters, the state dict of today's models
