@@ -8,7 +8,10 @@ probability vector and
     S_alpha(A, B) = S_alpha(A o B / tr(A o B))                          (joint: Hadamard product)
     I_alpha(A; B) = S_alpha(A) + S_alpha(B) - S_alpha(A, B)
 
-in bits. This is how SDMB measures I_alpha([S_t, A_t]; Z_t) and H(Z_t) (paper eqs. 8-11).
+in bits. This is how SDMB measures I_alpha([S_t, A_t]; Z_t) and H(Z_t) (the terms of paper eqs. 6,
+9 and 11). It is a departure from the paper's eq. 8, which writes a density-ratio form
+(1/(alpha-1)) log E[(p(r|s,a)/p(r))^alpha] and names no estimator: the Gram-matrix functional
+needs no density model of the firing rates (docs/SDMB.md, "Where the paper is ambiguous").
 
 Two facts a caller must keep in mind:
 - The estimate depends on the batch size n: 0 <= S_alpha <= log2 n. Values are comparable only
