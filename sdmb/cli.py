@@ -16,7 +16,8 @@ from sdmb.errors import UserError
 def _parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="sdmb", description="SDMB reproducibility harness: one subcommand per pipeline stage.")
     parser.add_argument("--params", default="params.yaml", help="the configuration file (default: params.yaml)")
-    parser.add_argument("--profile", default=None, help="smoke, quick or paper (default: params.yaml's 'profile')")
+    parser.add_argument("--profile", default=None,
+                        help="any profile of the params file, e.g. smoke, quick, paper (default: its 'profile'; `sdmb plan` with a wrong name lists them all)")
     parser.add_argument("--root", default=None,
                         help="the profile's artifact tree (default: the repository root for the frozen profile, else out/<profile>)")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")

@@ -27,7 +27,7 @@ from typing import Any, Union
 
 import yaml
 
-from sdmb.errors import UserError
+from sdmb.errors import UserError, unknown
 from sdmb.variants import parse as parse_variant
 
 DEFAULT_PARAMS = Path("params.yaml")
@@ -76,7 +76,7 @@ def get_profile(params: dict, name: str | None = None) -> Profile:
     name = name or params["profile"]
     profiles = params["profiles"]
     if name not in profiles:
-        raise UserError(f"unknown profile '{name}': choose one of {', '.join(profiles)} (params.yaml 'profiles').")
+        raise unknown("profile", name, profiles, " (params.yaml 'profiles')")
     raw = resolve_profile(profiles, name)
     methods = list(raw["methods"]) + _swept_methods(params, name, raw)
     if len(set(methods)) != len(methods):

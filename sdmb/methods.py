@@ -25,7 +25,7 @@ from typing import Any, Callable, ClassVar
 import torch
 from torch import nn
 
-from sdmb.errors import UserError
+from sdmb.errors import UserError, unknown
 
 
 @dataclass(frozen=True)
@@ -221,8 +221,8 @@ def get_method(name: str) -> MethodSpec:
         return _PLUGINS[name]
     if name in plugins:
         return _load_plugin(name)
-    raise UserError(f"unknown method '{name}': choose one of {', '.join(available_methods())}, "
-                    f"or install the package that provides it (entry-point group '{ENTRY_POINT_GROUP}').")
+    raise unknown("method", name, available_methods(),
+                  f", or install the package that provides it (entry-point group '{ENTRY_POINT_GROUP}')")
 
 
 def method_origin(name: str) -> str:

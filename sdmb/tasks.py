@@ -10,7 +10,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field, replace
 
-from sdmb.errors import UserError
+from sdmb.errors import UserError, unknown
 
 # D4RL reference returns (d4rl/infos.py): (random policy, expert policy).
 D4RL_REFERENCE = {
@@ -191,8 +191,7 @@ def get_task(name: str) -> Task:
     if "+" in name:
         return _noisy(name)
     if name not in TASKS:
-        raise UserError(f"unknown task '{name}': choose one of {', '.join(TASKS)}, "
-                        "optionally with noise parts (e.g. hopper-medium+obs0.1).")
+        raise unknown("task", name, TASKS, ", optionally with noise parts (e.g. hopper-medium+obs0.1)")
     return TASKS[name]
 
 

@@ -23,7 +23,17 @@ def _assert_one_sentence_error(result, *fragments):
 
 
 def test_unknown_task():
-    _assert_one_sentence_error(sdmb("--profile", "smoke", "train", "hopper-mediun", "bc", "0"), "unknown task 'hopper-mediun'", "hopper-medium")
+    _assert_one_sentence_error(sdmb("--profile", "smoke", "train", "hopper-mediun", "bc", "0"),
+                               "unknown task 'hopper-mediun' (did you mean 'hopper-medium'?)")
+
+
+def test_a_name_close_to_none_suggests_nothing():
+    _assert_one_sentence_error(sdmb("--profile", "smoke", "train", "pendulum-medium", "xyzzy", "0"), "unknown method 'xyzzy': choose")
+
+
+def test_a_mistyped_method_and_profile_name_their_closest_match():
+    _assert_one_sentence_error(sdmb("--profile", "smoke", "train", "pendulum-medium", "pssaa", "0"), "(did you mean 'pssa'?)")
+    _assert_one_sentence_error(sdmb("--profile", "smok", "plan"), "unknown profile 'smok' (did you mean 'smoke'?)")
 
 
 def test_unknown_method():
