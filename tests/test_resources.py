@@ -68,12 +68,16 @@ def test_gpu_check_runs_its_cpu_subset_without_cuda():
     result = subprocess.run([sys.executable, str(ROOT / "tools/gpu-check"), "--profile", "smoke", "--steps", "4",
                              "--cpu-steps", "4", "--threads", "1", "--methods", "bc", "dt"],
                             capture_output=True, text=True, cwd=ROOT)
-    assert result.returncode == 0, result.stderr[-2000:]
     assert "ms/step" in result.stdout
     import torch
 
-    if not torch.cuda.is_available():
+    if torch.cuda.is_available():
+        assert result.returncode == 0, result.stderr[-2000:]
+    else:  # nothing failed, but nothing was compared: the status and the last line say so
+        assert result.returncode == 3, result.stderr[-2000:]
         assert "no CUDA device" in result.stdout
+        assert "skipped the forward and training agreement checks of bc, dt" in result.stdout.splitlines()[-1]
+        assert "all checks passed" not in result.stdout
 
 
 def test_gpu_check_agreement_path_runs_against_the_cpu():
