@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import contextlib
+import errno
 import hashlib
 import json
 import os
@@ -11,16 +12,22 @@ import tempfile
 from pathlib import Path
 from typing import Any, Iterator
 
+from sdmb.errors import UserError
+
+UNWRITABLE = (errno.EACCES, errno.EPERM, errno.EROFS)
+
 
 @contextlib.contextmanager
 def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
     """Yield a temporary path beside `path`; rename it into place only if the block succeeds.
 
     Works for files and for folders (the block creates whichever it wants at the yielded path).
+    A folder that cannot be written (read-only, not the user's) is a UserError naming it.
     """
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent))
+    with _writable(path):
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent))
     target = tmp / path.name
     try:
         yield target
@@ -41,8 +48,29 @@ def write_text(path: str | os.PathLike, text: str) -> None:
         tmp.write_text(text)
 
 
+@contextlib.contextmanager
+def _writable(path: Path) -> Iterator[None]:
+    try:
+        yield
+    except OSError as error:
+        if error.errno not in UNWRITABLE:
+            raise
+        folder = error.filename or path.parent
+        raise UserError(f"cannot write {path}: the folder {folder} is not writable ({error.strerror}); "
+                        "make it writable or pass another --root.") from None
+
+
 def read_json(path: str | os.PathLike) -> Any:
-    return json.loads(Path(path).read_text())
+    """The JSON in `path`; a file that is not JSON (truncated, edited by hand) is a UserError naming it."""
+    path = Path(path)
+    try:
+        return json.loads(path.read_text())
+    except UnicodeDecodeError:
+        reason = "it is not UTF-8 text"
+    except json.JSONDecodeError as error:
+        reason = f"{error.msg} at line {error.lineno}, column {error.colno}"
+    raise UserError(f"{path} is not valid JSON ({reason}): restore it (`dvc pull`, or `git checkout` if "
+                    "git tracks it) or remake it with the command that wrote it.")
 
 
 def _jsonable(value: Any) -> Any:
