@@ -33,6 +33,13 @@ class DTConfig:
     activation: str = "relu"  # the reference's --activation_function default (GPT-2's own is gelu)
     pad_attention_bias: float = -1e4  # added to scores of padded keys, as HF GPT-2's attention_mask
 
+    def __post_init__(self) -> None:  # combinations params.yaml's per-key checks cannot see
+        if self.embed_dim % self.n_head:
+            raise ValueError(f"embed_dim ({self.embed_dim}) must be a multiple of n_head ({self.n_head}): "
+                             "each head takes an equal share of it")
+        if not 0 <= self.dropout < 1:
+            raise ValueError(f"dropout must be in [0, 1), not {self.dropout}")
+
 
 ACTIVATIONS = {"relu": nn.ReLU, "gelu": nn.GELU, "tanh": nn.Tanh}
 

@@ -36,6 +36,7 @@ positional attention is one batched [K, K] @ [K, D] matmul. Under the trainer's 
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 
@@ -140,6 +141,20 @@ class SpikingBlock(nn.Module):
     def forward(self, x: torch.Tensor, masks: Masks) -> torch.Tensor:
         x = x + self.attn(x, masks)
         return x + self.mlp(x, masks)
+
+
+def lif_layer_names(n_layer: int) -> list[str]:
+    """The path of every LIF layer of a PSSA model with `n_layer` blocks (what SDMB's bottleneck_layer may name)."""
+    return [f"blocks.{i}.{name}" for i in range(n_layer) for name in _block_lif_names()]
+
+
+@functools.cache
+def _block_lif_names() -> tuple[str, ...]:
+    """One block's LIF layers, read from a block built once at the smallest width (the names do not
+    depend on any setting) and outside the random streams, so a config check draws nothing a run would."""
+    with torch.random.fork_rng(devices=[]):
+        block = SpikingBlock(PSSAConfig(embed_dim=1, context_length=1))
+    return tuple(name for name, module in block.named_modules() if isinstance(module, LIF))
 
 
 class PSSA(PolicyModel):

@@ -24,11 +24,11 @@ import torch
 from torch import nn
 
 from baselines.dt import eval_mode
-from baselines.pssa import PSSA, PSSAConfig
+from baselines.pssa import PSSA, PSSAConfig, lif_layer_names
 from sdmb.errors import UserError
 from sdmb.information import gram_matrix, joint_renyi_entropy, renyi_entropy, scaled_width
 from sdmb.methods import Batch, Dims, MethodSpec, register
-from sdmb.spiking import capture_spikes, lif_layers
+from sdmb.spiking import capture_spikes
 
 REWARD_TARGETS = ("return_to_go", "reward")
 REWARD_HEAD_SEED_OFFSET = 7919  # the reward head's (and token draw's) stream: the run's seed + this
@@ -56,6 +56,10 @@ class SDMBConfig(PSSAConfig):
             raise UserError(f"SDMB's reward_target must be one of {', '.join(REWARD_TARGETS)}, got '{self.reward_target}'.")
         if self.bottleneck_tokens is not None and self.bottleneck_tokens < 2:
             raise UserError(f"SDMB's bottleneck_tokens must be null or >= 2, got {self.bottleneck_tokens}.")
+        layers = lif_layer_names(self.n_layer)
+        if resolve_layer(self.bottleneck_layer, self.n_layer) not in layers:
+            raise UserError(f"SDMB's bottleneck_layer '{self.bottleneck_layer}' is not a LIF layer of a {self.n_layer}-block "
+                            f"model: name one of {', '.join(layers)} (or blocks.{{last}}.<layer>).")
 
 
 @dataclass
@@ -111,11 +115,7 @@ class SDMB(PSSA):
 
     def __init__(self, config: SDMBConfig, dims: Dims):
         super().__init__(config, dims)  # the backbone first, from the run's RNG exactly as PSSA draws it
-        self.bottleneck_layer = resolve_layer(config.bottleneck_layer, config.n_layer)
-        try:
-            lif_layers(self, [self.bottleneck_layer])
-        except KeyError as error:
-            raise UserError(f"SDMB's bottleneck_layer: {error.args[0]}.") from None
+        self.bottleneck_layer = resolve_layer(config.bottleneck_layer, config.n_layer)  # one it has: SDMBConfig checks
         width = self._bottleneck_width(dims)
         # The training-only head draws from its own stream, so the RNG that samples batches (and every
         # later draw) is where PSSA's is: SDMB with beta = reward_weight = lam = 0 trains as PSSA.

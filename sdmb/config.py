@@ -38,8 +38,12 @@ def load_params(path: str | Path = DEFAULT_PARAMS) -> dict:
     path = Path(path)
     if not path.exists():
         raise UserError(f"{path} not found: run sdmb from the repository root or pass --params PATH.")
+    if not path.is_file():
+        raise UserError(f"{path} is not a file: pass --params the path of a params.yaml.")
     try:
         params = yaml.safe_load(path.read_text())
+    except UnicodeDecodeError:
+        raise UserError(f"{path} is not a text file (not UTF-8): pass --params the path of a params.yaml.") from None
     except yaml.YAMLError as error:
         line = getattr(getattr(error, "problem_mark", None), "line", None)
         where = f" near line {line + 1}" if line is not None else ""
@@ -171,6 +175,22 @@ def run_settings(params: dict, profile: Profile, method: str) -> dict:
     return settings
 
 
+def training_settings(params: dict, profile: Profile, method: str) -> dict:
+    """What a method's checkpoint depends on: its run settings less the final evaluation's, plus the
+    evaluation settings that training's own evaluation points use.
+
+    Snakemake's train stamp holds these (sdmb/freshness.py) and a checkpoint records their digest
+    (sdmb/identity.py), so a checkpoint made under other settings is retrained, not evaluated.
+    """
+    settings = run_settings(params, profile, method)
+    training = {k: v for k, v in settings.items() if k != "evaluation"}
+    if settings["evaluation"].get("obs_noise"):  # the training-time evaluation points see it too (sdmb/noise.py)
+        training["evaluation_obs_noise"] = settings["evaluation"]["obs_noise"]
+    if "max_episode_steps" in settings["evaluation"]:  # training's own evaluations use the cap too
+        training["eval_max_episode_steps"] = settings["evaluation"]["max_episode_steps"]
+    return training
+
+
 def settings_digest(settings: Any) -> str:
     """A short hash of resolved settings: Snakemake reruns a job when it changes."""
     return hashlib.sha256(json.dumps(settings, sort_keys=True).encode()).hexdigest()[:16]
@@ -212,6 +232,10 @@ class EvaluationSettings:
     seed: int = 10_000
     obs_noise: float = 0.0  # observation noise at evaluation, times each dimension's dataset std (sdmb/noise.py)
     max_episode_steps: int | None = None  # a cap on evaluation episodes (miniature profiles only)
+
+    def __post_init__(self) -> None:
+        if self.max_episode_steps is not None and self.max_episode_steps < 1:
+            raise ValueError(f"max_episode_steps must be a positive integer or null, not {self.max_episode_steps}")
 
 
 @dataclass(frozen=True)
@@ -284,6 +308,8 @@ def _check_profile(params: dict, name: str, raw: Any, train_config: type, genera
             raise UserError(f"{where}.methods[{i}]: '{method}' has no entry under 'methods': add its hyperparameters.")
     for i, seed in enumerate(raw["seeds"]):
         _check_value(seed, int, f"{where}.seeds[{i}]", non_negative=True)
+    for key in ("tasks", "seeds"):
+        _no_repeats(raw[key], f"{where}.{key}")
     for i, source in enumerate(raw.get("dataset_sources", [])):
         if source not in SOURCES:
             raise UserError(f"{where}.dataset_sources[{i}]: expected one of {', '.join(SOURCES)}, got {source!r}.")
@@ -432,6 +458,13 @@ def _known_keys(values: dict, allowed, where: str) -> None:
     if unknown:
         path = f"{where}.{unknown[0]}" if where else str(unknown[0])
         raise UserError(f"{path}: unknown key (allowed here: {', '.join(sorted(allowed))}); remove it or fix its spelling.")
+
+
+def _no_repeats(values: list, where: str) -> None:
+    """A task or seed listed twice would run twice and count twice in every table."""
+    repeated = [v for i, v in enumerate(values) if v in values[:i]]
+    if repeated:
+        raise UserError(f"{where}: {repeated[0]!r} is listed twice; list each once.")
 
 
 def _mapping(value: Any, where: str) -> dict:

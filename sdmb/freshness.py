@@ -23,7 +23,7 @@ import os
 from dataclasses import dataclass
 from pathlib import Path
 
-from sdmb.config import Profile, generation_settings, run_settings
+from sdmb.config import Profile, generation_settings, run_settings, training_settings
 from sdmb.io import read_json, sha256_of, write_json, write_text
 from sdmb.layout import Paths
 from sdmb.tasks import get_task
@@ -46,12 +46,7 @@ def stamp_contents(params: dict, profile: Profile, plan: dict) -> dict[str, dict
                                   "dataset_sources": list(profile.dataset_sources)}
               for d in sorted({get_task(t).domain for t in plan["tasks"]})}
     for method in profile.methods:
-        settings = run_settings(params, profile, method)
-        stamps[f"train-{method}"] = {k: v for k, v in settings.items() if k != "evaluation"}
-        if settings["evaluation"].get("obs_noise"):  # the training-time evaluation points see it too (sdmb/noise.py)
-            stamps[f"train-{method}"]["evaluation_obs_noise"] = settings["evaluation"]["obs_noise"]
-        if "max_episode_steps" in settings["evaluation"]:  # training's own evaluations use the cap too
-            stamps[f"train-{method}"]["eval_max_episode_steps"] = settings["evaluation"]["max_episode_steps"]
+        stamps[f"train-{method}"] = training_settings(params, profile, method)
     stamps["evaluation"] = run_settings(params, profile, profile.methods[0])["evaluation"]
     stamps["energy"] = params.get("energy", {})
     stamps["report"] = {k: profile.raw.get(k) for k in ("bootstrap_reps",)}
