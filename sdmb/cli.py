@@ -13,8 +13,26 @@ from pathlib import Path
 from sdmb.errors import UserError
 
 
+class _Parser(argparse.ArgumentParser):
+    """argparse's own faults (a bad seed, a missing argument) end as every other does: one sentence, exit 2."""
+
+    def error(self, message: str):
+        raise UserError(f"{self.prog}: {message}; see `{self.prog} --help`.")
+
+
+def _seed(text: str) -> int:
+    """A training seed: a non-negative integer (numpy, torch and the environments refuse negative ones)."""
+    try:
+        seed = int(text)
+    except ValueError:
+        seed = -1
+    if seed < 0:
+        raise argparse.ArgumentTypeError(f"the seed must be a non-negative integer, not {text!r}")
+    return seed
+
+
 def _parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="sdmb", description="SDMB reproducibility harness: one subcommand per pipeline stage.")
+    parser = _Parser(prog="sdmb", description="SDMB reproducibility harness: one subcommand per pipeline stage.")
     parser.add_argument("--params", default="params.yaml", help="the configuration file (default: params.yaml)")
     parser.add_argument("--profile", default=None, help="smoke, quick or paper (default: params.yaml's 'profile')")
     parser.add_argument("--root", default=None,
@@ -24,7 +42,7 @@ def _parser() -> argparse.ArgumentParser:
     def add(name: str, help: str, *positionals: str) -> argparse.ArgumentParser:
         command = sub.add_parser(name, help=help, description=help)
         for positional in positionals:
-            command.add_argument(positional, type=int if positional == "seed" else str)
+            command.add_argument(positional, type=_seed if positional == "seed" else str)
         return command
 
     add("tasks", "list the registered tasks")
