@@ -434,15 +434,18 @@ def collect_contexts(
     device: torch.device | str = "cpu",
     max_steps: int = 200,
     max_episode_steps: int | None = None,
+    run: str = "the policy",
 ) -> list[Context]:
     """The context windows `model.act` is given during an evaluation rollout (sdmb.evaluation).
 
     One rollout of `episodes` episodes at one target return; up to `max_steps` of its policy
     calls (each a batch of the live episodes' windows) are kept, sampled uniformly; episodes end
     at `max_episode_steps` when given (the profile's evaluation cap). Feed the
-    result to `measure_energy`: firing rates are then those of evaluation, not assumed.
+    result to `measure_energy`: firing rates are then those of evaluation, not assumed; `run` names
+    the policy if its rollout turns non-finite.
     """
     with recording_act(model, max_steps, seed) as kept:
-        rollout(model, task, normalization, [target], EvalSettings(episodes, seed, max_episode_steps), reference, device)
+        rollout(model, task, normalization, [target], EvalSettings(episodes, seed, max_episode_steps), reference, device,
+                run=run)
     return list(kept)
 

@@ -6,6 +6,9 @@ start together; an environment that finishes drops out of the batch. Episode i o
 target is reset with seed + i whatever the batching (`EvalSettings.parallel`), and each
 episode keeps its own left-padded context window, so batching changes nothing but float
 rounding (tests/test_evaluation.py runs the same episodes one at a time).
+
+A non-finite observation or action stops the rollout (one check of the batch per step), naming
+the run, the episode and the step: a NaN would otherwise reach MuJoCo and come back as a score.
 """
 
 from __future__ import annotations
@@ -17,6 +20,7 @@ import numpy as np
 import torch
 
 from sdmb.envs import make_env
+from sdmb.errors import UserError
 from sdmb.methods import PolicyModel
 from sdmb.noise import episode_noise
 from sdmb.tasks import Task
@@ -40,6 +44,23 @@ class EvalSettings:
             raise ValueError(f"obs_noise must be >= 0, got {self.obs_noise}")
 
 
+class NonFiniteRollout(UserError):
+    """An observation or action became NaN or infinite during an evaluation rollout."""
+
+
+class _NonFinite(Exception):
+    """Raised inside the batched loop: which row of the batch, at which step, what was not finite."""
+
+    def __init__(self, row: int, step: int, what: str):
+        super().__init__(row, step, what)
+        self.row, self.step, self.what = row, step, what
+
+
+def _require_finite(values: np.ndarray, step: int, what: str) -> None:
+    if not np.isfinite(values).all():
+        raise _NonFinite(int(np.flatnonzero(~np.isfinite(values).reshape(len(values), -1).all(1))[0]), step, what)
+
+
 def episode_seeds(settings: EvalSettings) -> list[int]:
     return [settings.seed + i for i in range(settings.episodes)]
 
@@ -54,11 +75,13 @@ def rollout(
     reference: tuple[float, float],
     device: torch.device | str = "cpu",
     firing_rates: dict | None = None,
+    run: str = "the policy",
 ) -> list[dict]:
     """Run `settings.episodes` episodes per target; one result dict per target.
 
     With `firing_rates` (a dict), the LIF layers' rates over the whole rollout are recorded
-    into it; target None means an unconditioned policy (BC).
+    into it; target None means an unconditioned policy (BC). `run` names the policy in the
+    NonFiniteRollout a NaN observation or action raises.
     """
     model.eval()
     horizon = min(task.max_episode_steps, settings.max_episode_steps or task.max_episode_steps)
@@ -70,9 +93,17 @@ def rollout(
         for first in range(0, len(jobs), chunk):
             part = slice(first, first + chunk)
             starts = [(targets[ti] or 0.0) / task.return_scale for ti, _ in jobs[part]]
-            returns[part], lengths[part] = _episodes(
-                model, task, normalization, starts, [seed for _, seed in jobs[part]], device, settings.obs_noise, horizon
-            )
+            try:
+                returns[part], lengths[part] = _episodes(
+                    model, task, normalization, starts, [seed for _, seed in jobs[part]], device, settings.obs_noise, horizon
+                )
+            except _NonFinite as fault:
+                ti, seed = jobs[first + fault.row]
+                raise NonFiniteRollout(
+                    f"{run} met a non-finite {fault.what} at step {fault.step} of episode {seed - settings.seed} "
+                    f"(reset seed {seed}, target {targets[ti]}): its checkpoint or dataset holds NaN or infinite "
+                    "values; check the dataset and retrain the run."
+                ) from None
     if firing_rates is not None:
         firing_rates.update(recorder.rates())
 
@@ -131,6 +162,7 @@ def _episodes(
     for t in range(H):
         m, pos, window = len(live), t + K - 1, slice(t, t + K)  # pos: this step's slot in the padded history
         seen = normalization.normalize_states(obs[live])
+        _require_finite(seen, t, "observation")
         if obs_noise:
             seen = seen + np.stack([noise[i](seen.shape[1:]) for i in live])
         states[:m, pos] = torch.as_tensor(seen, dtype=torch.float32).to(device)
@@ -140,6 +172,7 @@ def _episodes(
         action = model.act(*context).clamp(-1.0, 1.0)  # [m, A] in [-1, 1]
         actions[:m, pos] = action
         env_actions = normalization.unscale_actions(action.float().cpu().numpy())
+        _require_finite(env_actions, t, "action")
         rewards, done = np.zeros(m), np.zeros(m, dtype=bool)
         for j, i in enumerate(live):
             obs_i, rewards[j], terminated, truncated, _ = envs[i].step(env_actions[j])

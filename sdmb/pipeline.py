@@ -9,8 +9,8 @@ from __future__ import annotations
 import time
 from pathlib import Path
 
-from sdmb.config import Profile, dataclass_from, generation_settings, get_profile, run_settings
-from sdmb.errors import UserError
+from sdmb.config import Profile, dataclass_from, generation_settings, get_profile, run_settings, training_settings
+from sdmb.identity import check_behaviour, check_checkpoint, check_dataset, checkpoint_meta
 from sdmb.io import read_json, write_json
 from sdmb.layout import Paths
 from sdmb.methods import Dims, build_config, get_method
@@ -22,7 +22,16 @@ def stage_behaviour(params: dict, profile: Profile, domain: str, paths: Paths) -
     from sdmb.behaviour import GenerationConfig, train_behaviour
 
     config = dataclass_from(GenerationConfig, generation_settings(params, profile, domain), f"generation for '{domain}'")
+    check_behaviour(paths.behaviour / domain, domain, _behaviour_command(profile, domain))
     return train_behaviour(domain, paths.behaviour, config)
+
+
+def _behaviour_command(profile: Profile, domain: str) -> str:
+    return f"sdmb --profile {profile.name} behaviour {domain}"
+
+
+def _dataset_command(profile: Profile, task: str) -> str:
+    return f"sdmb --profile {profile.name} dataset {task}"
 
 
 def stage_dataset(params: dict, profile: Profile, task_name: str, paths: Paths) -> dict:
@@ -33,9 +42,15 @@ def stage_dataset(params: dict, profile: Profile, task_name: str, paths: Paths) 
     if task.parent is not None:  # a noisy task: derived from its parent's dataset (sdmb/noise.py)
         from sdmb.noise import derive_dataset
 
-        return derive_dataset(task, get_task(task.parent), paths.data)
-    config = dataclass_from(GenerationConfig, generation_settings(params, profile, task.domain), f"generation for '{task.domain}'")
-    return prepare_dataset(task, paths.data / task.name, list(profile.dataset_sources), config, paths.behaviour)
+        info = derive_dataset(task, get_task(task.parent), paths.data)
+    else:
+        config = dataclass_from(GenerationConfig, generation_settings(params, profile, task.domain),
+                                f"generation for '{task.domain}'")
+        if task.generatable:
+            check_behaviour(paths.behaviour / task.domain, task.domain, _behaviour_command(profile, task.domain))
+        info = prepare_dataset(task, paths.data / task.name, list(profile.dataset_sources), config, paths.behaviour)
+    check_dataset(paths.data / task.name, info, task.name, _dataset_command(profile, task.name))
+    return info
 
 
 # ----------------------------------------------------------------------------------------- train
@@ -51,7 +66,9 @@ def _setup(params: dict, profile: Profile, task_name: str, method: str, seed: in
     device = pick_device(settings["device"])
     model_config = build_config(spec, settings["model"])  # a bad setting fails before any data is read
     train_config = dataclass_from(TrainConfig, settings["train"], f"methods.{method}.train")
-    data = load_dataset(task, paths.data / task.name, remake=f"sdmb --profile {profile.name} dataset {task.name}")
+    remake = _dataset_command(profile, task.name)
+    data = load_dataset(task, paths.data / task.name, remake=remake)
+    check_dataset(paths.data / task.name, data.info, task.name, remake)
     return task, spec, settings, generator, device, data, model_config, train_config
 
 
@@ -69,11 +86,23 @@ def _obs_noise(settings: dict) -> float:
 
 
 def _eval_cap(settings: dict) -> int | None:
-    """The profile's cap on evaluation episode length (`evaluation.max_episode_steps`), if any."""
-    cap = settings["evaluation"].get("max_episode_steps")
-    if cap is not None and (not isinstance(cap, int) or cap < 1):
-        raise UserError(f"evaluation.max_episode_steps must be a positive integer or absent, not {cap!r}: fix it in params.yaml.")
-    return cap
+    """The profile's cap on evaluation episode length (`evaluation.max_episode_steps`, checked by config.py), if any."""
+    return settings["evaluation"].get("max_episode_steps")
+
+
+def _run_name(task: str, method: str, seed: int) -> str:
+    """How a non-finite rollout names the run (sdmb/evaluation.py)."""
+    return f"run {task}/{method}/seed{seed}"
+
+
+def _load_run(params: dict, profile: Profile, task: str, method: str, seed: int, paths: Paths, device):
+    """The run's checkpoint, once it is intact (its recorded hash) and the one this job asks for (sdmb/identity.py)."""
+    from sdmb.checkpoints import load_run_checkpoint
+
+    ckpt_dir, remake = paths.checkpoint_dir(task, method, seed), _train_command(profile, task, method, seed)
+    model, normalization, payload = load_run_checkpoint(ckpt_dir, device, remake)
+    check_checkpoint(ckpt_dir / "model.pt", payload, method, task, seed, training_settings(params, profile, method), remake)
+    return model, normalization, payload
 
 
 def stage_train(params: dict, profile: Profile, task_name: str, method: str, seed: int, paths: Paths) -> Path:
@@ -99,7 +128,8 @@ def stage_train(params: dict, profile: Profile, task_name: str, method: str, see
 
     def evaluate(step: int) -> list[dict]:
         rates: dict | None = {} if spec.spiking else None
-        results = rollout(model, task, normalization, targets, eval_settings, reference, device, firing_rates=rates)
+        results = rollout(model, task, normalization, targets, eval_settings, reference, device, firing_rates=rates,
+                          run=_run_name(task.name, method, seed))
         return [{**result, "firing_rates": rates} for result in results]  # rates over all targets' episodes
 
     out_dir = paths.checkpoint_dir(task.name, method, seed)
@@ -107,7 +137,7 @@ def stage_train(params: dict, profile: Profile, task_name: str, method: str, see
     history = train(model, sampler, train_config, evaluate, out_dir, generator,
                     fingerprint={"settings": settings, "dataset": data.info["sha256"]})
     meta = {"task": task.name, "seed": seed, "profile": profile.name, "settings": settings, "dataset": data.info,
-            "device": str(device)}
+            "device": str(device), **checkpoint_meta(training_settings(params, profile, method))}
     digest = save_checkpoint(out_dir / "model.pt", method, model, model_config, dims, normalization, meta)
     write_json(out_dir / "history.json", {**history, "checkpoint": {"file": "model.pt", "sha256": digest}})
     (out_dir / "state.pt").unlink(missing_ok=True)  # last: until history.json exists, a rerun resumes from it
@@ -116,7 +146,6 @@ def stage_train(params: dict, profile: Profile, task_name: str, method: str, see
 
 # -------------------------------------------------------------------------------------- evaluate
 def stage_evaluate(params: dict, profile: Profile, task_name: str, method: str, seed: int, paths: Paths) -> Path:
-    from sdmb.checkpoints import load_run_checkpoint
     from sdmb.evaluation import EvalSettings, rollout
     from sdmb.runtime import pick_device, seed_everything, set_threads, versions
 
@@ -126,7 +155,7 @@ def stage_evaluate(params: dict, profile: Profile, task_name: str, method: str, 
     ckpt_dir = paths.checkpoint_dir(task.name, method, seed)
     settings = run_settings(params, profile, method)
     device = pick_device(settings["device"])
-    model, normalization, payload = load_run_checkpoint(ckpt_dir, device, _train_command(profile, task.name, method, seed))
+    model, normalization, payload = _load_run(params, profile, task.name, method, seed, paths, device)
     history = read_json(ckpt_dir / "history.json")
     dataset = payload["meta"]["dataset"]
     targets = list(task.targets) if model.uses_returns else [None]
@@ -136,7 +165,7 @@ def stage_evaluate(params: dict, profile: Profile, task_name: str, method: str, 
     final = rollout(model, task, normalization, targets,
                     EvalSettings(episodes, _eval_seed(settings, seed), obs_noise=_obs_noise(settings),
                                  max_episode_steps=_eval_cap(settings)),
-                    tuple(dataset["reference"]), device, firing_rates=firing_rates)
+                    tuple(dataset["reference"]), device, firing_rates=firing_rates, run=_run_name(task.name, method, seed))
     eval_time = time.perf_counter() - started
     steps = history["steps"]
     evaluations = history["evaluations"] + [{"step": steps, **result, "firing_rates": firing_rates} for result in final]
@@ -257,24 +286,23 @@ def _will_generate(task_name: str, profile: Profile, paths: Paths) -> bool:
 # ---------------------------------------------------------------------------------------- energy
 def stage_energy(params: dict, profile: Profile, task_name: str, method: str, seed: int, paths: Paths) -> Path:
     """Energy per inference from the trained checkpoint, on contexts recorded from evaluation rollouts."""
-    from sdmb.checkpoints import load_run_checkpoint
     from sdmb.energy import collect_contexts, measure_energy
     from sdmb.runtime import pick_device, seed_everything, set_threads
 
     set_threads()
     seed_everything(seed)
     task = get_task(task_name)
-    ckpt_dir = paths.checkpoint_dir(task.name, method, seed)
     settings = run_settings(params, profile, method)
     energy_params = params.get("energy", {})
     device = pick_device(settings["device"])
-    model, normalization, payload = load_run_checkpoint(ckpt_dir, device, _train_command(profile, task.name, method, seed))
+    model, normalization, payload = _load_run(params, profile, task.name, method, seed, paths, device)
     target = task.targets[0] if model.uses_returns else None
     contexts = collect_contexts(
         model, task, normalization, target,
         episodes=int(energy_params.get("episodes", 2)), seed=_eval_seed(settings, seed),
         reference=tuple(payload["meta"]["dataset"]["reference"]), device=device,
         max_steps=int(energy_params.get("max_steps", 200)), max_episode_steps=_eval_cap(settings),
+        run=_run_name(task.name, method, seed),
     )
     result = measure_energy(model, contexts, e_mac_pj=float(energy_params.get("e_mac_pj", 4.6)),
                             e_ac_pj=float(energy_params.get("e_ac_pj", 0.9)))
