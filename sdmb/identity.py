@@ -6,6 +6,7 @@ A hash proves a file is intact, not that it is the right file: DT's model.pt cop
 their hash checks. Each artifact records what it is (a checkpoint its method, task, seed and
 the digest of the settings that trained it; dataset.json its task; a behaviour policy's
 training.json its domain), and the stage that reads it compares that record with its own job.
+A checkpoint's normalisation is checked here too: a NaN in it would reach every observation.
 """
 
 from __future__ import annotations

@@ -55,7 +55,9 @@ def _writable(path: Path) -> Iterator[None]:
     except OSError as error:
         if error.errno not in UNWRITABLE:
             raise
-        folder = error.filename or path.parent
+        folder = Path(error.filename or path.parent)
+        while not folder.is_dir():  # the folder it could not create, or the temporary name, lies in the one refused
+            folder = folder.parent
         raise UserError(f"cannot write {path}: the folder {folder} is not writable ({error.strerror}); "
                         "make it writable or pass another --root.") from None
 
