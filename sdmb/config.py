@@ -316,7 +316,7 @@ def _check_profile(params: dict, name: str, raw: Any, train_config: type, genera
     _check_section(train_config, raw.get("train", {}), f"{where}.train")
     _check_section(EvaluationSettings, raw.get("evaluation", {}), f"{where}.evaluation")
     for method, entry in _mapping(raw.get("overrides", {}), f"{where}.overrides").items():
-        _check_method_entry(method, entry, f"{where}.overrides.{method}", train_config)
+        _check_method_entry(method, entry, f"{where}.overrides.{method}", train_config, partial=True)
     _check_generation(raw.get("generation", {}), f"{where}.generation", generation_config)
     # The merged settings, through each dataclass's own checks (which see combinations of values).
     profile = Profile(name, tuple(raw["tasks"]), tuple(raw["methods"]), tuple(raw["seeds"]), (), raw)
@@ -328,14 +328,18 @@ def _check_profile(params: dict, name: str, raw: Any, train_config: type, genera
         dataclass_from(generation_config, generation_settings(params, profile, domain), f"{where} (generation for {domain})")
 
 
-def _check_method_entry(method: str, entry: Any, where: str, train_config: type) -> None:
+def _check_method_entry(method: str, entry: Any, where: str, train_config: type, partial: bool = False) -> None:
+    """A method's settings; `partial` (a profile's overrides): each value alone, as the dataclasses'
+    own checks of combinations (embed_dim and n_head) would read the other fields' defaults, not
+    the values they merge with; `_check_profile` runs them on the merged settings."""
     from sdmb.methods import get_method
 
     spec = _named(get_method, method, where)
     entry = _mapping(entry, where)
     _known_keys(entry, METHOD_SECTIONS, where)
-    _check_section(spec.config_cls, entry.get("model", {}), f"{where}.model")
-    _check_section(train_config, entry.get("train", {}), f"{where}.train")
+    check = check_fields if partial else _check_section
+    check(spec.config_cls, entry.get("model", {}), f"{where}.model")
+    check(train_config, entry.get("train", {}), f"{where}.train")
 
 
 def _check_generation(section: Any, where: str, generation_config: type) -> None:
