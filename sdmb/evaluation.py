@@ -49,16 +49,18 @@ class NonFiniteRollout(UserError):
 
 
 class _NonFinite(Exception):
-    """Raised inside the batched loop: which row of the batch, at which step, what was not finite."""
+    """Raised inside the batched loop: which episode of the chunk, at which step, what was not finite."""
 
-    def __init__(self, row: int, step: int, what: str):
-        super().__init__(row, step, what)
-        self.row, self.step, self.what = row, step, what
+    def __init__(self, episode: int, step: int, what: str):
+        super().__init__(episode, step, what)
+        self.episode, self.step, self.what = episode, step, what
 
 
-def _require_finite(values: np.ndarray, step: int, what: str) -> None:
+def _require_finite(values: np.ndarray, live: np.ndarray, step: int, what: str) -> None:
+    """values [m, ...]: row j belongs to episode live[j] of the chunk."""
     if not np.isfinite(values).all():
-        raise _NonFinite(int(np.flatnonzero(~np.isfinite(values).reshape(len(values), -1).all(1))[0]), step, what)
+        row = np.flatnonzero(~np.isfinite(values).reshape(len(values), -1).all(1))[0]
+        raise _NonFinite(int(live[row]), step, what)
 
 
 def episode_seeds(settings: EvalSettings) -> list[int]:
@@ -98,11 +100,12 @@ def rollout(
                     model, task, normalization, starts, [seed for _, seed in jobs[part]], device, settings.obs_noise, horizon
                 )
             except _NonFinite as fault:
-                ti, seed = jobs[first + fault.row]
+                ti, seed = jobs[first + fault.episode]
+                at_target = "" if targets[ti] is None else f" at target {targets[ti]}"
                 raise NonFiniteRollout(
-                    f"{run} met a non-finite {fault.what} at step {fault.step} of episode {seed - settings.seed} "
-                    f"(reset seed {seed}, target {targets[ti]}): its checkpoint or dataset holds NaN or infinite "
-                    "values; check the dataset and retrain the run."
+                    f"{run} met a non-finite {fault.what} at step {fault.step} of episode {seed - settings.seed}"
+                    f"{at_target} (reset seed {seed}): its checkpoint or dataset holds NaN or infinite values; "
+                    "check the dataset and retrain the run."
                 ) from None
     if firing_rates is not None:
         firing_rates.update(recorder.rates())
@@ -162,7 +165,7 @@ def _episodes(
     for t in range(H):
         m, pos, window = len(live), t + K - 1, slice(t, t + K)  # pos: this step's slot in the padded history
         seen = normalization.normalize_states(obs[live])
-        _require_finite(seen, t, "observation")
+        _require_finite(seen, live, t, "observation")
         if obs_noise:
             seen = seen + np.stack([noise[i](seen.shape[1:]) for i in live])
         states[:m, pos] = torch.as_tensor(seen, dtype=torch.float32).to(device)
@@ -172,7 +175,7 @@ def _episodes(
         action = model.act(*context).clamp(-1.0, 1.0)  # [m, A] in [-1, 1]
         actions[:m, pos] = action
         env_actions = normalization.unscale_actions(action.float().cpu().numpy())
-        _require_finite(env_actions, t, "action")
+        _require_finite(env_actions, live, t, "action")
         rewards, done = np.zeros(m), np.zeros(m, dtype=bool)
         for j, i in enumerate(live):
             obs_i, rewards[j], terminated, truncated, _ = envs[i].step(env_actions[j])
