@@ -40,8 +40,7 @@ def trained(workspace, tmp_path_factory) -> Path:  # noqa: F811
 @pytest.fixture
 def ws(trained, tmp_path) -> Path:
     """A private copy of the trained workspace, free to break."""
-    shutil.copytree(trained, tmp_path / "ws")
-    return tmp_path / "ws"
+    return Path(shutil.copytree(trained, tmp_path / "ws"))
 
 
 def edit_params(workdir: Path, change, name: str = "params.yaml") -> Path:
