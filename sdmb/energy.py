@@ -445,7 +445,7 @@ def collect_contexts(
     the policy if its rollout turns non-finite.
     """
     with recording_act(model, max_steps, seed) as kept:
-        rollout(model, task, normalization, [target], EvalSettings(episodes, seed, max_episode_steps), reference, device,
+        rollout(model, task, normalization, [target], EvalSettings(episodes, seed, max_episode_steps=max_episode_steps), reference, device,
                 run=run)
     return list(kept)
 

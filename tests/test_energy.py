@@ -250,3 +250,15 @@ def test_sdmb_costs_what_its_pssa_network_costs():
     result = measure_energy(model, random_contexts(calls=1))
     assert not any(name.startswith("reward_head") for name in result["per_layer"])
     assert result["analytic"]["model"] == "pssa" and result["agreement"]["agree"]
+
+
+def test_energy_rollouts_end_at_the_profiles_episode_cap():
+    """`max_episode_steps` caps the energy rollouts as it caps the evaluation's (paper-mini's 30 steps)."""
+    norm = Normalization(np.zeros(4, np.float32), np.ones(4, np.float32), np.array([-3.0], np.float32),
+                         np.array([3.0], np.float32))
+    torch.manual_seed(0)
+    model = PSSA(PSSAConfig(context_length=4, embed_dim=16, n_layer=1), PENDULUM).eval()
+    settings = dict(target=200.0, episodes=2, seed=3, reference=(0.0, 200.0))
+    uncapped = collect_contexts(model, TASK, norm, max_steps=10_000, **settings)
+    capped = collect_contexts(model, TASK, norm, max_steps=10_000, max_episode_steps=3, **settings)
+    assert len(uncapped) > 3 and len(capped) == 3  # one policy call per step while any episode runs
