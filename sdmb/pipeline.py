@@ -148,6 +148,7 @@ def stage_train(params: dict, profile: Profile, task_name: str, method: str, see
 def stage_evaluate(params: dict, profile: Profile, task_name: str, method: str, seed: int, paths: Paths) -> Path:
     from sdmb.evaluation import EvalSettings, rollout
     from sdmb.runtime import pick_device, seed_everything, set_threads, versions
+    from sdmb.spiking import neuron_parameters
 
     set_threads()
     seed_everything(seed)
@@ -186,6 +187,7 @@ def stage_evaluate(params: dict, profile: Profile, task_name: str, method: str, 
         "last": summary({"step": steps, **final[0]}),
         "best": summary(max(evaluations, key=lambda e: e["normalized_mean"])),
         "firing_rates": firing_rates,
+        **({"neuron_parameters": trained} if (trained := neuron_parameters(model)) else {}),  # Algorithm 1's (train_neurons)
         "train": {"steps": steps, "wall_time_s": history["wall_time_s"], "bf16": history.get("bf16", False),
                   "log": history["log"]},
         "evaluate": {"wall_time_s": eval_time},

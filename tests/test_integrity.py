@@ -322,3 +322,16 @@ def test_weights_digest_tells_the_same_policy_in_files_that_differ_only_in_metad
     files, weights = [file_hash(p) for p in paths], [weights_digest(p) for p in paths]
     assert files[0] != files[1] and weights[0] == weights[1]
     assert weights[2] != weights[0]
+
+
+# ------------------------------------------------------------- Algorithm 1's trained neuron parameters
+def test_a_run_with_trained_neurons_records_each_layers_decay_and_threshold(copy):
+    method = "sdmb@train_neurons=true"
+    for stage in ("train", "evaluate"):
+        done = sdmb(copy, stage, TASK, method, "0")
+        assert done.returncode == 0, done.stderr[-3000:]
+    metrics = json.loads(only(copy, f"**/runs/{TASK}/{method}/seed0/metrics.json").read_text())
+    recorded = metrics["neuron_parameters"]
+    assert set(recorded) == set(metrics["firing_rates"])  # every LIF layer of the model
+    assert all(0 < p["decay"] < 1 and p["threshold"] > 0 for p in recorded.values())
+    assert any((p["decay"], p["threshold"]) != (0.25, 0.5) for p in recorded.values())  # trained: they moved
