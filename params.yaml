@@ -161,7 +161,9 @@ profiles:
             hammer-expert, hammer-human, hammer-cloned, relocate-expert, relocate-human, relocate-cloned]
     seeds: [0, 1, 2, 3, 4]
     methods: [bc, dt, pssa, sdmb, sdmb-noentropy]
-    dataset_sources: [local, minari, generate]
+    # D4RL's own files (~/.d4rl/datasets or $D4RL_DATASET_DIR; Adroit: Minari's D4RL/ copies), then generation;
+    # Minari's mujoco/*-v0 are not D4RL's data: add `minari` to use them (docs/DECISIONS.md)
+    dataset_sources: [local, d4rl, generate]
     train: {steps: 100000, eval_every: 10000, eval_episodes: 10}
     evaluation: {episodes: 100}   # final evaluation, per target: DT's and CORL's 100
     bootstrap_reps: 50000

@@ -34,6 +34,8 @@ def _parser() -> argparse.ArgumentParser:
     plan.add_argument("--output", default=None, help="write the JSON to this file (atomically) instead")
     add("behaviour", "train the behaviour policies of a domain (for locally generated datasets)", "domain")
     add("dataset", "make or fetch a task's dataset into <root>/data/<task>/", "task")
+    importer = add("import-d4rl", "convert D4RL's own v2 HDF5 file of a task into <root>/data/<task>/ (docs/ARTIFACTS.md)", "file")
+    importer.add_argument("--task", default=None, help="the task it holds (default: from D4RL's file name, e.g. hopper_medium-v2.hdf5)")
     add("train", "train a method on a task with a seed", "task", "method", "seed")
     add("evaluate", "evaluate a trained checkpoint and write its metrics.json", "task", "method", "seed")
     add("energy", "count MACs and SOPs of a trained checkpoint and write its energy.json", "task", "method", "seed")
@@ -94,6 +96,12 @@ def run(argv: list[str] | None = None) -> int:
         pipeline.stage_behaviour(params, profile, args.domain, paths)
     elif args.command == "dataset":
         pipeline.stage_dataset(params, profile, args.task, paths)
+    elif args.command == "import-d4rl":
+        from sdmb.d4rl import import_into
+
+        info = import_into(Path(args.file), args.task, paths.data)
+        print(f"imported {args.file} into {paths.data / info['task']}: {info['episodes']} episodes, {info['steps']} steps "
+              f"({info['origin']['dropped_partial_episode_steps']} steps of a trailing unfinished episode dropped)")
     elif args.command == "train":
         pipeline.stage_train(params, profile, args.task, args.method, args.seed, paths)
     elif args.command == "evaluate":

@@ -31,7 +31,7 @@ from sdmb.errors import UserError, unknown
 from sdmb.variants import parse as parse_variant
 
 DEFAULT_PARAMS = Path("params.yaml")
-SOURCES = ("local", "minari", "standin", "generate")
+SOURCES = ("local", "d4rl", "minari", "standin", "generate")
 
 
 def load_params(path: str | Path = DEFAULT_PARAMS) -> dict:

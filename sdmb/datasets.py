@@ -36,7 +36,7 @@ if TYPE_CHECKING:
 log = logging.getLogger(__name__)
 
 INFO_FILE = "dataset.json"
-SOURCES = ("local", "minari", "standin", "generate")  # standin: sdmb/standins.py, for profiles that say so
+SOURCES = ("local", "d4rl", "minari", "standin", "generate")  # d4rl: sdmb/d4rl.py; standin: sdmb/standins.py, for profiles that say so
 # How long to wait for huggingface.co before treating the machine as offline.
 REACHABILITY_TIMEOUT_S = 3.0
 
@@ -268,6 +268,8 @@ def prepare_dataset(
     """Make sure `data/<task>/` holds the task's data, trying `sources` in order; return dataset.json.
 
     "local": a complete copy is already there (dataset.json present and its hash matches);
+    "d4rl": D4RL's own data: its v2 HDF5 file in D4RL's folder, converted (sdmb.d4rl), or for Adroit
+            Minari's D4RL/ datasets;
     "minari": Minari's published datasets (found in the folder, else downloaded into it);
     "standin": a locally made stand-in in the published format (sdmb.standins), Adroit only;
     "generate": the D4RL protocol run here (sdmb.behaviour), when the task allows it.
@@ -278,7 +280,7 @@ def prepare_dataset(
     if unknown or not sources:
         raise UserError(f"unknown dataset sources {unknown or sources}: choose from {', '.join(SOURCES)}.")
     folder = task_dir(task, data_root)
-    attempts = {"local": _from_local, "minari": _from_minari, "standin": _from_standin, "generate": _from_generation}
+    attempts = {"local": _from_local, "d4rl": _from_d4rl, "minari": _from_minari, "standin": _from_standin, "generate": _from_generation}
     reasons = []
     for source in sources:
         try:
@@ -320,6 +322,17 @@ def _from_local(task: Task, folder: Path, generation: GenerationConfig, behaviou
     return info
 
 
+def _from_d4rl(task: Task, folder: Path, generation: GenerationConfig, behaviour_root: Path) -> dict[str, Any]:
+    from sdmb import d4rl
+
+    if d4rl.in_minari(task):  # Adroit: D4RL's v2 data are Minari's D4RL/ datasets
+        return _from_minari(task, folder, generation, behaviour_root)
+    path = d4rl.dataset_dir() / d4rl.file_name(task)
+    if not path.is_file():
+        raise _Unavailable(f"{path} does not exist (D4RL's folder: ${d4rl.DATASET_DIR_VARIABLE}, else {d4rl.DEFAULT_DATASET_DIR})")
+    return d4rl.import_file(path, task, folder)
+
+
 def _from_minari(task: Task, folder: Path, generation: GenerationConfig, behaviour_root: Path) -> dict[str, Any]:
     if not task.minari_ids:
         raise _Unavailable(f"Minari publishes no {task.quality} dataset of {task.domain}")
@@ -339,7 +352,10 @@ def _from_minari(task: Task, folder: Path, generation: GenerationConfig, behavio
                 raise _Unavailable(f"minari could not supply {dataset_id}: {error}") from error
             if STANDIN_SOURCE in str(data.storage.metadata.get("algorithm_name", "")):  # never pass one off as published
                 raise _Unavailable(f"{folder / dataset_id} is a {STANDIN_SOURCE}, not Minari's published data: delete {folder} to download it")
-    return record_dataset(task, folder, list(task.minari_ids), source="minari" if missing else "local")
+    from sdmb.d4rl import minari_record
+
+    return record_dataset(task, folder, list(task.minari_ids), source="minari" if missing else "local",
+                          extra=minari_record(task))
 
 
 def _from_generation(task: Task, folder: Path, generation: GenerationConfig, behaviour_root: Path) -> dict[str, Any]:

@@ -177,6 +177,7 @@ def resolve(params: dict, profile_name: str | None, root: str | Path | None = No
 # ------------------------------------------------------------------------------------------ plan
 def dataset_unavailable_reason(task_name: str, profile: Profile, paths: Paths) -> str | None:
     """Why a task's dataset cannot be had under this profile's sources, or None if it can."""
+    from sdmb import d4rl
     from sdmb.datasets import minari_reachable
 
     task = get_task(task_name)
@@ -189,7 +190,9 @@ def dataset_unavailable_reason(task_name: str, profile: Profile, paths: Paths) -
         return None
     if "standin" in sources and task.suite == "adroit":
         return None
-    if "minari" in sources and task.minari_ids and minari_reachable():
+    if "d4rl" in sources and (d4rl.dataset_dir() / d4rl.file_name(task)).is_file():
+        return None
+    if _downloads(task.name, profile) and minari_reachable():
         return None
     if task.minari_ids:
         ids = " ".join(task.minari_ids)
@@ -236,8 +239,11 @@ def available_runs(runs: list[dict], unavailable: dict[str, str]) -> list[dict]:
 
 
 def _downloads(task_name: str, profile: Profile) -> bool:
-    """Whether the task's data come from a Minari download (the profile lists Minari and it publishes them)."""
-    return "minari" in profile.dataset_sources and bool(get_task(task_name).minari_ids)
+    """Whether the task's data come from a Minari download (the profile lists Minari, or d4rl where Minari holds D4RL's)."""
+    from sdmb.d4rl import in_minari
+
+    task, sources = get_task(task_name), profile.dataset_sources
+    return ("minari" in sources and bool(task.minari_ids)) or ("d4rl" in sources and in_minari(task))
 
 
 def _will_generate(task_name: str, profile: Profile, paths: Paths) -> bool:
@@ -246,12 +252,16 @@ def _will_generate(task_name: str, profile: Profile, paths: Paths) -> bool:
     Decided from the profile alone, never from what is on disk or online, so the DAG does not
     change once a dataset has been made (that would make a second run redo everything).
     """
+    from sdmb.d4rl import publishes
+
     task = get_task(task_name)
     sources = list(profile.dataset_sources)
     if "generate" not in sources or not task.generatable:
         return False
     earlier = sources[: sources.index("generate")]
-    return not (("minari" in earlier and task.minari_ids) or ("standin" in earlier and task.suite == "adroit"))
+    # d4rl first: D4RL's data are expected; without them the dataset job generates in place (sdmb/d4rl.py).
+    return not (("minari" in earlier and task.minari_ids) or ("standin" in earlier and task.suite == "adroit")
+                or ("d4rl" in earlier and publishes(task)))
 
 
 # ---------------------------------------------------------------------------------------- energy
