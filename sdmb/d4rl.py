@@ -43,6 +43,24 @@ class SplitFile:
     next_observations: bool  # whether each episode's last next-observation came from the file
 
 
+# The environment D4RL's MuJoCo v2 data and reference returns belong to, per domain: D4RL's own env
+# classes derive from `gym.envs.mujoco.HopperEnv` etc. (d4rl/gym_mujoco/gym_envs.py:2, gym<0.24 per
+# setup.py), gym's `Hopper-v2` entry point (gym/envs/__init__.py), on mujoco-py; v3 is the same model,
+# reward and observation with make() kwargs. docs/DECISIONS.md has what changed up to the v5 run here.
+D4RL_ENVS = {"hopper": "Hopper-v2/v3", "halfcheetah": "HalfCheetah-v2/v3", "walker2d": "Walker2d-v2/v3"}
+
+
+def versions_note(task_names: list[str]) -> str:
+    """The tables' footnote for D4RL's own data of these tasks: the versions they and their references come from ("" if none)."""
+    tasks = [get_task(name) for name in task_names if get_task(name).domain in D4RL_ENVS]
+    if not tasks:
+        return ""
+    pairs = ", ".join(sorted({f"{D4RL_ENVS[t.domain]} -> {t.env_id}" for t in tasks}))
+    return (f"D4RL's data ({', '.join(t.name for t in tasks)}) and its reference returns come from gym's mujoco-py "
+            f"environments; they are evaluated here on Gymnasium's v5 ({pairs}), which gives Hopper and Walker2d no "
+            "survival reward once unhealthy and Walker2d equal foot friction (docs/DECISIONS.md).")
+
+
 def publishes(task: Task) -> bool:
     """Whether D4RL has a dataset of the task: it gives reference returns exactly for those (d4rl/infos.py)."""
     return task.reference is not None

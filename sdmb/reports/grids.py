@@ -242,15 +242,24 @@ def _seeds(table: ScoreTable) -> str:
     return "" if not counts else f" ({'/'.join(map(str, counts))} seed{'s' if counts != [1] else ''} per cell)"
 
 
+def env_versions_note(datasets: Mapping[str, Any]) -> str:
+    """The footnote of D4RL's own MuJoCo data, made on other environment versions than those evaluated here ("" if none)."""
+    from sdmb.d4rl import versions_note
+
+    return versions_note([task for task, info in datasets.items() if info.d4rl_data])
+
+
 def _data_source(table: ScoreTable) -> str:
     if not table.data:
         return ""
     generated = [t for t, d in table.data.items() if d.generated]
-    if not generated:
+    recollected = [t for t, d in table.data.items() if d.d4rl_data is False]
+    if not generated and not recollected:
         return "Data: D4RL's datasets."
-    text = (f"Data: generated locally by the D4RL protocol ({', '.join(generated)}); the paper trained on D4RL's. "
+    kinds = [f"generated locally by the D4RL protocol ({', '.join(generated)})"] if generated else []
+    kinds += [f"Minari's re-collection on Gymnasium v5, not D4RL's ({', '.join(recollected)})"] if recollected else []
+    return (f"Data: {'; '.join(kinds)}; the paper trained on D4RL's. "
             "Data = the mean normalised episode return of the data trained on (ours) and of D4RL's dataset.")
-    return text
 
 
 def _mean_note(table: ScoreTable) -> str:
@@ -455,13 +464,16 @@ def dataset_grid(report) -> Grid:
         reference = "" if not info.reference else "[" + ", ".join(f"{float(x):.1f}" for x in info.reference) + "]"
         mine, d4rl = (info.returns or {}).get("normalized_mean"), (info.d4rl or {}).get("normalized_mean")
         missing = missing or mine is None
-        rows.append([Cell(task), Cell(info.source or ""), Cell(", ".join(info.ids)), Cell((info.sha256 or "")[:12]),
+        rows.append([Cell(task), Cell(info.source_label), Cell(", ".join(info.ids)), Cell((info.sha256 or "")[:12]),
                      Cell("" if info.episodes is None else str(info.episodes)),
                      Cell("" if info.steps is None else str(info.steps)),
                      Cell("" if mine is None else fmt(float(mine))), Cell("" if d4rl is None else fmt(float(d4rl))),
                      Cell(f"{reference} {info.reference_source or ''}".strip())])
     footnotes = ["Reference d4rl: D4RL's random / expert returns (d4rl/infos.py); dataset: the dataset's own random "
                  "policy / best behaviour policy. Return (norm.): the mean normalised episode return of the data."]
+    versions = env_versions_note(report.datasets)
+    if versions:
+        footnotes.append(versions)
     if missing:
         footnotes.append("Empty return cells: the runs were evaluated before the data's return statistics were "
                          "recorded (rerun `sdmb evaluate`).")

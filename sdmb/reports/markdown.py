@@ -11,6 +11,7 @@ from sdmb.reports.grids import (
     Grid,
     Section,
     energy_grid,
+    env_versions_note,
     fmt,
     fmt_energy,
     fmt_paper,
@@ -107,7 +108,7 @@ def _setup(report: Report) -> str:
         mine = (info.returns or {}).get("normalized_mean")
         d4rl = (info.d4rl or {}).get("normalized_mean")
         rows.append([
-            task, info.source or "—", ", ".join(info.ids) or "—",
+            task, info.source_label or "—", ", ".join(info.ids) or "—",
             f"`{info.sha256[:12]}`" if info.sha256 else "—",
             str(info.episodes) if info.episodes is not None else "—",
             str(info.steps) if info.steps is not None else "—",
@@ -118,6 +119,9 @@ def _setup(report: Report) -> str:
     lines += ["", "Reference source `d4rl`: D4RL's random / expert returns (d4rl/infos.py); `dataset`: the dataset's "
               "own random policy / best behaviour policy (locally generated data). — : not recorded (runs evaluated "
               "before the data's return statistics were kept)."]
+    versions = env_versions_note(report.datasets)
+    if versions:
+        lines += ["", versions]
     if report.warnings:
         lines += ["", "### Warnings", ""] + [f"- {w}" for w in report.warnings]
     return "\n".join(lines)

@@ -38,6 +38,12 @@ class DatasetInfo:
     # D4RL's dataset of the same task: {return_mean, normalized_mean, episodes, steps, source}; None
     # where D4RL has none or no stage has recorded it yet.
     d4rl: dict | None = None
+    d4rl_data: bool | None = None  # whether the data are D4RL's own (dataset.json); None: not recorded
+
+    @property
+    def source_label(self) -> str:
+        """The source, saying so where the data are not D4RL's (Minari's mujoco/ re-collection, sdmb/d4rl.py)."""
+        return (self.source or "") + (" (not D4RL's data)" if self.d4rl_data is False else "")
 
 
 @dataclass(frozen=True)
@@ -154,7 +160,8 @@ def dataset_infos(records: list[RunRecord], files: dict[str, dict | None], tasks
 
 def _dataset_info(task: str, d: Mapping, origin: str) -> DatasetInfo:
     return DatasetInfo(task, d.get("source"), list(d.get("ids") or []), d.get("sha256"), d.get("episodes"),
-                       d.get("steps"), d.get("reference"), d.get("reference_source"), origin)
+                       d.get("steps"), d.get("reference"), d.get("reference_source"), origin,
+                       d4rl_data=d.get("d4rl_data"))
 
 
 def run_settings(records: list[RunRecord]) -> dict[str, dict[str, str]]:

@@ -86,6 +86,7 @@ class DatasetAverage:
     d4rl_source: str = ""
     generated: bool = False  # made locally (D4RL protocol) rather than D4RL's own data
     note: str = ""  # why `mean` is missing
+    d4rl_data: bool | None = None  # dataset.json's word on whether the data are D4RL's; None: not recorded
 
 
 @dataclass
@@ -201,7 +202,7 @@ def dataset_average(task: str, info, plan: Plan) -> DatasetAverage:
     note = "" if mean is not None else "no return statistics of the data recorded yet (rerun `sdmb evaluate`)"
     return DatasetAverage(task, _float(mean), _float(returns.get("normalized_std")), returns.get("episodes"),
                           _float(d4rl.get("normalized_mean")), str(d4rl.get("source") or ""),
-                          getattr(info, "source", None) == "generated", note)
+                          getattr(info, "source", None) == "generated", note, getattr(info, "d4rl_data", None))
 
 
 def _float(value) -> float | None:
