@@ -45,9 +45,15 @@ class SplitFile:
 
 # The environment D4RL's MuJoCo v2 data and reference returns belong to, per domain: D4RL's own env
 # classes derive from `gym.envs.mujoco.HopperEnv` etc. (d4rl/gym_mujoco/gym_envs.py:2, gym<0.24 per
-# setup.py), gym's `Hopper-v2` entry point (gym/envs/__init__.py), on mujoco-py; v3 is the same model,
-# reward and observation with make() kwargs. docs/DECISIONS.md has what changed up to the v5 run here.
+# setup.py:63), gym's `Hopper-v2` entry point (gym/envs/__init__.py), on mujoco-py; v3 is the same model,
+# reward and observation with make() kwargs. What Gymnasium's v5 changed that moves a return (the
+# envs' "Version History" docstrings, e.g. gymnasium/envs/mujoco/hopper_v5.py); docs/DECISIONS.md has the table.
 D4RL_ENVS = {"hopper": "Hopper-v2/v3", "halfcheetah": "HalfCheetah-v2/v3", "walker2d": "Walker2d-v2/v3"}
+V5_CHANGES = {
+    "hopper": "no survival reward once unhealthy",
+    "halfcheetah": "no change to dynamics or reward",
+    "walker2d": "no survival reward once unhealthy, equal foot friction",
+}
 
 
 def versions_note(task_names: list[str]) -> str:
@@ -55,10 +61,9 @@ def versions_note(task_names: list[str]) -> str:
     tasks = [get_task(name) for name in task_names if get_task(name).domain in D4RL_ENVS]
     if not tasks:
         return ""
-    pairs = ", ".join(sorted({f"{D4RL_ENVS[t.domain]} -> {t.env_id}" for t in tasks}))
+    changes = "; ".join(sorted({f"{D4RL_ENVS[t.domain]} -> {t.env_id}: {V5_CHANGES[t.domain]}" for t in tasks}))
     return (f"D4RL's data ({', '.join(t.name for t in tasks)}) and its reference returns come from gym's mujoco-py "
-            f"environments; they are evaluated here on Gymnasium's v5 ({pairs}), which gives Hopper and Walker2d no "
-            "survival reward once unhealthy and Walker2d equal foot friction (docs/DECISIONS.md).")
+            f"environments, evaluated here on Gymnasium's v5 on the mujoco bindings ({changes}; docs/DECISIONS.md).")
 
 
 def publishes(task: Task) -> bool:

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -75,10 +76,15 @@ def workspace(tmp_path_factory) -> Path:
     workdir = tmp_path_factory.mktemp("d4rl")
     params = yaml.safe_load((ROOT / "params.yaml").read_text())
     smoke = params["profiles"]["smoke"]
+    smoke["tasks"] = [TASK, "hopper-medium", "halfcheetah-medium"]  # the last two for the tables' test
     smoke["dataset_sources"] = ["local", "d4rl"]
     smoke["train"] = {"steps": 30, "eval_every": 30, "eval_episodes": 1, "log_every": 10, "lr": 1.0e-3}
     smoke["evaluation"] = {"episodes": 1}
     (workdir / "params.yaml").write_text(yaml.safe_dump(params, sort_keys=False))
+    smoke["dataset_sources"] = ["local", "minari"]
+    (workdir / "params-minari.yaml").write_text(yaml.safe_dump(params, sort_keys=False))
+    (workdir / "paper").mkdir()
+    shutil.copy(ROOT / "paper" / "reported.csv", workdir / "paper")
     write_d4rl_file(workdir / "pendulum_medium-v2.hdf5")
     made = sdmb(workdir, "import-d4rl", "pendulum_medium-v2.hdf5")  # the task read from D4RL's file name
     assert made.returncode == 0, made.stderr[-3000:]
@@ -172,3 +178,36 @@ def test_an_imported_dataset_trains_through_sdmb_train(workspace):
     trained = sdmb(workspace, "train", TASK, "bc", "0")
     assert trained.returncode == 0, trained.stderr[-3000:]
     assert (workspace / "out" / "smoke" / "checkpoints" / TASK / "bc" / "seed0" / "model.pt").is_file()
+
+
+def write_minari_mujoco_copy(folder: Path) -> None:
+    """What `minari download mujoco/hopper/medium-v0` leaves in the task's folder (three short Hopper-v5 episodes)."""
+    import gymnasium as gym
+    import minari
+    from minari.data_collector import EpisodeBuffer
+
+    from sdmb.datasets import minari_root
+
+    rng, spec = np.random.default_rng(1), gym.spec("Hopper-v5")
+    buffers = [EpisodeBuffer(id=k, observations=rng.standard_normal((21, 11)), actions=rng.uniform(-1, 1, (20, 3)).astype(np.float32),
+                             rewards=rng.uniform(0, 1, 20), terminations=np.arange(20) == 19, truncations=np.zeros(20, bool))
+               for k in range(3)]
+    with minari_root(folder):
+        minari.create_dataset_from_buffers("mujoco/hopper/medium-v0", buffers, env=spec, eval_env=spec, algorithm_name="SAC",
+                                           author="Farama", author_email="none", code_permalink="none")
+
+
+def test_the_tables_say_whose_data_each_dataset_is(workspace):
+    write_minari_mujoco_copy(data_folder(workspace, "hopper-medium"))
+    made = sdmb(workspace, "--params", "params-minari.yaml", "dataset", "hopper-medium")
+    assert made.returncode == 0, made.stderr[-3000:]
+    assert json.loads((data_folder(workspace, "hopper-medium") / "dataset.json").read_text())["d4rl_data"] is False
+    write_d4rl_file(workspace / "halfcheetah_medium-v2.hdf5", dims=(17, 6))  # D4RL's figures of it are not registered
+    assert sdmb(workspace, "import-d4rl", "halfcheetah_medium-v2.hdf5").returncode == 0
+    tables = sdmb(workspace, "tables")
+    assert tables.returncode == 0, tables.stderr[-3000:]
+    text = (workspace / "out" / "smoke" / "results" / "tables.md").read_text()
+    assert "| hopper-medium | local (not D4RL's data) |" in text
+    assert "Data: Minari's re-collection on Gymnasium v5, not D4RL's (hopper-medium)" in text
+    assert ("D4RL's data (halfcheetah-medium) and its reference returns come from gym's mujoco-py environments, "
+            "evaluated here on Gymnasium's v5") in text and "HalfCheetah-v2/v3 -> HalfCheetah-v5" in text
