@@ -185,6 +185,8 @@ def check_published(task: Task, split: SplitFile, path: Path) -> dict[str, Any]:
 def import_into(path: Path, task_name: str | None, data_root: Path) -> dict[str, Any]:
     """`sdmb import-d4rl`: convert the file into `data_root/<task>/`, the task named or read from D4RL's file name."""
     task = get_task(task_name) if task_name else task_of_file(path)
+    if task.parent is not None:
+        raise UserError(f"'{task.name}' is a noisy task, made from its parent's data: import into '{task.parent}' instead.")
     return import_file(path, task, Path(data_root) / task.name)
 
 
@@ -197,6 +199,7 @@ def import_file(path: Path, task: Task, folder: Path) -> dict[str, Any]:
     from sdmb.envs import make_env
 
     env = make_env(task)
+    env.close()  # only its spaces and spec are needed
     arrays = read_file(path, task, env.observation_space.shape[0], env.action_space.shape[0])
     split = split_episodes(arrays)
     if not split.episodes:
@@ -220,7 +223,6 @@ def import_file(path: Path, task: Task, folder: Path) -> dict[str, Any]:
             )
         info = record_dataset(task, tmp, [dataset_id], SOURCE, own_reference,
                               extra={"origin": origin, "d4rl_check": check, "d4rl_data": True})
-    env.close()
     return info
 
 

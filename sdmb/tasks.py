@@ -53,6 +53,8 @@ _D4RL_SOURCE = (
 # D4RL v2 dataset statistics, (domain, quality) -> (mean return, episodes, steps). Only the tasks whose
 # three figures could be checked are listed; the others carry none (docs/DECISIONS.md).
 D4RL_DATASETS = {
+    # 2187 = 2186 finished episodes (what d4rl.sequence_dataset yields; issue 26 gives 2186 and returns with std 379,
+    # min 316, max 3222) + the unfinished last one (sdmb/d4rl.py checks imported files against these).
     ("hopper", "medium"): D4RLStats(1422.06, 2187, 1_000_000, _D4RL_SOURCE.format(quality="medium")),
     ("hopper", "medium-replay"): D4RLStats(467.30, 2041, 402_000, _D4RL_SOURCE.format(quality="medium-replay")),
 }

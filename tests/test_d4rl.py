@@ -22,6 +22,7 @@ import pytest
 import yaml
 
 from sdmb.datasets import load_dataset
+from test_integrity import one_sentence_error  # tests/ is on sys.path (no __init__.py): one check of the CLI's contract
 
 ROOT = Path(__file__).resolve().parents[1]
 TASK = "pendulum-medium"
@@ -61,13 +62,6 @@ def sdmb(workdir: Path, *args: str, env: dict | None = None):
     environ = {**os.environ, "PYTHONPATH": str(ROOT), "SDMB_THREADS": "1", **(env or {})}
     return subprocess.run([sys.executable, "-m", "sdmb.cli", "--profile", "smoke", *args], cwd=workdir, env=environ,
                           capture_output=True, text=True)
-
-
-def one_sentence_error(result) -> str:
-    assert result.returncode == 2, result.stderr[-3000:]
-    lines = [line for line in result.stderr.splitlines() if line.startswith("sdmb: error: ")]
-    assert len(lines) == 1 and "Traceback" not in result.stderr, result.stderr[-3000:]
-    return lines[0]
 
 
 @pytest.fixture(scope="module")
