@@ -188,7 +188,8 @@ def write_minari_mujoco_copy(folder: Path) -> None:
                for k in range(3)]
     with minari_root(folder):
         minari.create_dataset_from_buffers("mujoco/hopper/medium-v0", buffers, env=spec, eval_env=spec, algorithm_name="SAC",
-                                           author="Farama", author_email="none", code_permalink="none")
+                                           author="Farama", author_email="none", code_permalink="none",
+                                           description="a stand-in for the downloaded dataset")
 
 
 def test_the_tables_say_whose_data_each_dataset_is(workspace):
