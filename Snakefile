@@ -9,12 +9,10 @@ import re
 
 import sys
 
-from sdmb.config import get_profile
 from sdmb.errors import UserError
 from sdmb.freshness import record, settle, stamp_path, tables_inputs
 from sdmb.io import read_json
-from sdmb.layout import Paths
-from sdmb.pipeline import available_runs, plan
+from sdmb.pipeline import available_runs, plan, resolve
 from sdmb.resources import ProfileResources
 from sdmb.tasks import get_task
 
@@ -24,11 +22,11 @@ configfile: "params.yaml"
 
 ROOT = config.pop("root", None)  # a command-line choice, not a setting of params.yaml
 try:
-    PROFILE = get_profile(config, config.get("profile"))
-    PATHS = Paths.for_profile(config, PROFILE.name, ROOT)
+    PROFILE, PATHS = resolve(config, config.get("profile"), ROOT)  # refuses another profile's tree
     PLAN = plan(PROFILE, PATHS)
 except UserError as error:  # one sentence, as from the sdmb command, not a traceback
-    sys.exit(f"sdmb: error: {error}")
+    print(f"sdmb: error: {error}", file=sys.stderr)
+    sys.exit(2)
 SDMB = f"sdmb --params {workflow.configfiles[0]} --profile {PROFILE.name}" + (f" --root {ROOT}" if ROOT else "")
 RUN = ("{task}", "{method}", "{seed}")
 RES = ProfileResources(config, PROFILE, PLAN["generated_tasks"])  # threads, mem_mb, runtime, gpu of every job

@@ -8,7 +8,6 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-from pathlib import Path
 
 from sdmb.errors import UserError
 
@@ -117,13 +116,9 @@ def run(argv: list[str] | None = None) -> int:
 
         print(timings_markdown(paths))
     elif args.command == "reproduce":
-        from sdmb.layout import Paths
-        from sdmb.reproduce import run_reproduction, write_comparison
+        from sdmb.reproduce import reproduce
 
-        rerun = Paths(Path(args.into or f"reproductions/{profile.name}"))
-        if not args.compare_only:
-            run_reproduction(args.params, profile.name, rerun.root, args.cores)
-        print(write_comparison(paths, rerun)["verdict"])
+        print(reproduce(args.params, params, profile.name, paths, args.into, args.cores, args.compare_only)["verdict"])
     elif args.command == "dvc-yaml":
         from sdmb.dvc_stages import write_dvc_yaml
 

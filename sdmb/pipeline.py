@@ -14,6 +14,7 @@ from sdmb.errors import UserError
 from sdmb.io import read_json, write_json
 from sdmb.layout import Paths
 from sdmb.methods import Dims, build_config, get_method
+from sdmb.ownership import check_owner
 from sdmb.tasks import get_task
 
 
@@ -170,8 +171,11 @@ def stage_evaluate(params: dict, profile: Profile, task_name: str, method: str, 
 
 
 def resolve(params: dict, profile_name: str | None, root: str | Path | None = None) -> tuple[Profile, Paths]:
+    """The profile and its tree, refused where the tree belongs to another profile (sdmb.ownership)."""
     profile = get_profile(params, profile_name)
-    return profile, Paths.for_profile(params, profile.name, root)
+    paths = Paths.for_profile(params, profile.name, root)
+    check_owner(params, profile.name, paths)
+    return profile, paths
 
 
 # ------------------------------------------------------------------------------------------ plan

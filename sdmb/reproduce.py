@@ -1,7 +1,8 @@
 """Rerun a profile from nothing into its own tree and say how the rerun compares with the frozen one.
 
-`sdmb reproduce` runs the whole pipeline with Snakemake into `reproductions/<profile>/` (never
-over the frozen results), then `compare` writes `comparison.md` and `comparison.json` there:
+`sdmb reproduce` runs the whole pipeline with Snakemake into `reproductions/<profile>/` or `--into`
+(never over the frozen results nor another profile's tree: `sdmb.ownership`; never the tree it is
+compared with), then `compare` writes `comparison.md` and `comparison.json` there:
 
 - per dataset: is the data's sha256 the same (generation is deterministic on CPU; the manifest's record
   where the frozen data are absent);
@@ -31,6 +32,25 @@ from sdmb.layout import Paths
 
 YES_NO = {None: "n/a", True: "yes", False: "no"}
 CELL_KEYS = ("table", "task", "component", "statistic", "method", "protocol")
+
+
+def reproduce(params_file: str, params: dict, profile: str, reference: Paths, into: str | None, cores: int,
+              compare_only: bool = False) -> dict:
+    """`sdmb reproduce`: rerun into a tree of the profile's own (never the reference tree), then compare."""
+    from sdmb.pipeline import resolve
+
+    rerun = resolve(params, profile, into or f"reproductions/{profile}")[1]
+    _check_distinct(reference, rerun)
+    if not compare_only:
+        run_reproduction(params_file, profile, rerun.root, cores)
+    return write_comparison(reference, rerun)
+
+
+def _check_distinct(frozen: Paths, rerun: Paths) -> None:
+    """A tree compared with itself is bit-identical by construction: refuse it."""
+    if frozen.root.resolve() == rerun.root.resolve():
+        raise UserError(f"the rerun tree {rerun.root} is the tree it would be compared with ({frozen.root}), which "
+                        "proves nothing: pass --into a folder of its own, e.g. the default reproductions/<profile>.")
 
 
 def run_reproduction(params_file: str, profile: str, root: Path, cores: int) -> None:
@@ -97,7 +117,8 @@ def _datasets(paths: Paths, manifest: dict) -> dict[str, str | None]:
 
 
 def compare(frozen: Paths, rerun: Paths) -> dict:
-    """The comparison record of `rerun` against `frozen` (both trees must hold tables.csv and runs)."""
+    """The comparison record of `rerun` against `frozen` (two trees, each holding tables.csv and runs)."""
+    _check_distinct(frozen, rerun)
     if not (frozen.results / "tables.csv").exists():
         raise UserError(f"no frozen tables at {frozen.results / 'tables.csv'}: build them first (`snakemake --cores 2 results/tables.md`).")
     if not (rerun.results / "tables.csv").exists():
