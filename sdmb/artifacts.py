@@ -1,10 +1,16 @@
-"""`sdmb artifacts export`: the frozen datasets, behaviour policies and checkpoints as a DVC remote anyone can reach.
+"""`sdmb artifacts export` / `import`: the frozen datasets, behaviour policies and checkpoints as a DVC remote anyone can reach.
 
 A DVC remote on a plain folder has the same layout as the DVC cache (DVC 3: `files/md5/<2 hex>/<30 hex>`,
 a folder output as a `.dir` listing plus one object per file), so the bundle is the cache objects of
 every output that dvc.lock records, copied with their md5 checked, plus `SHA256SUMS` (for
 `sha256sum -c` after a download) and a README with the `dvc remote add` line for each place it can
 be published: a folder, an unpacked tarball, S3, an HTTP(S) server, Zenodo or a GitHub release.
+
+`import` is the way back in, and trusts nothing the bundle says about itself (a `.sha256` published
+beside a tarball is replaced by whoever replaces the tarball): every object is checked against the md5
+that dvc.lock, committed to git, records (a folder output through its `.dir` listing, itself checked
+against its md5 name) in a private folder beside the DVC cache before it is moved in; a tarball is
+read member by member, and anything but plain files and folders inside the bundle is refused.
 """
 
 from __future__ import annotations
@@ -13,10 +19,14 @@ import datetime as dt
 import hashlib
 import json
 import os
+import re
+import shutil
 import subprocess
 import tarfile
+import tempfile
+import zlib
 from dataclasses import dataclass
-from pathlib import Path
+from pathlib import Path, PurePosixPath
 
 import yaml
 from tqdm import tqdm
@@ -26,7 +36,10 @@ from sdmb.integrity import file_hash
 from sdmb.io import atomic_path, write_text
 
 OBJECTS = Path("files/md5")  # where DVC 3 keeps md5-addressed objects, in a cache and in a remote alike
+OBJECT_NAME = re.compile(r"files/md5/[0-9a-f]{2}/[0-9a-f]{30}(\.dir)?")
 SUMS = "SHA256SUMS"
+REMOTE = "bundle"  # the name `import` gives a bundle it reads as a DVC remote
+TARBALL = (".tar.gz", ".tgz", ".tar")
 
 
 @dataclass(frozen=True)
@@ -182,17 +195,188 @@ Made by `sdmb --profile {summary['profile']} artifacts export`, {summary['create
 """
 
 
-def export(params: dict, profile, paths, dest: Path, tar: bool = False) -> dict:
-    """`sdmb artifacts export`: every cached output under the profile's artifact folders."""
-    from sdmb.reports.manifest import git_state
-
+def profile_outputs(profile, paths) -> list[Output]:
+    """Every cached output dvc.lock records under the profile's artifact folders."""
     roots = (paths.data, paths.checkpoints, paths.results, paths.paper)  # behaviour policies are under data
     outputs = cached_outputs(roots=roots)
     if not outputs:
         raise UserError(f"dvc.lock records no cached output under {', '.join(map(str, roots))} for profile "
                         f"'{profile.name}': run `sdmb --profile {profile.name} dvc-yaml` and `dvc repro` first.")
+    return outputs
+
+
+def export(params: dict, profile, paths, dest: Path, tar: bool = False) -> dict:
+    """`sdmb artifacts export`: every cached output under the profile's artifact folders."""
+    from sdmb.reports.manifest import git_state
+
+    outputs = profile_outputs(profile, paths)
     dest = Path(dest)
     if dest.exists() and any(dest.iterdir()):
         raise UserError(f"{dest} exists and is not empty: choose a new folder for the bundle.")
     return export_bundle(dest, outputs, profile.name, git_state(Path.cwd())["commit"], tar=tar)
 
+
+
+# ------------------------------------------------------------------------------------------ import
+def import_bundle(profile, paths, source: str) -> dict:
+    """`sdmb artifacts import`: the profile's objects from a bundle into the DVC cache, checked, then checked out."""
+    _check_lock_is_committed()
+    outputs = profile_outputs(profile, paths)
+    cache = dvc_cache_dir()
+    if "://" in source and not source.endswith(TARBALL):
+        _dvc("remote", "add", "--local", "--force", "--default", REMOTE, source)
+        _dvc("remote", "modify", "--local", REMOTE, "verify", "true")  # DVC re-hashes every object it downloads
+        _dvc("fetch", "--remote", REMOTE, *(o.path for o in outputs))
+        moved = None
+    else:
+        cache.parent.mkdir(parents=True, exist_ok=True)
+        staging = Path(tempfile.mkdtemp(prefix=".sdmb-import-", dir=cache.parent))  # same file system: moves are renames
+        try:
+            bundle = _stage(source, staging)
+            moved = _move_into(cache, bundle, verified_objects(bundle, outputs, source))
+        finally:
+            shutil.rmtree(staging, ignore_errors=True)
+    _dvc("checkout", *(o.path for o in outputs))
+    return {"outputs": len(outputs), "moved": moved, "remote": REMOTE if moved is None else None}
+
+
+def _check_lock_is_committed() -> None:
+    """The trust root is dvc.lock as git holds it, not as the working tree may have been edited."""
+    done = subprocess.run(["git", "diff", "--quiet", "HEAD", "--", "dvc.lock"], capture_output=True)
+    if done.returncode:
+        raise UserError("dvc.lock differs from the commit (or this is not a git clone), and a bundle is checked against "
+                        "the committed one: run `git checkout dvc.lock` in a clone of the repository, then import again.")
+
+
+def _dvc(*args: str) -> None:
+    done = subprocess.run(["dvc", *args], capture_output=True, text=True)
+    if done.returncode:
+        lines = (done.stderr + done.stdout).strip().splitlines() or ["no output"]
+        last = next((line for line in reversed(lines) if line.startswith("ERROR")), lines[-1])
+        raise UserError(f"`dvc {' '.join(args[:2])}` failed ({last}): check the bundle's address and run it again.")
+
+
+def _stage(source: str, staging: Path) -> Path:
+    """A private copy of the bundle in `staging` (downloaded, unpacked or copied); return the folder holding SHA256SUMS."""
+    if "://" in source:  # a tarball at a URL DVC can read (a Zenodo record, a GitHub release)
+        _dvc("get-url", source, str(staging / "download.tar"))
+        _extract(staging / "download.tar", staging / "bundle", source)
+    elif Path(source).is_dir():
+        _copy_folder(Path(source), staging / "bundle")
+    elif Path(source).is_file():
+        _extract(Path(source), staging / "bundle", source)
+    else:
+        raise UserError(f"{source} does not exist: give a bundle folder, its tarball, or a URL (see docs/ARTIFACTS.md).")
+    found = sorted(staging.glob(f"bundle/{SUMS}")) + sorted(staging.glob(f"bundle/*/{SUMS}"))
+    if len(found) != 1:
+        raise UserError(f"{source} holds no single {SUMS}, so it is not a bundle made by `sdmb artifacts export`: "
+                        "check that you downloaded the right file.")
+    return found[0].parent
+
+
+def _extract(tarball: Path, into: Path, source: str) -> None:
+    """Unpack plain files and folders only, each checked to land inside `into` (tarfile's own filter is not relied on)."""
+    seen = set()
+    try:
+        with tarfile.open(tarball, "r:*") as archive:
+            for member in archive:
+                name = _member_path(member, source)
+                if name is None:
+                    continue
+                if name in seen:
+                    raise UserError(f"{source} is refused: its member '{member.name}' appears twice: download it again from its publisher.")
+                seen.add(name)
+                target = into / name
+                if member.isdir():
+                    target.mkdir(parents=True, exist_ok=True)
+                    continue
+                target.parent.mkdir(parents=True, exist_ok=True)
+                with archive.extractfile(member) as src, open(target, "xb") as dst:
+                    shutil.copyfileobj(src, dst)
+    except (tarfile.TarError, EOFError, OSError, zlib.error) as error:
+        raise UserError(f"{source} is not a readable tarball ({type(error).__name__}: {error}), e.g. truncated in the "
+                        "download: download it again.") from error
+
+
+def _member_path(member: tarfile.TarInfo, source: str) -> PurePosixPath | None:
+    """The member's path inside the bundle, or a UserError for one that escapes it or is not a plain file or folder."""
+    kind = next((k for test, k in ((member.issym, "a symbolic link"), (member.islnk, "a hard link"),
+                                   (member.isdev, "a device or FIFO")) if test()), None)
+    if kind is None and not (member.isfile() or member.isdir()):
+        kind = "neither a file nor a folder"
+    if kind:
+        raise UserError(f"{source} is refused: its member '{member.name}' is {kind}, and a bundle holds only plain files "
+                        "and folders: download it again from its publisher or ask them to re-export it.")
+    path = PurePosixPath(member.name)
+    if path.is_absolute() or ".." in path.parts or "\\" in member.name or "\0" in member.name:
+        raise UserError(f"{source} is refused: its member '{member.name}' would land outside the bundle: download it "
+                        "again from its publisher or ask them to re-export it.")
+    parts = [part for part in path.parts if part != "."]
+    return PurePosixPath(*parts) if parts else None
+
+
+def _copy_folder(folder: Path, into: Path) -> None:
+    """Copy a bundle folder's plain files; a link or special file in it is refused, as in a tarball."""
+    for top, dirs, files in os.walk(folder):
+        for name in dirs + files:
+            path = Path(top) / name
+            if path.is_symlink() or not (path.is_dir() or path.is_file()):
+                raise UserError(f"{folder} is refused: {path} is a link or a special file, and a bundle holds only plain "
+                                "files and folders: copy the bundle again from its publisher.")
+            if path.is_file():
+                (into / path.relative_to(folder)).parent.mkdir(parents=True, exist_ok=True)
+                shutil.copyfile(path, into / path.relative_to(folder))
+
+
+def verified_objects(bundle: Path, outputs: list[Output], source: str) -> list[Path]:
+    """The objects (relative to `bundle`) the outputs need, each matching SHA256SUMS and the md5 that dvc.lock records."""
+    sums = _read_sums(bundle, source)
+    for relative, sha in sums.items():
+        if file_hash(bundle / relative) != sha:
+            raise UserError(f"{bundle.name}/{relative} in {source} does not match its line in {SUMS} (corrupted in "
+                            "transfer): download the bundle again.")
+    needed: dict[Path, str] = {}
+    for out in outputs:
+        _check_object(bundle, object_path(out.md5), out.path, sums, source)
+        needed[object_path(out.md5)] = out.path
+        if out.md5.endswith(".dir"):
+            for entry in json.loads((bundle / object_path(out.md5)).read_text()):
+                relative = object_path(entry["md5"])
+                _check_object(bundle, relative, f"{out.path}/{entry['relpath']}", sums, source)
+                needed[relative] = out.path
+    return sorted(needed)
+
+
+def _read_sums(bundle: Path, source: str) -> dict[Path, str]:
+    sums = {}
+    for line in (bundle / SUMS).read_text().splitlines():
+        sha, _, name = line.partition("  ")
+        if not (re.fullmatch(r"[0-9a-f]{64}", sha) and OBJECT_NAME.fullmatch(name) and (bundle / name).is_file()):
+            raise UserError(f"{source} is refused: its {SUMS} line '{line[:120]}' does not name an object of the bundle: "
+                            "download it again from its publisher or ask them to re-export it.")
+        sums[Path(name)] = sha
+    return sums
+
+
+def _check_object(bundle: Path, relative: Path, path: str, sums: dict[Path, str], source: str) -> None:
+    """`relative` must be listed in SHA256SUMS and hash to its md5 name, which dvc.lock (from git) chose."""
+    if relative not in sums:
+        raise UserError(f"{source} has no object for {path} ({relative}), so it was exported at another commit: export "
+                        "the bundle again at this commit, or check out the commit it was made from.")
+    if file_hash(bundle / relative, "md5") != relative.parent.name + relative.name.removesuffix(".dir"):
+        raise UserError(f"{relative} in {source} does not match the md5 that dvc.lock records for {path} (the bundle "
+                        "was altered or made from other files): nothing was imported; get the bundle again from its publisher.")
+
+
+def _move_into(cache: Path, bundle: Path, objects: list[Path]) -> int:
+    """Rename the verified objects into the cache (read-only, as DVC keeps them); return how many were new."""
+    moved = 0
+    for relative in objects:
+        target = cache / relative
+        if target.is_file():
+            continue
+        target.parent.mkdir(parents=True, exist_ok=True)
+        os.chmod(bundle / relative, 0o444)
+        os.replace(bundle / relative, target)
+        moved += 1
+    return moved

@@ -53,8 +53,13 @@ def _parser() -> argparse.ArgumentParser:
                                 description="Write DEST: the DVC cache objects of every output dvc.lock records for "
                                             "the profile, SHA256SUMS and a README with the `dvc remote add` lines.")
     export.add_argument("dest", help="a new folder for the bundle")
-    export.add_argument("--profile", dest="export_profile", default=None, metavar="PROFILE", help="the profile whose artifacts to export")
+    export.add_argument("--profile", dest="artifacts_profile", default=None, metavar="PROFILE", help="the profile whose artifacts to export")
     export.add_argument("--tar", action="store_true", help="also write DEST.tar.gz and DEST.tar.gz.sha256")
+    bring = actions.add_parser("import", help="check a bundle against dvc.lock, move its objects into the DVC cache, check them out",
+                               description="Check every object of BUNDLE against the md5 dvc.lock (from git) records, move "
+                                           "them into the DVC cache, and run `dvc checkout`; nothing enters the cache unchecked.")
+    bring.add_argument("bundle", help="a bundle folder, its tarball, or a URL DVC can read (a remote folder, or a tarball)")
+    bring.add_argument("--profile", dest="artifacts_profile", default=None, metavar="PROFILE", help="the profile whose artifacts to import")
     return parser
 
 
@@ -79,7 +84,7 @@ def run(argv: list[str] | None = None) -> int:
         return 0
 
     params = load_params(args.params)
-    profile, paths = pipeline.resolve(params, getattr(args, "export_profile", None) or args.profile, args.root)
+    profile, paths = pipeline.resolve(params, getattr(args, "artifacts_profile", None) or args.profile, args.root)
     if args.command == "plan":
         planned = {**pipeline.plan(profile, paths), "unavailable": pipeline.unavailable_tasks(profile, paths)}
         if args.output:
@@ -123,6 +128,13 @@ def run(argv: list[str] | None = None) -> int:
         from sdmb.dvc_stages import write_dvc_yaml
 
         write_dvc_yaml(params, profile, paths, args.output)
+    elif args.command == "artifacts" and args.action == "import":
+        from sdmb.artifacts import import_bundle
+
+        summary = import_bundle(profile, paths, args.bundle)
+        print(f"imported {args.bundle}: {summary['outputs']} outputs checked against dvc.lock and checked out"
+              + (f" ({summary['moved']} new objects in the DVC cache)" if summary["remote"] is None
+                 else f" (fetched through the DVC remote '{summary['remote']}', verify = true)"))
     elif args.command == "artifacts":
         from sdmb.artifacts import export
 

@@ -8,64 +8,27 @@ import functools
 import http.server
 import os
 import shutil
-import subprocess
-import sys
 import tarfile
 import threading
 from pathlib import Path
 
 import pytest
-import yaml
 
 from sdmb.artifacts import Output, cached_outputs
-
-ROOT = Path(__file__).resolve().parents[1]
-WORKFLOW_FILES = ("Snakefile", "params.yaml", "paper/reported.csv", ".dvcignore")
-PACKAGES = ("sdmb", "baselines")  # DVC stages depend on the sources
-ENV = {**os.environ, "PYTHONPATH": str(ROOT), "SDMB_THREADS": "1"}
+from smoke_repo import export_bundle, make_origin, run, sdmb
 
 pytestmark = pytest.mark.slow
-
-
-def run(cmd: list[str], cwd: Path) -> subprocess.CompletedProcess:
-    result = subprocess.run(cmd, cwd=cwd, capture_output=True, text=True, env=ENV)
-    assert result.returncode == 0, f"{' '.join(cmd)} failed:\n{result.stdout[-3000:]}\n{result.stderr[-3000:]}"
-    return result
-
-
-def sdmb(*args: str) -> list[str]:
-    return [sys.executable, "-m", "sdmb.cli", "--profile", "smoke", *args]
 
 
 @pytest.fixture(scope="module")
 def origin(tmp_path_factory) -> Path:
     """A git repository holding a smaller smoke pipeline (one method), run with `dvc repro` and committed."""
-    repo = tmp_path_factory.mktemp("origin")
-    for name in WORKFLOW_FILES:
-        (repo / name).parent.mkdir(parents=True, exist_ok=True)
-        shutil.copy(ROOT / name, repo / name)
-    for name in PACKAGES:
-        shutil.copytree(ROOT / name, repo / name, ignore=shutil.ignore_patterns("__pycache__"))
-    params = yaml.safe_load((repo / "params.yaml").read_text())
-    smoke = params["profiles"]["smoke"]
-    smoke["methods"] = ["bc"]
-    smoke["generation"] = {"domains": {"pendulum": {"total_timesteps": 2048, "eval_every": 1024, "eval_episodes": 2,
-                                                    "dataset_steps": 1000, "random_episodes": 2}}}
-    smoke["train"] = {"steps": 100, "eval_every": 50, "eval_episodes": 1, "log_every": 50}
-    (repo / "params.yaml").write_text(yaml.safe_dump(params, sort_keys=False))
-    for cmd in (["git", "init", "-q"], ["git", "config", "user.email", "ci@example.org"], ["git", "config", "user.name", "CI"],
-                ["dvc", "init", "-q"], ["dvc", "config", "core.analytics", "false"], sdmb("dvc-yaml"), ["dvc", "repro", "-q"],
-                ["git", "add", "-A"], ["git", "commit", "-qm", "smoke results"]):
-        run(cmd, repo)
-    return repo
+    return make_origin(tmp_path_factory.mktemp("origin"))
 
 
 @pytest.fixture(scope="module")
 def bundle(origin, tmp_path_factory) -> Path:
-    dest = tmp_path_factory.mktemp("published") / "sdmb-smoke"
-    printed = run(sdmb("artifacts", "export", "--tar", str(dest)), origin).stdout
-    assert "objects" in printed and "README.md" in printed
-    return dest
+    return export_bundle(origin, tmp_path_factory.mktemp("published") / "sdmb-smoke")
 
 
 def test_the_bundle_holds_every_cached_output_with_checksums(origin, bundle):
