@@ -226,7 +226,12 @@ def import_bundle(profile, paths, source: str) -> dict:
     if "://" in source and not source.endswith(TARBALL):
         _dvc("remote", "add", "--local", "--force", "--default", REMOTE, source)
         _dvc("remote", "modify", "--local", REMOTE, "verify", "true")  # DVC re-hashes every object it downloads
-        _dvc("fetch", "--remote", REMOTE, *(o.path for o in outputs))
+        _dvc("fetch", "--remote", REMOTE, *(o.path for o in outputs))  # quiet about objects the remote lacks
+        try:
+            objects_of(outputs, cache)
+        except UserError as missing:
+            raise UserError(f"{source} did not supply every object dvc.lock records (`dvc fetch` left some out of the "
+                            "DVC cache): check the bundle's address, or export the bundle again at this commit.") from missing
         moved = None
     else:
         cache.parent.mkdir(parents=True, exist_ok=True)
