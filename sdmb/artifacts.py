@@ -3,8 +3,8 @@
 A DVC remote on a plain folder has the same layout as the DVC cache (DVC 3: `files/md5/<2 hex>/<30 hex>`,
 a folder output as a `.dir` listing plus one object per file), so the bundle is the cache objects of
 every output that dvc.lock records, copied with their md5 checked, plus `SHA256SUMS` (for
-`sha256sum -c` after a download) and a README with the `dvc remote add` line for each place it can
-be published: a folder, an unpacked tarball, S3, an HTTP(S) server, Zenodo or a GitHub release.
+`sha256sum -c` after a download) and a README with the `sdmb artifacts import` line for each place it
+can be published: a folder, a tarball, S3, an HTTP(S) server, Zenodo or a GitHub release.
 
 `import` is the way back in, and trusts nothing the bundle says about itself (a `.sha256` published
 beside a tarball is replaced by whoever replaces the tarball): every object is checked against the md5
@@ -162,34 +162,26 @@ dvc.lock records at commit `{summary['commit']}`:
 
 {listing}
 
-`{SUMS}` holds the sha256 of every object (`sha256sum -c {SUMS}` inside this folder). With
-`verify true` (below) `dvc pull` also re-hashes every object against the md5 that dvc.lock, which
-git holds, records for it; then `sdmb` checks each file against the hash recorded beside it
-before reading it.
+`{SUMS}` holds the sha256 of every object (`sha256sum -c {SUMS}` inside this folder): a check for
+transfer errors only. The defence is dvc.lock, which git holds: in a clone of the repository at that
+commit, import the bundle, which checks every object against the md5 dvc.lock records before it
+enters the DVC cache, refuses tarball members that are links or escape the bundle, and checks the
+artifacts out:
 
-In a clone of the repository at that commit, add the bundle as a remote, then pull:
+    sdmb --profile {summary['profile']} artifacts import /path/to/{name}          # this folder (a disk, a share)
+    sdmb --profile {summary['profile']} artifacts import {name}.tar.gz            # the tarball, downloaded
+    sdmb --profile {summary['profile']} artifacts import https://zenodo.org/records/RECORD/files/{name}.tar.gz
+    sdmb --profile {summary['profile']} artifacts import s3://BUCKET/sdmb-bench   # a remote (pip install "dvc[s3]")
+    sdmb --profile {summary['profile']} artifacts import https://HOST/PATH/{name} # any HTTP(S) server serving this folder
+    dvc status        # "Data and pipelines are up to date."
 
-    # this folder, where it lies (a disk, a share)
-    dvc remote add -d bundle /path/to/{name}
+Or as a plain DVC remote, always with `verify true`, so that `dvc pull` re-hashes every object
+against the md5 dvc.lock records (then `sdmb` checks each file against the hash recorded beside it
+before reading it):
 
-    # the tarball, unpacked (GitHub release asset, Zenodo record, any download)
-    sha256sum -c {name}.tar.gz.sha256 && tar xzf {name}.tar.gz
-    dvc remote add -d bundle "$PWD/{name}"
-
-    # S3 (pip install "dvc[s3]"), after `aws s3 sync {name} s3://BUCKET/sdmb-bench`
-    dvc remote add -d bundle s3://BUCKET/sdmb-bench
-
-    # any HTTP(S) server that serves this folder as static files
-    dvc remote add -d bundle https://HOST/PATH/{name}
-
-    # Zenodo or a GitHub release serve single files, not a folder tree: attach {name}.tar.gz and its
-    # .sha256, then download, check and unpack them as above
-    curl -LO https://zenodo.org/records/RECORD/files/{name}.tar.gz
-    curl -LO https://zenodo.org/records/RECORD/files/{name}.tar.gz.sha256
-
+    dvc remote add -d bundle /path/to/{name}        # or s3://BUCKET/sdmb-bench, https://HOST/PATH/{name}
     dvc remote modify bundle verify true
     dvc pull
-    dvc status        # "Data and pipelines are up to date."
 
 Made by `sdmb --profile {summary['profile']} artifacts export`, {summary['created']}.
 """
