@@ -208,7 +208,6 @@ def export(params: dict, profile, paths, dest: Path, tar: bool = False) -> dict:
     return export_bundle(dest, outputs, profile.name, git_state(Path.cwd())["commit"], tar=tar)
 
 
-
 # ------------------------------------------------------------------------------------------ import
 def import_bundle(profile, paths, source: str) -> dict:
     """`sdmb artifacts import`: the profile's objects from a bundle into the DVC cache, checked, then checked out."""
@@ -239,8 +238,9 @@ def import_bundle(profile, paths, source: str) -> dict:
 
 def _check_lock_is_committed() -> None:
     """The trust root is dvc.lock as git holds it, not as the working tree may have been edited."""
-    done = subprocess.run(["git", "diff", "--quiet", "HEAD", "--", "dvc.lock"], capture_output=True)
-    if done.returncode:
+    committed = subprocess.run(["git", "cat-file", "-e", "HEAD:dvc.lock"], capture_output=True)
+    changed = subprocess.run(["git", "status", "--porcelain", "--", "dvc.lock"], capture_output=True, text=True)
+    if committed.returncode or changed.returncode or changed.stdout.strip():
         raise UserError("dvc.lock differs from the commit (or this is not a git clone), and a bundle is checked against "
                         "the committed one: run `git checkout dvc.lock` in a clone of the repository, then import again.")
 

@@ -186,3 +186,10 @@ def test_a_tampered_bundle_is_refused_and_nothing_enters_the_cache(origin, bundl
     assert not list((clone / ".dvc").glob(".sdmb-import-*"))  # the staging folder is gone
     assert not (clone / "checkpoints").exists() and not (clone / "data").exists()
     assert not (tmp_path.parent / "x").exists()
+
+
+def test_a_dvc_lock_edited_after_the_commit_is_no_trust_root(bundle, clone):
+    with (clone / "dvc.lock").open("a") as lock:
+        lock.write("# edited\n")
+    refused(sdmb("artifacts", "import", str(bundle)), clone, "dvc.lock differs from the commit")
+    assert not (clone / ".dvc/cache").exists()
