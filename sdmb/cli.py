@@ -51,7 +51,7 @@ def _parser() -> argparse.ArgumentParser:
     actions = artifacts.add_subparsers(dest="action", required=True, metavar="ACTION")
     export = actions.add_parser("export", help="write a DVC remote folder (and tarball) anyone can `dvc pull` from",
                                 description="Write DEST: the DVC cache objects of every output dvc.lock records for "
-                                            "the profile, SHA256SUMS and a README with the `dvc remote add` lines.")
+                                            "the profile, SHA256SUMS and a README with the `sdmb artifacts import` lines.")
     export.add_argument("dest", help="a new folder for the bundle")
     export.add_argument("--profile", dest="artifacts_profile", default=None, metavar="PROFILE", help="the profile whose artifacts to export")
     export.add_argument("--tar", action="store_true", help="also write DEST.tar.gz and DEST.tar.gz.sha256")

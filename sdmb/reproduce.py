@@ -29,6 +29,7 @@ from sdmb.checkpoints import weights_digest
 from sdmb.errors import UserError
 from sdmb.io import read_json, sha256_of, write_json, write_text
 from sdmb.layout import Paths
+from sdmb.pipeline import resolve
 
 YES_NO = {None: "n/a", True: "yes", False: "no"}
 CELL_KEYS = ("table", "task", "component", "statistic", "method", "protocol")
@@ -37,8 +38,6 @@ CELL_KEYS = ("table", "task", "component", "statistic", "method", "protocol")
 def reproduce(params_file: str, params: dict, profile: str, reference: Paths, into: str | None, cores: int,
               compare_only: bool = False) -> dict:
     """`sdmb reproduce`: rerun into a tree of the profile's own (never the reference tree), then compare."""
-    from sdmb.pipeline import resolve
-
     rerun = resolve(params, profile, into or f"reproductions/{profile}")[1]
     _check_distinct(reference, rerun)
     if not compare_only:
