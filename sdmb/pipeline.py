@@ -6,6 +6,7 @@ previous one wrote, so any stage can be rerun, cached, pushed and pulled on its 
 
 from __future__ import annotations
 
+import sys
 import time
 from pathlib import Path
 
@@ -15,6 +16,7 @@ from sdmb.io import read_json, write_json
 from sdmb.layout import Paths
 from sdmb.methods import Dims, build_config, get_method
 from sdmb.ownership import check_owner
+from sdmb.resources import evaluate_resources, train_resources
 from sdmb.tasks import get_task
 
 
@@ -60,11 +62,12 @@ def _setup(params: dict, profile: Profile, task_name: str, method: str, seed: in
     from sdmb.runtime import pick_device, seed_everything, set_threads
     from sdmb.training import TrainConfig
 
-    set_threads()
     task, spec = get_task(task_name), get_method(method)
     settings = run_settings(params, profile, method)
+    threads = set_threads(train_resources(method, settings, task.name).threads)
     generator = seed_everything(seed)
     device = pick_device(settings["device"])
+    print(f"{_run_name(task.name, method, seed)}: training on {device}, {threads} CPU thread(s)", file=sys.stderr)
     model_config = build_config(spec, settings["model"])  # a bad setting fails before any data is read
     train_config = dataclass_from(TrainConfig, settings["train"], f"methods.{method}.train")
     remake = _dataset_command(profile, task.name)
@@ -151,11 +154,11 @@ def stage_evaluate(params: dict, profile: Profile, task_name: str, method: str, 
     from sdmb.runtime import pick_device, seed_everything, set_threads, versions
     from sdmb.spiking import neuron_parameters
 
-    set_threads()
     seed_everything(seed)
     task = get_task(task_name)
     ckpt_dir = paths.checkpoint_dir(task.name, method, seed)
     settings = run_settings(params, profile, method)
+    set_threads(evaluate_resources(method, settings, task.name).threads)
     device = pick_device(settings["device"])
     model, normalization, payload = _load_run(params, profile, task.name, method, seed, paths, device)
     history = read_json(ckpt_dir / "history.json")
@@ -305,10 +308,10 @@ def stage_energy(params: dict, profile: Profile, task_name: str, method: str, se
     from sdmb.energy import collect_contexts, measure_energy
     from sdmb.runtime import pick_device, seed_everything, set_threads
 
-    set_threads()
     seed_everything(seed)
     task = get_task(task_name)
     settings = run_settings(params, profile, method)
+    set_threads(evaluate_resources(method, settings, task.name).threads)  # rollouts, like the evaluation's
     energy_params = params.get("energy", {})
     device = pick_device(settings["device"])
     model, normalization, payload = _load_run(params, profile, task.name, method, seed, paths, device)

@@ -55,11 +55,17 @@ def seed_everything(seed: int) -> torch.Generator:
     return torch.Generator().manual_seed(seed)
 
 
-def set_threads() -> None:
-    """Use the cores Snakemake gave this job (SDMB_THREADS / OMP_NUM_THREADS), else torch's default."""
+def set_threads(declared: int) -> int:
+    """Run on the threads the job declares (sdmb/resources.py), whichever engine started it; return them.
+
+    The thread count changes the order of floating-point reductions, and so the weights: a job
+    must not train other weights under `dvc repro` or a plain `sdmb train` than under Snakemake.
+    SDMB_THREADS (or OMP_NUM_THREADS), when set, overrides the declaration: the Snakefile sets it
+    to the same number, a scheduler that grants fewer cores sets it lower.
+    """
     threads = os.environ.get("SDMB_THREADS") or os.environ.get("OMP_NUM_THREADS")
-    if threads:
-        torch.set_num_threads(max(1, int(threads)))
+    torch.set_num_threads(max(1, int(threads)) if threads else declared)
+    return torch.get_num_threads()
 
 
 def versions() -> dict[str, str]:

@@ -335,3 +335,21 @@ def test_a_run_with_trained_neurons_records_each_layers_decay_and_threshold(copy
     assert set(recorded) == set(metrics["firing_rates"])  # every LIF layer of the model
     assert all(0 < p["decay"] < 1 and p["threshold"] > 0 for p in recorded.values())
     assert any((p["decay"], p["threshold"]) != (0.25, 0.5) for p in recorded.values())  # trained: they moved
+
+
+# ------------------------------------------------------------------ one result, whichever engine runs it
+def test_a_job_started_without_snakemakes_thread_setting_trains_the_same_weights(copy, tmp_path):
+    """`dvc repro` and a plain `sdmb train` set no SDMB_THREADS: the job still runs on the threads it declares."""
+    from sdmb.checkpoints import weights_digest
+
+    plain = tmp_path / "plain"
+    shutil.copytree(copy, plain)
+    env = {k: v for k, v in os.environ.items() if k not in ("SDMB_THREADS", "OMP_NUM_THREADS")}
+    env["PYTHONPATH"] = str(ROOT)
+    started = subprocess.run([sys.executable, "-m", "sdmb.cli", "--profile", "smoke", "train", TASK, "bc", "0"],
+                             cwd=plain, env=env, capture_output=True, text=True)
+    assert started.returncode == 0, started.stderr[-3000:]
+    assert ", 1 CPU thread(s)" in started.stderr  # what the job declares (sdmb/resources.py), not torch's default
+    assert sdmb(copy, "train", TASK, "bc", "0").returncode == 0  # as the Snakefile runs it: SDMB_THREADS=1
+    digests = {weights_digest(only(w, f"**/{TASK}/bc/seed0/model.pt")) for w in (plain, copy)}
+    assert len(digests) == 1
