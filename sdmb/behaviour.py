@@ -42,8 +42,9 @@ from tqdm.auto import tqdm
 from sdmb.datasets import minari_root
 from sdmb.envs import make_env
 from sdmb.errors import UserError
-from sdmb.integrity import CorruptArtifact, locked_md5, verify_file
+from sdmb.integrity import Record, file_hash, held_by_git, note_made, note_made_hash, restore_hint, verify_artifact
 from sdmb.io import atomic_path, hashes_of, read_json, write_json
+from sdmb.policy_zip import load_policy
 from sdmb.tasks import D4RL_DATASETS, D4RL_REFERENCE, TASKS, Task
 
 ALGORITHMS: dict[str, type[BaseAlgorithm]] = {"sac": SAC, "ppo": PPO}
@@ -165,6 +166,7 @@ def train_behaviour(domain: str, behaviour_root: Path, generation: GenerationCon
     """
     home = Path(behaviour_root) / domain
     if (home / "training.json").exists():
+        held_by_git(home / "training.json", file_hash(home / "training.json"), _restore(home, domain))
         record = read_json(home / "training.json")
         if record["config"] != generation.training_dict():
             raise UserError(
@@ -209,6 +211,9 @@ def train_behaviour(domain: str, behaviour_root: Path, generation: GenerationCon
             "files": hashes_of(tmp)[1],  # the policies and the replay, checked before each use
         }
         write_json(tmp / "training.json", record)
+        for sha256 in record["files"].values():  # receipts: made here (sdmb.integrity)
+            note_made_hash(sha256)
+        note_made(tmp / "training.json")
     return read_json(home / "training.json")
 
 
@@ -428,8 +433,10 @@ def _rollout(home: Path, part: str, training: dict[str, Any], folder: Path, gene
     seed = _derived_seed(generation.seed, part)
     with minari_root(folder), _torch_threads(generation.torch_threads):
         set_random_seed(seed)
-        model = ALGORITHMS[generation.algorithm].load(verified_policy(home, part, training), device="cpu")
-        recorder = _Recorder(make_env(_domain_task(training["domain"])), seed=seed)
+        task = _domain_task(training["domain"])
+        model = load_policy(verified_policy(home, part, training), ALGORITHMS[generation.algorithm], task,
+                            generation.hyperparameters, _restore(home, training["domain"]))
+        recorder = _Recorder(make_env(task), seed=seed)
         try:
             obs, _ = recorder.reset()
             for _ in tqdm(range(generation.dataset_steps), desc=dataset_id, unit="step", mininterval=2.0):
@@ -444,7 +451,7 @@ def _rollout(home: Path, part: str, training: dict[str, Any], folder: Path, gene
 
 
 def verified_policy(home: Path, part: str, training: dict[str, Any]) -> Path:
-    """`home/<part>.zip`, once it matches its recorded hash: SB3's `load` unpickles parts of the zip, which can run code."""
+    """`home/<part>.zip`, once it matches its recorded hash (sdmb.policy_zip then loads it without unpickling)."""
     return verified_file(home, f"{part}.zip", training)
 
 
@@ -459,18 +466,15 @@ def verified_replay(home: Path, dataset_id: str, training: dict[str, Any]) -> Pa
 
 
 def verified_file(home: Path, relative: str, training: dict[str, Any]) -> Path:
-    """`home/relative` once it matches the hash training.json (or, for older runs, dvc.lock) records for it."""
+    """`home/relative` once it matches git's record for it (sdmb.integrity), else the hash training.json records."""
     path = Path(home) / relative
-    restore = f"restore it with `dvc pull`, or delete {home} and rerun `sdmb behaviour {training['domain']}`"
-    recorded = training.get("files", {}).get(relative)
-    if recorded:
-        verify_file(path, recorded, str(Path(home) / "training.json"), restore)
-    elif locked := locked_md5(path):
-        verify_file(path, locked, "dvc.lock", restore, algorithm="md5")
-    else:
-        raise CorruptArtifact(f"{path} has no recorded hash (neither training.json nor dvc.lock records it), so it was "
-                              f"not read: {restore}.")
+    local = Record(training.get("files", {}).get(relative), str(Path(home) / "training.json"))
+    verify_artifact(path, local, _restore(home, training["domain"]))
     return path
+
+
+def _restore(home: Path, domain: str) -> str:
+    return restore_hint(f"sdmb behaviour {domain}", home)
 
 
 def _random_returns(task: Task, generation: GenerationConfig) -> list[float]:

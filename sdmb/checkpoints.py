@@ -17,8 +17,9 @@ from pathlib import Path
 import torch
 
 from sdmb.errors import UserError
-from sdmb.integrity import CorruptArtifact, file_hash, locked_md5, restore_hint, verify_file
-from sdmb.io import atomic_path, read_json
+from sdmb.integrity import (CorruptArtifact, Record, file_hash, held_by_git, note_made, note_made_hash, restore_hint,
+                            verify_artifact)
+from sdmb.io import atomic_path, read_json, write_json
 from sdmb.methods import Dims, PolicyModel, build_config, get_method
 from sdmb.trajectories import Normalization
 
@@ -38,7 +39,9 @@ def save_checkpoint(path: Path, method: str, model: PolicyModel, model_config, d
     }
     with atomic_path(path) as tmp:
         torch.save(payload, tmp)
-        return file_hash(tmp)
+        digest = file_hash(tmp)
+    note_made_hash(digest)  # made here: later stages accept it even where it differs from git's record
+    return digest
 
 
 def load_plain(path: Path, map_location="cpu", restore: str = "restore it with `dvc pull`") -> dict:
@@ -82,23 +85,26 @@ def load_checkpoint(path: Path, device: torch.device | str = "cpu", restore: str
     return model, Normalization.from_dict(payload["normalization"]), payload
 
 
-def load_run_checkpoint(ckpt_dir: Path, device: torch.device | str = "cpu", remake: str | None = None):
-    """load_checkpoint of `ckpt_dir/model.pt` after checking it against the hash the run recorded.
+def write_history(ckpt_dir: Path, history: dict, checkpoint_sha256: str) -> None:
+    """Write the run's history.json, which records model.pt's sha256, and leave a receipt for it (sdmb.integrity)."""
+    path = Path(ckpt_dir) / HISTORY
+    write_json(path, {**history, "checkpoint": {"file": "model.pt", "sha256": checkpoint_sha256}})
+    note_made(path)
 
-    The hash is history.json's; a run made before it was recorded there is checked against
-    dvc.lock. A checkpoint with neither is refused: nothing vouches for it.
+
+def load_run_checkpoint(ckpt_dir: Path, device: torch.device | str = "cpu", remake: str | None = None):
+    """load_checkpoint of `ckpt_dir/model.pt` after checking it and its history.json against their hashes.
+
+    Git's record (dvc.lock, the tree's manifest) comes first; history.json's sha256 applies where git
+    records none or this machine made the file (sdmb.integrity). A checkpoint nothing vouches for is refused.
     """
     path = Path(ckpt_dir) / "model.pt"
-    restore = restore_hint(remake)
+    restore = restore_hint(remake, ckpt_dir)
     if not path.exists():
         raise UserError(f"no checkpoint at {path}: run `{remake}` first." if remake else f"no checkpoint at {path}.")
     history_path = Path(ckpt_dir) / HISTORY
+    if history_path.exists():
+        held_by_git(history_path, file_hash(history_path), restore)  # it records model.pt's hash: read only once vouched for
     recorded = (read_json(history_path).get("checkpoint") or {}).get("sha256") if history_path.exists() else None
-    if recorded:
-        verify_file(path, recorded, str(history_path), restore)
-    elif locked := locked_md5(path):
-        verify_file(path, locked, "dvc.lock", restore, algorithm="md5")
-    else:
-        raise CorruptArtifact(f"{path} has no recorded hash (neither {history_path} nor dvc.lock records it): {restore}.")
+    verify_artifact(path, Record(recorded, str(history_path)), restore)
     return load_checkpoint(path, device, restore)
-

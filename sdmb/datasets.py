@@ -26,7 +26,8 @@ import minari
 import numpy as np
 
 from sdmb.errors import UserError
-from sdmb.integrity import CorruptArtifact, restore_hint
+from sdmb.integrity import (CorruptArtifact, file_hash, held_by_git, made_here, manifest_dataset_sha256, not_frozen, note_made,
+                            note_made_hash, restore_hint)
 from sdmb.io import atomic_path, hashes_of, read_json, sha256_of, write_json
 from sdmb.tasks import STANDIN_SOURCE, Task, get_task
 
@@ -111,17 +112,20 @@ def dataset_hash(folder: Path, minari_ids: list[str]) -> str:
 
 
 def verify_dataset(folder: Path, info: dict[str, Any], restore: str) -> None:
-    """Raise CorruptArtifact naming the first file of `folder` that does not match dataset.json.
+    """Raise CorruptArtifact naming the first file of `folder` that git's record or dataset.json contradicts.
 
-    dataset.json records a sha256 per Minari dataset (over its file names and bytes) and, since
-    this check exists, per file; one read of each file checks both.
+    Git first (sdmb.integrity): dvc.lock's md5 per file, the tree manifest's sha256 over the task's
+    data; data it vouches for need no more. Else dataset.json's sha256 per Minari dataset (over its
+    file names and bytes) and, since this check exists, per file. One read of each file checks all.
     """
     info_path = Path(folder) / INFO_FILE
+    read = {dataset_id: _read_part(Path(folder) / dataset_id, restore) for dataset_id in info["ids"]}
+    if _held_by_manifest(folder, read, restore):
+        return
     parts = {part["id"]: part for part in info.get("parts", [])}
-    for dataset_id in info["ids"]:
+    for dataset_id, (digest, files) in read.items():
         path = Path(folder) / dataset_id
         part = parts.get(dataset_id, {"sha256": info["sha256"] if len(info["ids"]) == 1 else None})
-        digest, files = hashes_of(path) if path.is_dir() else (None, {})
         for name, recorded in part.get("files", {}).items():
             if files.get(name) != recorded:
                 problem = "is missing although" if name not in files else "does not match the sha256 recorded in"
@@ -131,6 +135,27 @@ def verify_dataset(folder: Path, info: dict[str, Any], restore: str) -> None:
                                   f"changed files): {restore}.")
     if parts and _combined_hash({i: parts[i]["sha256"] for i in info["ids"]}) != info["sha256"]:
         raise CorruptArtifact(f"{info_path} is inconsistent (its parts do not make its sha256): {restore}.")
+
+
+def _read_part(path: Path, restore: str) -> tuple[str | None, dict[str, str]]:
+    """hashes_of one Minari dataset, each file checked against dvc.lock's md5 where it records one."""
+    digest, files = hashes_of(path) if path.is_dir() else (None, {})
+    for name, sha256 in files.items():
+        held_by_git(path / name, sha256, restore)
+    return digest, files
+
+
+def _held_by_manifest(folder: Path, read: dict[str, tuple[str | None, dict[str, str]]], restore: str) -> bool:
+    """Whether the tree's manifest records these data and they match; CorruptArtifact where they do not
+    and this machine did not make every file."""
+    record = manifest_dataset_sha256(folder)
+    if record is None or any(digest is None for digest, _ in read.values()):
+        return False
+    if _combined_hash({i: digest for i, (digest, _) in read.items()}) == record.digest:
+        return True
+    if all(made_here(sha256) for _, files in read.values() for sha256 in files.values()):
+        return False
+    raise not_frozen(Path(folder), record.where, restore)
 
 
 def _combined_hash(part_hashes: dict[str, str]) -> str:
@@ -186,6 +211,11 @@ def record_dataset(
         **(extra or {}),
     }
     write_json(Path(folder) / INFO_FILE, info)
+    if source != "local":  # sdmb made or downloaded these bytes (a "local" folder came from elsewhere): receipts
+        for part in parts:
+            for sha256 in part["files"].values():
+                note_made_hash(sha256)
+        note_made(Path(folder) / INFO_FILE)
     return info
 
 
@@ -220,8 +250,10 @@ def load_dataset(task: Task | str, data_root: Path, remake: str | None = None) -
         raise UserError(
             f"the dataset of task '{task.name}' is missing ({info_path} does not exist): make it with `{remake}`."
         )
+    restore = restore_hint(remake, folder)
+    held_by_git(info_path, file_hash(info_path), restore)
     info = read_json(info_path)
-    verify_dataset(folder, info, restore_hint(remake))
+    verify_dataset(folder, info, restore)
     trajectories: list[dict[str, np.ndarray]] = []
     spaces = []
     with minari_root(folder):
@@ -229,9 +261,7 @@ def load_dataset(task: Task | str, data_root: Path, remake: str | None = None) -
             try:
                 data = minari.load_dataset(dataset_id)
             except (FileNotFoundError, ValueError) as error:
-                raise UserError(
-                    f"the dataset of task '{task.name}' is incomplete ({error}): remake it with `sdmb dataset {task.name}`."
-                ) from error
+                raise UserError(f"the dataset of task '{task.name}' is incomplete ({error}): {restore}.") from error
             spaces.append((data.observation_space, data.action_space))
             trajectories.extend(_episode_arrays(episode) for episode in data.iterate_episodes())
     observation_space, action_space = spaces[0]

@@ -77,7 +77,7 @@ def _eval_cap(settings: dict) -> int | None:
 
 
 def stage_train(params: dict, profile: Profile, task_name: str, method: str, seed: int, paths: Paths) -> Path:
-    from sdmb.checkpoints import save_checkpoint
+    from sdmb.checkpoints import save_checkpoint, write_history
     from sdmb.evaluation import EvalSettings, rollout
     from sdmb.training import train
     from sdmb.trajectories import TrajectorySampler, compute_normalization
@@ -109,7 +109,7 @@ def stage_train(params: dict, profile: Profile, task_name: str, method: str, see
     meta = {"task": task.name, "seed": seed, "profile": profile.name, "settings": settings, "dataset": data.info,
             "device": str(device)}
     digest = save_checkpoint(out_dir / "model.pt", method, model, model_config, dims, normalization, meta)
-    write_json(out_dir / "history.json", {**history, "checkpoint": {"file": "model.pt", "sha256": digest}})
+    write_history(out_dir, history, digest)
     (out_dir / "state.pt").unlink(missing_ok=True)  # last: until history.json exists, a rerun resumes from it
     return out_dir / "model.pt"
 
