@@ -14,11 +14,11 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from sdmb.io import atomic_path, write_json, write_text
+from sdmb.io import atomic_path, write_text
 from sdmb.reports.appendix import compile_pdf, render_appendix
 from sdmb.reports.collect import runs_frame
 from sdmb.reports.figures import figure_plan, write_figures
-from sdmb.reports.manifest import build_manifest
+from sdmb.reports.manifest import update_manifest
 from sdmb.reports.markdown import render_markdown
 from sdmb.reports.plot_views import write_plot_views
 from sdmb.reports.report import Report, assemble_report
@@ -94,10 +94,9 @@ def build_tables(
     write_summary(report, out_dir / "summary.json")
     views = write_plot_views(report, out_dir / "plots")
     # The manifest last: it hashes the outputs above as well as the inputs.
-    manifest = build_manifest(report, data_root, checkpoints_root,
-                              outputs=[paths.tables_md, paths.tables_csv, paths.runs_csv, *paths.figures,
-                                       out_dir / "summary.json", *views])
-    write_json(paths.manifest, manifest)
+    update_manifest(paths.manifest, report, data_root, checkpoints_root,
+                    outputs=[paths.tables_md, paths.tables_csv, paths.runs_csv, *paths.figures, out_dir / "summary.json",
+                             *views])
     return paths
 
 

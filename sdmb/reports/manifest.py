@@ -3,18 +3,30 @@
 Enough to tell, later, whether two tables.md came from the same datasets, checkpoints, runs and
 code: the sha256 of every input file, the package versions, the git commit and whether the
 working tree had uncommitted changes.
+
+The frozen tree's manifest is part of the trust root (sdmb.integrity), so it never erases itself:
+a record of a file this command cannot see (a fresh clone before `dvc pull`) is kept as it was,
+and only a file this machine made (a receipt) may change its record; a file that differs from its
+record without one keeps the record, with a warning. A manifest whose records did not change is
+not rewritten, so a fresh clone's `sdmb tables` leaves it byte-identical.
 """
 
 from __future__ import annotations
 
 import datetime as dt
+import json
+import logging
 import os
 import subprocess
 from collections.abc import Iterable
 from importlib import metadata
 from pathlib import Path
 
-from sdmb.io import sha256_of
+from sdmb.integrity import made_here
+from sdmb.io import read_json, sha256_of, write_json
+
+log = logging.getLogger(__name__)
+BOOKKEEPING = ("created", "git")  # about the command that wrote the manifest, not about what it records
 
 PACKAGES = ("torch", "numpy", "mujoco", "gymnasium", "gymnasium-robotics", "minari", "stable-baselines3",
             "snakemake", "dvc", "rliable", "pandas", "matplotlib", "sdmb-bench")
@@ -47,6 +59,22 @@ def git_state(repo: str | os.PathLike | None = None) -> dict[str, object]:
     return {"commit": commit, "dirty": None if status is None else bool(status)}
 
 
+def update_manifest(path: str | os.PathLike, report, data_root: str | os.PathLike, checkpoints_root: str | os.PathLike,
+                    outputs: Iterable[str | os.PathLike] = ()) -> dict:
+    """Write the report's manifest to `path`, keeping the records of the one there (see the module's docstring)."""
+    path = Path(path)
+    previous = read_json(path) if path.exists() else {}
+    manifest = build_manifest(report, data_root, checkpoints_root, outputs, previous=previous)
+    if _records(manifest) != _records(previous):
+        write_json(path, manifest)
+    return manifest
+
+
+def _records(manifest: dict) -> dict:
+    """What a manifest records, as it reads back from JSON."""
+    return json.loads(json.dumps({k: v for k, v in manifest.items() if k not in BOOKKEEPING}))
+
+
 def _file_entry(path: Path) -> dict[str, str] | None:
     return {"path": str(path), "sha256": sha256_of(path)} if path.exists() else None
 
@@ -66,31 +94,55 @@ def _checkpoint_entry(path: Path) -> dict[str, str | None] | None:
     return {**entry, "weights_sha256": weights}
 
 
+def _kept(path: Path, previous: dict | None, entry_of) -> dict | None:
+    """The record of `path`: `entry_of(path)` where the file may replace `previous`, else `previous` as it was."""
+    if not path.exists():
+        return previous
+    if previous is None:
+        return entry_of(path)
+    sha256 = sha256_of(path)
+    if sha256 == previous.get("sha256"):
+        return previous
+    if not made_here(sha256):
+        log.warning("%s differs from its record in the manifest and was not made here: the record is kept", path)
+        return previous
+    return entry_of(path)
+
+
 def build_manifest(
     report,
     data_root: str | os.PathLike,
     checkpoints_root: str | os.PathLike,
     outputs: Iterable[str | os.PathLike] = (),
     now: dt.datetime | None = None,
+    previous: dict | None = None,
 ) -> dict:
-    """The manifest of a report: datasets, checkpoints, runs and the outputs written beside it."""
+    """The manifest of a report: datasets, checkpoints, runs and the outputs written beside it.
+
+    `previous`: the manifest this one replaces, whose records stand where no file here can change them.
+    """
+    previous = previous or {}
     datasets = {}
     for task, info in report.datasets.items():
         folder = Path(data_root) / task
+        before = previous.get("datasets", {}).get(task) or {}
         entry = {"sha256": info.sha256, "source": info.source, "ids": info.ids, "recorded_in": info.origin}
         if task in report.plan.unavailable:
             entry["unavailable"] = report.plan.unavailable[task]
-        entry["dataset_json"] = _file_entry(folder / "dataset.json")
+        if not (folder / "dataset.json").exists() and before:  # not here to read: what it recorded stands
+            entry |= {key: before.get(key) for key in ("sha256", "recorded_in")}
+        entry["dataset_json"] = _kept(folder / "dataset.json", before.get("dataset_json"), _file_entry)
         datasets[task] = entry
     runs = {}
     for r in report.records:
         checkpoint = Path(checkpoints_root) / r.task / r.method / f"seed{r.seed}" / "model.pt"
+        before = previous.get("runs", {}).get(r.key) or {}
         runs[r.key] = {
             "status": "ok" if r.ok else ("unavailable" if r.unavailable else "missing"),
             "note": r.note,
             "metrics": _file_entry(r.metrics_path),
             "energy": _file_entry(r.energy_path),
-            "checkpoint": _checkpoint_entry(checkpoint),
+            "checkpoint": _kept(checkpoint, before.get("checkpoint"), _checkpoint_entry),
             "dataset_sha256": (r.metrics.get("dataset") or {}).get("sha256") if r.ok else None,
         }
     return {
