@@ -211,8 +211,7 @@ def train_behaviour(domain: str, behaviour_root: Path, generation: GenerationCon
             "files": hashes_of(tmp)[1],  # the policies and the replay, checked before each use
         }
         write_json(tmp / "training.json", record)
-        for sha256 in record["files"].values():  # receipts: made here (sdmb.integrity)
-            note_made_hash(sha256)
+        note_made_hash(*record["files"].values())  # receipts: made here (sdmb.integrity)
         note_made(tmp / "training.json")
     return read_json(home / "training.json")
 

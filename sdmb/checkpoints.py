@@ -49,15 +49,18 @@ def load_plain(path: Path, map_location="cpu", restore: str = "restore it with `
     try:
         return torch.load(path, map_location=map_location, weights_only=True)
     except pickle.UnpicklingError as error:
-        found = re.search(r"Unsupported global: GLOBAL (\S+)", str(error))
-        asks = f"`{found.group(1)}`" if found else "objects beyond tensors and plain data"
-        raise CorruptArtifact(
-            f"{path} is not a plain-data checkpoint (its pickle asks for {asks}, which could run code), so it was "
-            f"not loaded: {restore}."
-        ) from None
+        raise not_plain_data(path, "checkpoint", error, restore) from None
     except (RuntimeError, EOFError, OSError) as error:
         reason = str(error).splitlines()[0].split(". ")[0]  # torch's first sentence names the fault
         raise CorruptArtifact(f"{path} cannot be read as a checkpoint ({reason}): {restore}.") from None
+
+
+def not_plain_data(path: Path, kind: str, error: pickle.UnpicklingError, restore: str) -> CorruptArtifact:
+    """The refusal of a pickle that `torch.load(weights_only=True)` stopped, naming what it asked for."""
+    found = re.search(r"Unsupported global: GLOBAL (\S+)", str(error))
+    asks = f"`{found.group(1)}`" if found else "objects beyond tensors and plain data"
+    return CorruptArtifact(f"{path} is not a plain-data {kind} (its pickle asks for {asks}, which could run code), so it "
+                           f"was not loaded: {restore}.")
 
 
 def weights_digest(path: Path) -> str:

@@ -212,9 +212,7 @@ def record_dataset(
     }
     write_json(Path(folder) / INFO_FILE, info)
     if source != "local":  # sdmb made or downloaded these bytes (a "local" folder came from elsewhere): receipts
-        for part in parts:
-            for sha256 in part["files"].values():
-                note_made_hash(sha256)
+        note_made_hash(*(sha256 for part in parts for sha256 in part["files"].values()))
         note_made(Path(folder) / INFO_FILE)
     return info
 

@@ -115,13 +115,14 @@ def restore_hint(remake: str | None, folder: str | os.PathLike | None = None) ->
 # ------------------------------------------------------------------------------------- receipts
 def note_made(*paths: str | os.PathLike) -> None:
     """Leave a receipt for each file this machine just wrote: its sha256 under `.sdmb/made/`."""
-    for path in paths:
-        note_made_hash(file_hash(path))
+    note_made_hash(*(file_hash(path) for path in paths))
 
 
-def note_made_hash(sha256: str) -> None:
+def note_made_hash(*sha256s: str) -> None:
+    """note_made for files whose sha256 the writer has already computed."""
     RECEIPTS.mkdir(parents=True, exist_ok=True)
-    (RECEIPTS / sha256).touch()
+    for sha256 in sha256s:
+        (RECEIPTS / sha256).touch()
 
 
 def made_here(sha256: str) -> bool:

@@ -24,6 +24,7 @@ import gymnasium as gym
 from stable_baselines3.common.base_class import BaseAlgorithm
 
 from sdmb.envs import make_env
+from sdmb.checkpoints import not_plain_data
 from sdmb.integrity import CorruptArtifact
 from sdmb.tasks import Task
 
@@ -54,9 +55,8 @@ def load_policy(path: Path, algorithm: type[BaseAlgorithm], task: Task, hyperpar
                               f"could run code, so it was not loaded: {restore}.")
     try:
         return algorithm.load(path, device="cpu", custom_objects={key: known[key] for key in serialized})
-    except pickle.UnpicklingError as error:
-        raise CorruptArtifact(f"{path} holds a tensor file whose pickle asks for more than plain data "
-                              f"({str(error).splitlines()[-1][:80]}), so it was not loaded: {restore}.") from None
+    except pickle.UnpicklingError as error:  # a .pth member: SB3 reads them with torch.load(weights_only=True)
+        raise not_plain_data(path, "policy zip", error, restore) from None
 
 
 def _serialized_entries(path: Path, restore: str) -> list[str]:

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import base64
 import hashlib
+import io
 import json
 import os
 import pickle
@@ -77,14 +78,11 @@ class _RunsCode:
         return exec, (f"open({str(self.marker)!r}, 'w').write('code ran')",)
 
 
-def craft_policy(workdir: Path, entry: str, marker: Path) -> Path:
-    """medium.zip with `entry` of its data JSON a cloudpickle payload, its sha256 rewritten in training.json."""
-    policy = only(workdir, "**/behaviour/pendulum/medium.zip")
+def rewrite_zip(policy: Path, members: dict[str, bytes]) -> None:
+    """Replace members of the policy zip, rewrite its sha256 in training.json (as whoever controls a remote can),
+    and delete the dataset, which must then be made from the policy again."""
     with zipfile.ZipFile(policy) as archive:
-        members = {name: archive.read(name) for name in archive.namelist()}
-    data = json.loads(members["data"])
-    data[entry] = {":type:": "<class 'object'>", ":serialized:": base64.b64encode(pickle.dumps(_RunsCode(marker))).decode()}
-    members["data"] = json.dumps(data).encode()
+        members = {**{name: archive.read(name) for name in archive.namelist()}, **members}
     with zipfile.ZipFile(policy, "w") as archive:
         for name, content in members.items():
             archive.writestr(name, content)
@@ -92,7 +90,16 @@ def craft_policy(workdir: Path, entry: str, marker: Path) -> Path:
     training = json.loads(training_path.read_text())
     training["files"]["medium.zip"] = file_hash(policy)
     training_path.write_text(json.dumps(training))
-    shutil.rmtree(only(workdir, f"**/{TASK}/dataset.json").parent)  # the dataset must be made from the policy again
+    shutil.rmtree(policy.parents[2] / TASK)  # data/behaviour/<domain>/medium.zip -> data/<task>
+
+
+def craft_policy(workdir: Path, entry: str, marker: Path) -> Path:
+    """medium.zip with `entry` of its data JSON a cloudpickle payload that would write `marker`."""
+    policy = only(workdir, "**/behaviour/pendulum/medium.zip")
+    with zipfile.ZipFile(policy) as archive:
+        data = json.loads(archive.read("data"))
+    data[entry] = {":type:": "<class 'object'>", ":serialized:": base64.b64encode(pickle.dumps(_RunsCode(marker))).decode()}
+    rewrite_zip(policy, {"data": json.dumps(data).encode()})
     return policy
 
 
@@ -109,6 +116,17 @@ def test_a_pickled_entry_the_harness_knows_is_replaced_never_unpickled(copy, tmp
     craft_policy(copy, "policy_class", marker)
     made = sdmb(copy, "dataset", TASK)
     assert made.returncode == 0, made.stderr[-3000:]
+    assert not marker.exists()
+
+
+def test_a_policy_zip_whose_tensor_file_would_run_code_is_refused(copy, tmp_path):
+    marker = tmp_path / "marker"
+    policy = only(copy, "**/behaviour/pendulum/medium.zip")
+    tensors = io.BytesIO()
+    torch.save({"weights": _RunsCode(marker)}, tensors)
+    rewrite_zip(policy, {"policy.pth": tensors.getvalue()})
+    message = one_sentence_error(sdmb(copy, "dataset", TASK))
+    assert str(policy.relative_to(copy)) in message and "`builtins.exec`" in message and "not loaded" in message
     assert not marker.exists()
 
 
