@@ -66,6 +66,8 @@ def _serialized_entries(path: Path, restore: str) -> list[str]:
             data = json.loads(archive.read("data"))
     except (zipfile.BadZipFile, KeyError, UnicodeDecodeError, json.JSONDecodeError) as error:
         raise CorruptArtifact(f"{path} is not a stable-baselines3 policy zip ({error}): {restore}.") from None
+    if not isinstance(data, dict):
+        raise CorruptArtifact(f"{path} is not a stable-baselines3 policy zip (its data is not a JSON object): {restore}.")
     return [key for key, value in data.items() if isinstance(value, dict) and SERIALIZED in value]
 
 

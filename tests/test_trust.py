@@ -25,7 +25,7 @@ import torch
 import yaml
 
 from sdmb.integrity import file_hash
-from tests.test_integrity import ROOT, TASK, flip_middle, one_sentence_error, only, sdmb
+from tests.test_integrity import ROOT, TASK, copy, flip_middle, one_sentence_error, only, sdmb  # noqa: F401 (copy: a fixture)
 
 pytestmark = pytest.mark.slow
 
@@ -47,13 +47,6 @@ def workspace(tmp_path_factory) -> Path:
     made = sdmb(workdir, "dataset", TASK)
     assert made.returncode == 0, made.stderr[-3000:]
     return workdir
-
-
-@pytest.fixture
-def copy(workspace, tmp_path) -> Path:
-    """A private copy of the workspace (its receipts of what it made included), free to tamper with."""
-    shutil.copytree(workspace, tmp_path / "ws")
-    return tmp_path / "ws"
 
 
 def set_smoke(workdir: Path, section: str, **settings) -> None:
