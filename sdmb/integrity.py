@@ -9,8 +9,9 @@ rewrite it: it is a convenience that catches flipped bytes and truncated copies,
 
 The rule: where git records an artifact, the file must match git's record, unless this machine
 made the file itself. Every sdmb job that writes an artifact leaves a receipt, the file's sha256
-under `.sdmb/made/` (git-ignored, never in an artifact folder, so neither `git clone`, `dvc pull`
-nor a copied bundle brings one). A job that remakes an artifact in the frozen tree (a changed
+under `.sdmb/made/` of the working directory (the repository root, where Snakemake and DVC run
+jobs; git-ignored and outside every artifact folder, so neither `git clone`, `dvc pull` nor a
+copied bundle brings one). A job that remakes an artifact in the frozen tree (a changed
 hyperparameter, a CPU whose bf16 differs) therefore writes a file that differs from git's record
 and that the next stage still accepts, checked against the record beside it; a pulled, copied or
 tampered file has no receipt and is held to git's record. Where git records nothing (every

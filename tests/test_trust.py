@@ -119,7 +119,7 @@ def test_a_policy_zip_whose_tensor_file_would_run_code_is_refused(copy, tmp_path
     torch.save({"weights": _RunsCode(marker)}, tensors)
     rewrite_zip(policy, {"policy.pth": tensors.getvalue()})
     message = one_sentence_error(sdmb(copy, "dataset", TASK))
-    assert str(policy.relative_to(copy)) in message and "`builtins.exec`" in message and "not loaded" in message
+    assert str(policy.relative_to(copy)) in message and "`exec`" in message and "not loaded" in message
     assert not marker.exists()
 
 
