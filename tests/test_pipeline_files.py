@@ -1,6 +1,10 @@
 """params.yaml, dvc.yaml and the Snakefile describe one pipeline."""
 
+import subprocess
+import sys
 from pathlib import Path
+
+import pytest
 
 import yaml
 
@@ -95,3 +99,12 @@ def test_paper_profile_plans_every_task_offline_and_reports_adroit_human_and_clo
     assert set(unavailable) == {f"{d}-{q}" for d in ("pen", "door", "hammer", "relocate") for q in ("human", "cloned")}
     assert "minari download D4RL/pen/human-v2" in unavailable["pen-human"]
     assert set(unavailable) <= set(p["download_tasks"])
+
+
+def test_dvc_lock_records_the_committed_package_sources():
+    """A source change that changes no output is relocked (tools/relock-sources); one that does is a regeneration."""
+    if not (ROOT / ".git").exists():
+        pytest.skip("not a git checkout: the committed sources are what the check reads")
+    result = subprocess.run([sys.executable, str(ROOT / "tools/relock-sources"), "--check"], cwd=ROOT,
+                            capture_output=True, text=True)
+    assert result.returncode == 0, f"stale source hashes in dvc.lock (run tools/relock-sources):\n{result.stdout}"
