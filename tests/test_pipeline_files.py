@@ -5,7 +5,6 @@ import sys
 from pathlib import Path
 
 import pytest
-
 import yaml
 
 from sdmb.config import get_profile, load_params, run_settings
