@@ -34,8 +34,9 @@ RUN = ("{task}", "{method}", "{seed}")
 RES = ProfileResources(config, PROFILE, PLAN["generated_tasks"])  # threads, mem_mb, runtime, gpu of every job
 NEVER = "(?!)"  # a wildcard pattern that matches nothing (a profile without downloads)
 
+LOST = []  # outputs missing from their folders (a kill, a deletion): `all` asks for them, or Snakemake would skip them
 if workflow.is_main_process:  # jobs on a cluster re-read this file: only the scheduler settles
-    settle(config, PROFILE, PATHS, PLAN)
+    LOST = settle(config, PROFILE, PATHS, PLAN)["lost"]
 
 
 onsuccess:
@@ -68,6 +69,7 @@ rule all:  # every run, so that a dry run shows them all before the availability
         PATHS.results / "tables.md",
         PATHS.appendix,
         tables_inputs(PATHS, PLAN),
+        LOST,
 
 
 checkpoint availability:  # which tasks' data can be had now (network included): what the tables wait for

@@ -10,10 +10,14 @@ the metrics made from it, so a dry run plans the whole profile again. Content do
 - `settle` (every Snakefile parse, before the DAG is built) gives each output whose content and
   inputs still hash as recorded a fixed old modification time, `BASE + depth`, increasing along
   the DAG, so Snakemake sees exactly the recorded state as up to date and anything changed since
-  (a regenerated dataset, an edited file) as newer than what was made from it.
+  (a regenerated dataset, an edited file) as newer than what was made from it. An output missing
+  from its folder (a killed job, a deleted file) is lost: nothing made from it counts as up to
+  date, and the Snakefile's `all` asks for it, so a kill at any point and a rerun end in the tree
+  an uninterrupted run makes.
 - Settings stamps (`<results>/stamps/`) carry each job's resolved settings from params.yaml.
   They are rewritten only when the settings change, so editing one method's hyperparameter makes
-  exactly that method's jobs, and what depends on them, out of date, metadata or not.
+  exactly that method's jobs, and what depends on them, out of date, metadata or not; a changed
+  stamp stays pending until a successful run records outputs made with it.
 """
 
 from __future__ import annotations
@@ -175,11 +179,16 @@ def record(profile: Profile, paths: Paths, plan: dict) -> dict:
 
 
 def settle(params: dict, profile: Profile, paths: Paths, plan: dict) -> dict:
-    """Stamps written where settings changed; recorded, unchanged outputs dated BASE + depth.
+    """Stamps written where settings changed; every job judged against the record, the up-to-date ones dated.
 
-    A stamp that some recorded output was not made with (changed now, or by an earlier dry run),
-    or a changed stamp that no recorded output reads, is dated now, so what reads it stays older
-    than it and reruns; every other stamp is dated BASE.
+    A job is up to date when its outputs and inputs hash as recorded and nothing it reads is lost or
+    out of date: its outputs get BASE + depth. A missing output whose folder is here is *lost* (a kill,
+    a deletion; a folder that is absent never arrived, as in a clone without `dvc pull`): the Snakefile's
+    `all` asks for it, because Snakemake skips a missing file whose dependents exist. Nothing made from
+    a lost or out-of-date output is up to date, down the whole DAG. A stamp is *pending*, dated now so
+    that what reads it stays older and reruns, while some recorded output was made with other settings
+    (the record is rewritten only after a successful run, so a change outlives a kill), or when it
+    changed and no recorded output reads it; every other stamp is dated BASE.
     """
     contents = stamp_contents(params, profile, plan)
     changed = set(write_stamps(paths, contents))
@@ -187,28 +196,43 @@ def settle(params: dict, profile: Profile, paths: Paths, plan: dict) -> dict:
     depth, hashes = _depths(dag), _Hashes(rec)
     stamps = {stamp_path(paths, name) for name in contents}
     pending, judged = set(), set()  # stamps some recorded output was not made with; stamps with a recorded reader
-    settled, stale = [], []
+    untrusted: set[Path] = set()  # lost or out-of-date outputs: nothing made from them is up to date
+    settled, stale, lost = [], [], []
     for job in dag:
-        for output in job.outputs:
-            entry = rec.get(str(output))
-            if entry is None or not output.exists():
-                continue
-            differing = [i for i in job.inputs
-                         if (h := hashes(i, BASE + depth.get(i, 0))) is not None and h != entry["inputs"].get(str(i))]
-            pending.update(i for i in differing if i in stamps)
-            judged.update(i for i in job.inputs if i in stamps)
-            if hashes(output, BASE + depth[output]) == entry["sha256"] and not differing:
+        entries = {output: rec.get(str(output)) for output in job.outputs}
+        made_from = [entry["inputs"] for entry in entries.values() if entry]
+        for stamp in stamps.intersection(job.inputs):
+            if made_from:
+                judged.add(stamp)
+            if any(inputs.get(str(stamp)) != hashes(stamp, BASE) for inputs in made_from):
+                pending.add(stamp)
+        missing = [output for output in job.outputs if not output.exists()]
+        lost_here = [output for output in missing if output.parent.is_dir()]
+        present = [output for output in job.outputs if output not in missing]
+        if not lost_here and not untrusted.intersection(job.inputs) and all(
+                _as_recorded(output, entries[output], job.inputs, hashes, depth) for output in present):
+            for output in present:
                 _date(output, BASE + depth[output])
                 settled.append(str(output))
-            else:
-                stale.append(str(output))
+            continue
+        untrusted.update(job.outputs)
+        lost += map(str, lost_here)
+        stale += map(str, present)
     pending |= {stamp_path(paths, name) for name in changed} - judged
     for stamp in stamps:
         if stamp in pending:
             os.utime(stamp)  # now: newer than every output not yet made with it
         else:
             _date(stamp, BASE)
-    return {"stamps_changed": sorted(changed), "settled": len(settled), "stale": stale}
+    return {"stamps_changed": sorted(changed), "settled": len(settled), "stale": stale, "lost": lost}
+
+
+def _as_recorded(output: Path, entry: dict | None, inputs: tuple[Path, ...], hashes: _Hashes,
+                 depth: dict[Path, int]) -> bool:
+    """The output and every input here hash as recorded (an input that never arrived is not judged)."""
+    if entry is None or hashes(output, BASE + depth[output]) != entry["sha256"]:
+        return False
+    return all((h := hashes(i, BASE + depth.get(i, 0))) is None or h == entry["inputs"].get(str(i)) for i in inputs)
 
 
 def _date(path: Path, mtime: int) -> None:
