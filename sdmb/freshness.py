@@ -195,22 +195,13 @@ def settle(params: dict, profile: Profile, paths: Paths, plan: dict) -> dict:
     dag, rec = jobs(profile, paths, plan), _read_record(paths)
     depth, hashes = _depths(dag), _Hashes(rec)
     stamps = {stamp_path(paths, name) for name in contents}
-    pending, judged = set(), set()  # stamps some recorded output was not made with; stamps with a recorded reader
     untrusted: set[Path] = set()  # lost or out-of-date outputs: nothing made from them is up to date
     settled, stale, lost = [], [], []
     for job in dag:
-        entries = {output: rec.get(str(output)) for output in job.outputs}
-        made_from = [entry["inputs"] for entry in entries.values() if entry]
-        for stamp in stamps.intersection(job.inputs):
-            if made_from:
-                judged.add(stamp)
-            if any(inputs.get(str(stamp)) != hashes(stamp, BASE) for inputs in made_from):
-                pending.add(stamp)
-        missing = [output for output in job.outputs if not output.exists()]
-        lost_here = [output for output in missing if output.parent.is_dir()]
-        present = [output for output in job.outputs if output not in missing]
+        present = [output for output in job.outputs if output.exists()]
+        lost_here = [output for output in job.outputs if output not in present and output.parent.is_dir()]
         if not lost_here and not untrusted.intersection(job.inputs) and all(
-                _as_recorded(output, entries[output], job.inputs, hashes, depth) for output in present):
+                _as_recorded(output, rec.get(str(output)), job.inputs, hashes, depth) for output in present):
             for output in present:
                 _date(output, BASE + depth[output])
                 settled.append(str(output))
@@ -218,13 +209,28 @@ def settle(params: dict, profile: Profile, paths: Paths, plan: dict) -> dict:
         untrusted.update(job.outputs)
         lost += map(str, lost_here)
         stale += map(str, present)
-    pending |= {stamp_path(paths, name) for name in changed} - judged
+    pending = _pending(dag, rec, stamps, {stamp_path(paths, name) for name in changed}, hashes)
     for stamp in stamps:
         if stamp in pending:
             os.utime(stamp)  # now: newer than every output not yet made with it
         else:
             _date(stamp, BASE)
     return {"stamps_changed": sorted(changed), "settled": len(settled), "stale": stale, "lost": lost}
+
+
+def _pending(dag: list[Job], rec: dict, stamps: set[Path], changed: set[Path], hashes: _Hashes) -> set[Path]:
+    """Stamps to date now: some recorded output, here or lost, was made with other contents of them,
+    or they changed and no recorded output reads them."""
+    made_with_other, read = set(), set()
+    for job in dag:
+        for output in job.outputs:
+            if (entry := rec.get(str(output))) is None:
+                continue
+            for stamp in stamps.intersection(job.inputs):
+                read.add(stamp)
+                if entry["inputs"].get(str(stamp)) != hashes(stamp, BASE):
+                    made_with_other.add(stamp)
+    return made_with_other | (changed - read)
 
 
 def _as_recorded(output: Path, entry: dict | None, inputs: tuple[Path, ...], hashes: _Hashes,
