@@ -219,12 +219,17 @@ TASK = get_task("pendulum-medium")
 PENDULUM = Dims(4, 1, TASK.max_episode_steps)
 
 
-def test_contexts_are_the_evaluation_windows_and_rates_are_the_rollouts():
+def _pendulum_pssa():
+    """A tiny PSSA on the smoke task, its normalisation and one target's rollout settings."""
     norm = Normalization(np.zeros(4, np.float32), np.ones(4, np.float32), np.array([-3.0], np.float32),
                          np.array([3.0], np.float32))
     torch.manual_seed(0)
     model = PSSA(PSSAConfig(context_length=4, embed_dim=16, n_layer=1), PENDULUM).eval()
-    settings = dict(target=200.0, episodes=2, seed=3, reference=(0.0, 200.0))
+    return model, norm, dict(target=200.0, episodes=2, seed=3, reference=(0.0, 200.0))
+
+
+def test_contexts_are_the_evaluation_windows_and_rates_are_the_rollouts():
+    model, norm, settings = _pendulum_pssa()
     contexts = collect_contexts(model, TASK, norm, max_steps=10_000, **settings)
     assert "act" not in model.__dict__  # the recording wrapper is gone
     rates: dict = {}
@@ -254,11 +259,7 @@ def test_sdmb_costs_what_its_pssa_network_costs():
 
 def test_energy_rollouts_end_at_the_profiles_episode_cap():
     """`max_episode_steps` caps the energy rollouts as it caps the evaluation's (paper-mini's 30 steps)."""
-    norm = Normalization(np.zeros(4, np.float32), np.ones(4, np.float32), np.array([-3.0], np.float32),
-                         np.array([3.0], np.float32))
-    torch.manual_seed(0)
-    model = PSSA(PSSAConfig(context_length=4, embed_dim=16, n_layer=1), PENDULUM).eval()
-    settings = dict(target=200.0, episodes=2, seed=3, reference=(0.0, 200.0))
+    model, norm, settings = _pendulum_pssa()
     uncapped = collect_contexts(model, TASK, norm, max_steps=10_000, **settings)
     capped = collect_contexts(model, TASK, norm, max_steps=10_000, max_episode_steps=3, **settings)
     assert len(uncapped) > 3 and len(capped) == 3  # one policy call per step while any episode runs
