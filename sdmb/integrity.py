@@ -68,7 +68,7 @@ def file_hash(path: str | os.PathLike, algorithm: str = "sha256") -> str:
 
 def verify_artifact(path: Path, local: Record, restore: str) -> None:
     """Check `path` against git's record (unless this machine made it), else against `local`, the record beside it
-    (`local.digest` None: it records no hash).
+    (`local.digest` None: it records no hash, and git's record is the only one, receipt or not).
 
     `restore` says how to get a good copy; it must not name a command that opens this file.
     """
@@ -76,7 +76,7 @@ def verify_artifact(path: Path, local: Record, restore: str) -> None:
     if not path.is_file():
         raise CorruptArtifact(f"{path} is missing: {restore}.")
     sha256 = file_hash(path)
-    if held_by_git(path, sha256, restore):
+    if held_by_git(path, sha256, restore, receipts=local.digest is not None):
         return
     if local.digest is None:
         raise CorruptArtifact(f"{path} has no recorded hash (neither {local.where} nor git records it), so it was not "
@@ -85,11 +85,12 @@ def verify_artifact(path: Path, local: Record, restore: str) -> None:
         raise CorruptArtifact(f"{path} does not match the sha256 recorded in {local.where} (corrupted or truncated): {restore}.")
 
 
-def held_by_git(path: Path, sha256: str, restore: str) -> bool:
+def held_by_git(path: Path, sha256: str, restore: str, receipts: bool = True) -> bool:
     """True when git records `path` and the file matches; False when git records nothing or this machine
-    made the file (the record beside it decides then); CorruptArtifact when git's record says otherwise."""
+    made the file (the record beside it decides then; `receipts=False` where there is none beside it);
+    CorruptArtifact when git's record says otherwise."""
     held = git_records(path)
-    if not held or made_here(sha256):
+    if not held or (receipts and made_here(sha256)):
         return False
     for record in held:
         if (sha256 if record.algorithm == "sha256" else file_hash(path, record.algorithm)) != record.digest:

@@ -6,7 +6,6 @@ previous one wrote, so any stage can be rerun, cached, pushed and pulled on its 
 
 from __future__ import annotations
 
-import sys
 import time
 from pathlib import Path
 
@@ -64,10 +63,9 @@ def _setup(params: dict, profile: Profile, task_name: str, method: str, seed: in
 
     task, spec = get_task(task_name), get_method(method)
     settings = run_settings(params, profile, method)
-    threads = set_threads(train_resources(method, settings, task.name).threads)
+    set_threads(train_resources(method, settings, task.name).threads)
     generator = seed_everything(seed)
     device = pick_device(settings["device"])
-    print(f"{_run_name(task.name, method, seed)}: training on {device}, {threads} CPU thread(s)", file=sys.stderr)
     model_config = build_config(spec, settings["model"])  # a bad setting fails before any data is read
     train_config = dataclass_from(TrainConfig, settings["train"], f"methods.{method}.train")
     remake = _dataset_command(profile, task.name)
@@ -110,6 +108,8 @@ def _load_run(params: dict, profile: Profile, task: str, method: str, seed: int,
 
 
 def stage_train(params: dict, profile: Profile, task_name: str, method: str, seed: int, paths: Paths) -> Path:
+    import torch
+
     from sdmb.checkpoints import save_checkpoint, write_history
     from sdmb.evaluation import EvalSettings, rollout
     from sdmb.training import train
@@ -140,6 +140,7 @@ def stage_train(params: dict, profile: Profile, task_name: str, method: str, see
     out_dir.mkdir(parents=True, exist_ok=True)
     history = train(model, sampler, train_config, evaluate, out_dir, generator,
                     fingerprint={"settings": settings, "dataset": data.info["sha256"]})
+    history["threads"] = torch.get_num_threads()  # what the job declared (sdmb/resources.py), whichever engine ran it
     meta = {"task": task.name, "seed": seed, "profile": profile.name, "settings": settings, "dataset": data.info,
             "device": str(device), **checkpoint_meta(training_settings(params, profile, method))}
     digest = save_checkpoint(out_dir / "model.pt", method, model, model_config, dims, normalization, meta)

@@ -101,7 +101,7 @@ def test_artifacts_older_than_their_hash_records_are_checked_against_dvc_lock(or
 
     from sdmb.behaviour import verified_policy
     from sdmb.checkpoints import load_run_checkpoint
-    from sdmb.integrity import CorruptArtifact
+    from sdmb.integrity import CorruptArtifact, note_made
 
     work = tmp_path / "repo"
     shutil.copytree(origin, work, symlinks=True)
@@ -113,6 +113,7 @@ def test_artifacts_older_than_their_hash_records_are_checked_against_dvc_lock(or
         del data[key]
         record.unlink()  # DVC may have linked it to the cache: never write through
         record.write_text(json.dumps(data))
+        note_made(record)  # the old-format record was made here (a pulled one would be held to dvc.lock's)
     training = json.loads((home / "training.json").read_text())
     load_run_checkpoint(ckpt)  # the file output's md5 in dvc.lock
     assert verified_policy(home, "medium", training) == home / "medium.zip"  # through the folder's .dir listing
@@ -120,7 +121,7 @@ def test_artifacts_older_than_their_hash_records_are_checked_against_dvc_lock(or
         data = artifact.read_bytes()
         artifact.unlink()
         artifact.write_bytes(data[:-1] + bytes([data[-1] ^ 1]))
-    with pytest.raises(CorruptArtifact, match="does not match the md5 recorded in dvc.lock"):
+    with pytest.raises(CorruptArtifact, match="is not the file that dvc.lock in git records"):
         load_run_checkpoint(ckpt)
-    with pytest.raises(CorruptArtifact, match="does not match the md5 recorded in dvc.lock"):
+    with pytest.raises(CorruptArtifact, match="is not the file that dvc.lock in git records"):
         verified_policy(home, "medium", training)

@@ -349,7 +349,8 @@ def test_a_job_started_without_snakemakes_thread_setting_trains_the_same_weights
     started = subprocess.run([sys.executable, "-m", "sdmb.cli", "--profile", "smoke", "train", TASK, "bc", "0"],
                              cwd=plain, env=env, capture_output=True, text=True)
     assert started.returncode == 0, started.stderr[-3000:]
-    assert ", 1 CPU thread(s)" in started.stderr  # what the job declares (sdmb/resources.py), not torch's default
+    history = json.loads(only(plain, f"**/{TASK}/bc/seed0/history.json").read_text())
+    assert history["threads"] == 1  # what the job declares (sdmb/resources.py), not torch's default of every core
     assert sdmb(copy, "train", TASK, "bc", "0").returncode == 0  # as the Snakefile runs it: SDMB_THREADS=1
     digests = {weights_digest(only(w, f"**/{TASK}/bc/seed0/model.pt")) for w in (plain, copy)}
     assert len(digests) == 1
