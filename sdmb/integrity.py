@@ -177,7 +177,11 @@ def _read_manifest(manifest: str, mtime_ns: int) -> dict:
 def locked_md5(path: str | os.PathLike, lock: Path = DVC_LOCK, cache: Path = DVC_CACHE) -> str | None:
     """The md5 that dvc.lock (through the DVC cache for folder outputs) records for `path`, or None."""
     path = _relative(path)
-    for out, md5 in _locked_outs(str(lock)).items():
+    try:  # keyed by where and when: a process that changes directory, or a rewritten dvc.lock, reads the right one
+        outs = _locked_outs(str(Path(lock).resolve()), os.stat(lock).st_mtime_ns)
+    except FileNotFoundError:
+        return None
+    for out, md5 in outs.items():
         if out == path:
             return None if md5.endswith(".dir") else md5
         if path.startswith(out + "/") and md5.endswith(".dir"):
@@ -190,9 +194,7 @@ def _relative(path: str | os.PathLike) -> str:
 
 
 @lru_cache(maxsize=4)
-def _locked_outs(lock: str) -> dict[str, str]:
-    if not Path(lock).exists():
-        return {}
+def _locked_outs(lock: str, mtime_ns: int) -> dict[str, str]:
     stages = (yaml.load(Path(lock).read_text(), Loader=getattr(yaml, "CSafeLoader", yaml.SafeLoader)) or {}).get("stages", {})
     return {out["path"]: out["md5"] for stage in stages.values() for out in stage.get("outs", []) if "md5" in out}
 

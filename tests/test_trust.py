@@ -232,3 +232,17 @@ def test_tables_in_a_fresh_clone_keep_every_record_and_leave_the_frozen_tree_byt
     added = {p.relative_to(clone).as_posix() for p in (clone / "results").rglob("*") if p.is_file()}
     assert all((ROOT / name).is_file() for name in added)
 
+
+
+def test_dvc_lock_is_read_from_where_the_process_is_now(tmp_path, monkeypatch):
+    """A process that changes directory (a test run, a reproduction) reads the dvc.lock there, not one it read before."""
+    from sdmb.integrity import locked_md5
+
+    for name, md5 in (("a", "0" * 32), ("b", "1" * 32)):
+        (tmp_path / name).mkdir()
+        (tmp_path / name / "dvc.lock").write_text(
+            f"schema: '2.0'\nstages:\n  s:\n    cmd: x\n    outs:\n    - path: model.pt\n      hash: md5\n      md5: '{md5}'\n")
+    monkeypatch.chdir(tmp_path / "a")
+    assert locked_md5("model.pt") == "0" * 32
+    monkeypatch.chdir(tmp_path / "b")
+    assert locked_md5("model.pt") == "1" * 32
