@@ -90,24 +90,30 @@ def object_path(md5: str) -> Path:
     return OBJECTS / md5[:2] / md5[2:]
 
 
-def objects_of(outputs: list[Output], cache: Path) -> list[Path]:
-    """Every object (relative to the cache) the outputs need: files, and folders' listings plus their files."""
+def _needed(outputs: list[Output], listing) -> dict[Path, str]:
+    """Object (relative to a cache or bundle) -> the path it holds: each output's object and, for a folder
+    output, the objects its `.dir` listing names; `listing(relative, path)` gives the listing's file once checked."""
     needed: dict[Path, str] = {}
     for out in outputs:
         needed[object_path(out.md5)] = out.path
         if out.md5.endswith(".dir"):
-            listing = _cached(cache, object_path(out.md5), out)
-            for entry in json.loads(listing.read_text()):
+            for entry in json.loads(listing(object_path(out.md5), out.path).read_text()):
                 needed[object_path(entry["md5"])] = f"{out.path}/{entry['relpath']}"
+    return needed
+
+
+def objects_of(outputs: list[Output], cache: Path) -> list[Path]:
+    """Every object (relative to the cache) the outputs need: files, and folders' listings plus their files."""
+    needed = _needed(outputs, lambda relative, path: _cached(cache, relative, path))
     for relative, path in needed.items():
-        _cached(cache, relative, Output(path, "", ""))
+        _cached(cache, relative, path)
     return sorted(needed)
 
 
-def _cached(cache: Path, relative: Path, out: Output) -> Path:
+def _cached(cache: Path, relative: Path, path: str) -> Path:
     found = Path(cache) / relative
     if not found.is_file():
-        raise UserError(f"{out.path} is not in the DVC cache ({found} is missing): run `dvc pull` or `dvc commit` first.")
+        raise UserError(f"{path} is not in the DVC cache ({found} is missing): run `dvc pull` or `dvc commit` first.")
     return found
 
 
@@ -332,15 +338,13 @@ def verified_objects(bundle: Path, outputs: list[Output], source: str) -> list[P
         if file_hash(bundle / relative) != sha:
             raise UserError(f"{bundle.name}/{relative} in {source} does not match its line in {SUMS} (corrupted in "
                             "transfer): download the bundle again.")
-    needed: dict[Path, str] = {}
-    for out in outputs:
-        _check_object(bundle, object_path(out.md5), out.path, sums, source)
-        needed[object_path(out.md5)] = out.path
-        if out.md5.endswith(".dir"):
-            for entry in json.loads((bundle / object_path(out.md5)).read_text()):
-                relative = object_path(entry["md5"])
-                _check_object(bundle, relative, f"{out.path}/{entry['relpath']}", sums, source)
-                needed[relative] = out.path
+    def checked(relative: Path, path: str) -> Path:
+        _check_object(bundle, relative, path, sums, source)
+        return bundle / relative
+
+    needed = _needed(outputs, checked)  # a folder's listing is checked before it is read
+    for relative, path in needed.items():
+        checked(relative, path)
     return sorted(needed)
 
 

@@ -31,7 +31,7 @@ from sdmb.errors import UserError, unknown
 from sdmb.variants import parse as parse_variant
 
 DEFAULT_PARAMS = Path("params.yaml")
-SOURCES = ("local", "d4rl", "minari", "standin", "generate")
+SOURCES = ("local", "d4rl", "minari", "standin", "generate")  # dataset sources, tried in a profile's order (sdmb/datasets.py)
 
 
 def load_params(path: str | Path = DEFAULT_PARAMS) -> dict:

@@ -25,6 +25,7 @@ from urllib.parse import urlparse
 import minari
 import numpy as np
 
+from sdmb.config import SOURCES  # d4rl: sdmb/d4rl.py; standin: sdmb/standins.py, for profiles that say so
 from sdmb.errors import UserError
 from sdmb.integrity import (CorruptArtifact, file_hash, held_by_git, made_here, manifest_dataset_sha256, not_frozen, note_made,
                             note_made_hash, restore_hint)
@@ -37,7 +38,6 @@ if TYPE_CHECKING:
 log = logging.getLogger(__name__)
 
 INFO_FILE = "dataset.json"
-SOURCES = ("local", "d4rl", "minari", "standin", "generate")  # d4rl: sdmb/d4rl.py; standin: sdmb/standins.py, for profiles that say so
 # How long to wait for huggingface.co before treating the machine as offline.
 REACHABILITY_TIMEOUT_S = 3.0
 

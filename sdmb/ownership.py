@@ -34,10 +34,11 @@ def check_owner(params: dict, profile_name: str, paths: Paths) -> None:
         if root.is_relative_to(frozen / folder):
             raise UserError(f"{paths.root} lies inside {folder}/ of the frozen profile '{frozen_name}', "
                             f"whose outputs are committed: {fix}.")
-    for other in params.get("profiles") or {}:
-        if other != profile_name and other != frozen_name and root.is_relative_to(Paths.for_profile(params, other).root.resolve()):
-            raise UserError(f"{paths.root} lies in the tree of profile '{other}' "
-                            f"({Paths.for_profile(params, other).root}), which profile '{profile_name}' may not write: {fix}.")
+    for other in set(params.get("profiles") or {}) - {profile_name, frozen_name}:
+        theirs = Paths.for_profile(params, other).root
+        if root.is_relative_to(theirs.resolve()):
+            raise UserError(f"{paths.root} lies in the tree of profile '{other}' ({theirs}), which profile "
+                            f"'{profile_name}' may not write: {fix}.")
     for record in RECORDS:
         maker = _maker(paths.results / record)
         if maker not in (None, profile_name):

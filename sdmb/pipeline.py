@@ -108,8 +108,6 @@ def _load_run(params: dict, profile: Profile, task: str, method: str, seed: int,
 
 
 def stage_train(params: dict, profile: Profile, task_name: str, method: str, seed: int, paths: Paths) -> Path:
-    import torch
-
     from sdmb.checkpoints import save_checkpoint, write_history
     from sdmb.evaluation import EvalSettings, rollout
     from sdmb.training import train
@@ -140,7 +138,6 @@ def stage_train(params: dict, profile: Profile, task_name: str, method: str, see
     out_dir.mkdir(parents=True, exist_ok=True)
     history = train(model, sampler, train_config, evaluate, out_dir, generator,
                     fingerprint={"settings": settings, "dataset": data.info["sha256"]})
-    history["threads"] = torch.get_num_threads()  # what the job declared (sdmb/resources.py), whichever engine ran it
     meta = {"task": task.name, "seed": seed, "profile": profile.name, "settings": settings, "dataset": data.info,
             "device": str(device), **checkpoint_meta(training_settings(params, profile, method))}
     digest = save_checkpoint(out_dir / "model.pt", method, model, model_config, dims, normalization, meta)

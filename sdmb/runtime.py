@@ -55,8 +55,8 @@ def seed_everything(seed: int) -> torch.Generator:
     return torch.Generator().manual_seed(seed)
 
 
-def set_threads(declared: int) -> int:
-    """Run on the threads the job declares (sdmb/resources.py), whichever engine started it; return them.
+def set_threads(declared: int) -> None:
+    """Run on the threads the job declares (sdmb/resources.py), whichever engine started it.
 
     The thread count changes the order of floating-point reductions, and so the weights: a job
     must not train other weights under `dvc repro` or a plain `sdmb train` than under Snakemake.
@@ -65,7 +65,6 @@ def set_threads(declared: int) -> int:
     """
     threads = os.environ.get("SDMB_THREADS") or os.environ.get("OMP_NUM_THREADS")
     torch.set_num_threads(max(1, int(threads)) if threads else declared)
-    return torch.get_num_threads()
 
 
 def versions() -> dict[str, str]:

@@ -141,11 +141,11 @@ class LIF(nn.Module):
 
     @property
     def decay(self) -> float:
-        return float(self._parameters_now()[0])
+        return float(torch.as_tensor(self._parameters_now()[0]).detach())
 
     @property
     def threshold(self) -> float:
-        return float(self._parameters_now()[1])
+        return float(torch.as_tensor(self._parameters_now()[1]).detach())
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:  # [T, ...] -> [T, ...]
         decay, threshold = self._parameters_now()

@@ -119,6 +119,7 @@ def train(
 
     use_bf16 = bf16_supported(device) if config.bf16 == "auto" else config.bf16
     history["bf16"] = use_bf16  # what "auto" became on this machine: the tables say which runs used it
+    history["threads"] = torch.get_num_threads()  # what the job ran on: the count its declaration set (sdmb/runtime.py)
     autocast = (
         torch.autocast(device_type=torch.device(device).type, dtype=torch.bfloat16)
         if use_bf16
