@@ -287,7 +287,7 @@ def test_trained_neuron_gradients_match_autograd_through_the_equations():
     for got, want in zip(grads, expected):
         torch.testing.assert_close(got, want, rtol=1e-9, atol=1e-9)
     assert grads[1].abs() > 0 and grads[2].abs() > 0  # both neuron parameters get a gradient
-    assert lif.decay == pytest.approx(float(decay)) and lif.threshold == pytest.approx(float(threshold))
+    assert lif.decay == pytest.approx(float(decay.detach())) and lif.threshold == pytest.approx(float(threshold.detach()))
 
 
 @pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16])
