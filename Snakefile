@@ -10,9 +10,10 @@ import re
 import sys
 
 from sdmb.errors import UserError
-from sdmb.freshness import record, settle, stamp_path, tables_inputs
+from sdmb.freshness import record, settle
 from sdmb.io import read_json
-from sdmb.pipeline import available_runs, plan, resolve
+from sdmb.jobs import Graph
+from sdmb.pipeline import plan, resolve
 from sdmb.resources import ProfileResources
 from sdmb.tasks import get_task
 
@@ -24,21 +25,21 @@ ROOT = config.pop("root", None)  # a command-line choice, not a setting of param
 try:
     PROFILE, PATHS = resolve(config, config.get("profile"), ROOT)  # refuses another profile's tree
     PLAN = plan(PROFILE, PATHS)
+    GRAPH = Graph(config, PROFILE, PATHS, PLAN)  # every job's inputs, outputs and settings (sdmb/jobs.py)
 except UserError as error:  # one sentence, as from the sdmb command, not a traceback
     print(f"sdmb: error: {error}", file=sys.stderr)
     sys.exit(2)
 SDMB = f"sdmb --params {workflow.configfiles[0]} --profile {PROFILE.name}" + (f" --root {ROOT}" if ROOT else "")
 RUN = ("{task}", "{method}", "{seed}")
 RES = ProfileResources(config, PROFILE, PLAN["generated_tasks"])  # threads, mem_mb, runtime, gpu of every job
-NEVER = "(?!)"  # a wildcard pattern that matches nothing (a profile without downloads)
 
 LOST = []  # outputs missing from their folders (a kill, a deletion): `all` asks for them, or Snakemake would skip them
 if workflow.is_main_process:  # jobs on a cluster re-read this file: only the scheduler settles
-    LOST = settle(config, PROFILE, PATHS, PLAN)["lost"]
+    LOST = settle(GRAPH)["lost"]
 
 
 onsuccess:
-    record(PROFILE, PATHS, PLAN)
+    record(GRAPH)
 
 
 localrules: all, availability, download  # on the submit host: it has the network, compute nodes may not
@@ -50,23 +51,20 @@ wildcard_constraints:  # names hold regex characters (sdmb@beta=0.1, hopper-medi
     method="|".join(map(re.escape, PROFILE.methods)),
 
 
-def _behaviour_input(wildcards):
-    if wildcards.task in PLAN["generated_tasks"]:
-        return [PATHS.behaviour_info(get_task(wildcards.task).domain)]
-    return []
+def _inputs(rule):
+    """A rule's input function: the job's inputs and settings stamp, as the job graph declares them."""
+    return lambda wildcards: GRAPH.inputs(rule, wildcards)
 
 
-def _available_runs(wildcards):
-    """The runs of every task whose data could be had: a failed download does not hold the tables back."""
-    unavailable = read_json(checkpoints.availability.get().output[0])["unavailable"]
-    return tables_inputs(PATHS, {k: available_runs(PLAN[k], unavailable) for k in ("runs", "energy_runs")})
+def _tables_inputs(wildcards):  # waits for the availability check: the runs of tasks whose data could be had
+    return GRAPH.tables_inputs(read_json(checkpoints.availability.get().output[0])["unavailable"])
 
 
 rule all:  # every run, so that a dry run shows them all before the availability check has run
     input:
         PATHS.results / "tables.md",
         PATHS.appendix,
-        tables_inputs(PATHS, PLAN),
+        GRAPH.job("tables").inputs,
         LOST,
 
 
@@ -87,8 +85,7 @@ checkpoint availability:  # which tasks' data can be had now (network included):
 
 rule tables:
     input:
-        _available_runs,
-        stamp_path(PATHS, "report"),
+        _tables_inputs,
     output:
         PATHS.tables_outputs(),
     log:
@@ -103,8 +100,7 @@ rule tables:
 
 rule appendix:
     input:
-        PATHS.results / "tables.md",
-        stamp_path(PATHS, "report"),
+        _inputs("appendix"),
     output:
         PATHS.appendix,
     log:
@@ -119,7 +115,7 @@ rule appendix:
 
 rule behaviour:
     input:
-        stamp_path(PATHS, "generation-{domain}"),
+        _inputs("behaviour"),
     output:
         PATHS.behaviour_info("{domain}"),
     log:
@@ -136,11 +132,11 @@ rule behaviour:
 
 rule download:  # a published dataset: fails offline with the command that fetches it
     input:
-        lambda w: stamp_path(PATHS, f"generation-{get_task(w.task).domain}"),
+        _inputs("download"),
     output:
         PATHS.dataset_info("{task}"),
     wildcard_constraints:
-        task="|".join(map(re.escape, PLAN["download_tasks"])) or NEVER,
+        task=GRAPH.wildcard_pattern("download", "task"),
     log:
         PATHS.logs / "dataset-{task}.log",
     threads: 1
@@ -153,13 +149,11 @@ rule download:  # a published dataset: fails offline with the command that fetch
 
 rule dataset:
     input:
-        _behaviour_input,
-        lambda w: stamp_path(PATHS, f"generation-{get_task(w.task).domain}"),
+        _inputs("dataset"),
     output:
         PATHS.dataset_info("{task}"),
     wildcard_constraints:
-        task="|".join(re.escape(t) for t in PLAN["dataset_tasks"]
-                      if t not in PLAN["download_tasks"] + PLAN["noisy_tasks"]) or NEVER,
+        task=GRAPH.wildcard_pattern("dataset", "task"),
     log:
         PATHS.logs / "dataset-{task}.log",
     benchmark:
@@ -174,11 +168,11 @@ rule dataset:
 
 rule noisy_dataset:  # a clean dataset with Gaussian noise, derived deterministically (sdmb/noise.py)
     input:
-        lambda w: PATHS.dataset_info(get_task(w.task).parent),
+        _inputs("noisy_dataset"),
     output:
         PATHS.dataset_info("{task}"),
     wildcard_constraints:
-        task="|".join(map(re.escape, PLAN["noisy_tasks"])) or NEVER,
+        task=GRAPH.wildcard_pattern("noisy_dataset", "task"),
     log:
         PATHS.logs / "dataset-{task}.log",
     threads: 1
@@ -191,8 +185,7 @@ rule noisy_dataset:  # a clean dataset with Gaussian noise, derived deterministi
 
 rule train:
     input:
-        PATHS.dataset_info("{task}"),
-        stamp_path(PATHS, "train-{method}"),
+        _inputs("train"),
     output:
         model=PATHS.model(*RUN),
         history=PATHS.history(*RUN),
@@ -211,8 +204,7 @@ rule train:
 
 rule evaluate:
     input:
-        PATHS.model(*RUN),
-        stamp_path(PATHS, "evaluation"),
+        _inputs("evaluate"),
     output:
         PATHS.metrics(*RUN),
     log:
@@ -229,9 +221,7 @@ rule evaluate:
 
 rule energy:
     input:
-        PATHS.model(*RUN),
-        PATHS.metrics(*RUN),
-        stamp_path(PATHS, "energy"),
+        _inputs("energy"),
     output:
         PATHS.energy(*RUN),
     log:

@@ -14,9 +14,9 @@ stages:
   dataset-hopper-medium:
     cmd: sdmb --profile quick dataset hopper-medium
     deps:
+    - data/behaviour/hopper
     - sdmb/datasets.py
     - sdmb/behaviour.py
-    - data/behaviour/hopper
     params:
     - profiles.quick.dataset_sources
     - generation.defaults
@@ -26,9 +26,9 @@ stages:
   dataset-hopper-medium-replay:
     cmd: sdmb --profile quick dataset hopper-medium-replay
     deps:
+    - data/behaviour/hopper
     - sdmb/datasets.py
     - sdmb/behaviour.py
-    - data/behaviour/hopper
     params:
     - profiles.quick.dataset_sources
     - generation.defaults

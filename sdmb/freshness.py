@@ -14,10 +14,11 @@ the metrics made from it, so a dry run plans the whole profile again. Content do
   from its folder (a killed job, a deleted file) is lost: nothing made from it counts as up to
   date, and the Snakefile's `all` asks for it, so a kill at any point and a rerun end in the tree
   an uninterrupted run makes.
-- Settings stamps (`<results>/stamps/`) carry each job's resolved settings from params.yaml.
-  They are rewritten only when the settings change, so editing one method's hyperparameter makes
-  exactly that method's jobs, and what depends on them, out of date, metadata or not; a changed
-  stamp stays pending until a successful run records outputs made with it.
+- Settings stamps (`<results>/stamps/`) hold the values of the params.yaml keys each job reads,
+  as the job graph declares them (sdmb/jobs.py, whence DVC's `params` too). They are rewritten
+  only when a value changes, so editing one method's hyperparameter makes exactly that method's
+  jobs, and what depends on them, out of date, metadata or not; a changed stamp stays pending
+  until a successful run records outputs made with it.
 """
 
 from __future__ import annotations
@@ -27,45 +28,19 @@ import os
 from dataclasses import dataclass
 from pathlib import Path
 
-from sdmb.config import Profile, generation_settings, run_settings, training_settings
 from sdmb.io import read_json, sha256_of, write_json, write_text
+from sdmb.jobs import Graph
 from sdmb.layout import Paths
-from sdmb.tasks import get_task
 
 BASE = 978_307_200  # 2001-01-01T00:00:00Z: settled artifacts are dated BASE + their depth in the DAG
 RECORD = "artifacts.json"
 
 
-@dataclass(frozen=True)
-class Job:
-    rule: str
-    outputs: tuple[Path, ...]
-    inputs: tuple[Path, ...]
-
-
-# ------------------------------------------------------------------------------------- settings
-def stamp_contents(params: dict, profile: Profile, plan: dict) -> dict[str, dict]:
-    """Stamp name -> the settings the jobs reading it depend on (nothing else, so nothing else reruns them)."""
-    stamps = {f"generation-{d}": {"generation": generation_settings(params, profile, d),
-                                  "dataset_sources": list(profile.dataset_sources)}
-              for d in sorted({get_task(t).domain for t in plan["tasks"]})}
-    for method in profile.methods:
-        stamps[f"train-{method}"] = training_settings(params, profile, method)
-    stamps["evaluation"] = run_settings(params, profile, profile.methods[0])["evaluation"]
-    stamps["energy"] = params.get("energy", {})
-    stamps["report"] = {k: profile.raw.get(k) for k in ("bootstrap_reps",)}
-    return stamps
-
-
-def stamp_path(paths: Paths, name: str) -> Path:
-    return paths.stamps / f"{name}.json"
-
-
-def write_stamps(paths: Paths, contents: dict[str, dict]) -> list[str]:
-    """Write every stamp (of `stamp_contents`) whose settings changed or that is missing; return their names."""
+def write_stamps(graph: Graph) -> list[str]:
+    """Write every settings stamp whose content changed or that is missing; return their names."""
     changed = []
-    for name, content in contents.items():
-        path = stamp_path(paths, name)
+    for name, content in graph.stamps().items():
+        path = graph.stamp_path(name)
         text = json.dumps(content, indent=2, sort_keys=True) + "\n"
         if not path.exists() or path.read_text() != text:
             write_text(path, text)
@@ -73,42 +48,20 @@ def write_stamps(paths: Paths, contents: dict[str, dict]) -> list[str]:
     return changed
 
 
-# ------------------------------------------------------------------------------------------ DAG
-def jobs(profile: Profile, paths: Paths, plan: dict) -> list[Job]:
-    """The profile's DAG as the Snakefile builds it, in topological order."""
-    stamp = lambda name: stamp_path(paths, name)  # noqa: E731
-    out: list[Job] = []
-    for domain in plan["behaviour_domains"]:
-        out.append(Job("behaviour", (paths.behaviour_info(domain),), (stamp(f"generation-{domain}"),)))
-    for task in plan["dataset_tasks"]:
-        if task in plan["noisy_tasks"]:  # derived from its parent's dataset alone (sdmb/noise.py)
-            out.append(Job("noisy_dataset", (paths.dataset_info(task),), (paths.dataset_info(get_task(task).parent),)))
-            continue
-        domain = get_task(task).domain
-        upstream = (paths.behaviour_info(domain),) if task in plan["generated_tasks"] else ()
-        out.append(Job("dataset", (paths.dataset_info(task),), (*upstream, stamp(f"generation-{domain}"))))
-    for run in plan["runs"]:
-        key = (run["task"], run["method"], run["seed"])
-        out.append(Job("train", (paths.model(*key), paths.history(*key)),
-                       (paths.dataset_info(run["task"]), stamp(f"train-{run['method']}"))))
-        out.append(Job("evaluate", (paths.metrics(*key),), (paths.model(*key), stamp("evaluation"))))
-    for run in plan["energy_runs"]:
-        key = (run["task"], run["method"], run["seed"])
-        out.append(Job("energy", (paths.energy(*key),), (paths.model(*key), paths.metrics(*key), stamp("energy"))))
-    out.append(Job("availability", (paths.availability,), ()))
-    out.append(Job("tables", tuple(paths.tables_outputs()),
-                   (paths.availability, *tables_inputs(paths, plan), stamp("report"))))
-    out.append(Job("appendix", (paths.appendix,), (paths.results / "tables.md", stamp("report"))))
-    return out
+@dataclass(frozen=True)
+class _Step:
+    """A job as Snakemake sees it: its outputs and every file it reads, its settings stamp included."""
+
+    outputs: tuple[Path, ...]
+    inputs: tuple[Path, ...]
 
 
-def tables_inputs(paths: Paths, plan: dict) -> list[Path]:
-    return [paths.metrics(r["task"], r["method"], r["seed"]) for r in plan["runs"]] + [
-        paths.energy(r["task"], r["method"], r["seed"]) for r in plan["energy_runs"]
-    ]
+def dag(graph: Graph) -> list[_Step]:
+    """The Snakemake side of the job graph (sdmb/jobs.py), in topological order."""
+    return [_Step(job.outputs, graph.inputs_with_stamps(job)) for job in graph.jobs if "snakemake" in job.engines]
 
 
-def _depths(dag: list[Job]) -> dict[Path, int]:
+def _depths(dag: list[_Step]) -> dict[Path, int]:
     depth: dict[Path, int] = {}
     for job in dag:
         d = 1 + max((depth.get(i, 0) for i in job.inputs), default=0)
@@ -148,12 +101,12 @@ def _read_record(paths: Paths) -> dict:
         return {}
 
 
-def record(profile: Profile, paths: Paths, plan: dict) -> dict:
+def record(graph: Graph) -> dict:
     """After a successful run: remember every up-to-date output with its and its inputs' hashes."""
-    dag, previous = jobs(profile, paths, plan), _read_record(paths)
-    depth, hashes = _depths(dag), _Hashes(previous)
+    paths, steps, previous = graph.paths, dag(graph), _read_record(graph.paths)
+    depth, hashes = _depths(steps), _Hashes(previous)
     kept: dict[str, dict] = {}
-    for job in dag:
+    for job in steps:
         for output in job.outputs:
             if not output.exists():
                 continue
@@ -168,12 +121,12 @@ def record(profile: Profile, paths: Paths, plan: dict) -> dict:
                 kept[str(output)] = old  # made elsewhere (its inputs not here): keep what it was made from
     write_json(paths.results / RECORD, {
         "about": "sdmb/freshness.py: outputs and the input hashes they were made from; `settle` dates them from it",
-        "profile": profile.name, "outputs": kept,
+        "profile": graph.profile.name, "outputs": kept,
     })
     return kept
 
 
-def settle(params: dict, profile: Profile, paths: Paths, plan: dict) -> dict:
+def settle(graph: Graph) -> dict:
     """Stamps written where settings changed; every job judged against the record, the up-to-date ones dated.
 
     A job is up to date when its outputs and inputs hash as recorded and nothing it reads is lost or
@@ -185,14 +138,14 @@ def settle(params: dict, profile: Profile, paths: Paths, plan: dict) -> dict:
     (the record is rewritten only after a successful run, so a change outlives a kill), or when it
     changed and no recorded output reads it; every other stamp is dated BASE.
     """
-    contents = stamp_contents(params, profile, plan)
-    changed = set(write_stamps(paths, contents))
-    dag, rec = jobs(profile, paths, plan), _read_record(paths)
-    depth, hashes = _depths(dag), _Hashes(rec)
-    stamps = {stamp_path(paths, name) for name in contents}
+    paths = graph.paths
+    changed = set(write_stamps(graph))
+    steps, rec = dag(graph), _read_record(paths)
+    depth, hashes = _depths(steps), _Hashes(rec)
+    stamps = {graph.stamp_path(name) for name in graph.stamps()}
     untrusted: set[Path] = set()  # lost or out-of-date outputs: nothing made from them is up to date
     settled, stale, lost = [], [], []
-    for job in dag:
+    for job in steps:
         present = [output for output in job.outputs if output.exists()]
         lost_here = [output for output in job.outputs if output not in present and output.parent.is_dir()]
         if not lost_here and not untrusted.intersection(job.inputs) and all(
@@ -204,7 +157,7 @@ def settle(params: dict, profile: Profile, paths: Paths, plan: dict) -> dict:
         untrusted.update(job.outputs)
         lost += map(str, lost_here)
         stale += map(str, present)
-    pending = _pending(dag, rec, stamps, {stamp_path(paths, name) for name in changed}, hashes)
+    pending = _pending(steps, rec, stamps, {graph.stamp_path(name) for name in changed}, hashes)
     for stamp in stamps:
         if stamp in pending:
             os.utime(stamp)  # now: newer than every output not yet made with it
@@ -213,7 +166,7 @@ def settle(params: dict, profile: Profile, paths: Paths, plan: dict) -> dict:
     return {"stamps_changed": sorted(changed), "settled": len(settled), "stale": stale, "lost": lost}
 
 
-def _pending(dag: list[Job], rec: dict, stamps: set[Path], changed: set[Path], hashes: _Hashes) -> set[Path]:
+def _pending(dag: list[_Step], rec: dict, stamps: set[Path], changed: set[Path], hashes: _Hashes) -> set[Path]:
     """Stamps to date now: some recorded output, here or lost, was made with other contents of them,
     or they changed and no recorded output reads them."""
     made_with_other, read = set(), set()
@@ -239,3 +192,39 @@ def _as_recorded(output: Path, entry: dict | None, inputs: tuple[Path, ...], has
 def _date(path: Path, mtime: int) -> None:
     if path.exists() and int(path.stat().st_mtime) != mtime:
         os.utime(path, (mtime, mtime))
+
+
+# ------------------------------------------------------------------------------------- restamp
+def restamp(graph: Graph) -> dict:
+    """Re-record an up-to-date tree under a new declaration of what its jobs read (sdmb/jobs.py).
+
+    When the job graph's stamps are spelled anew (other names, other keys) while the settings a
+    tree was made with stay as they are, every recorded output would look out of date. This checks
+    each recorded output and every input here against the record (its old stamps included: an
+    output made with other settings stays out of date), writes the new stamps, removes the old
+    ones, and records each checked output with its job's new inputs. Run once per tree, before the
+    next Snakemake parse rewrites the stamps (`tools/restamp`).
+    """
+    paths, rec = graph.paths, _read_record(graph.paths)
+    hashes = _Hashes({})
+    kept = {out: entry for out, entry in rec.items()
+            if hashes(Path(out)) in (None, entry["sha256"])
+            and all(hashes(Path(i)) in (None, h) for i, h in entry["inputs"].items())}
+    stamps = {graph.stamp_path(name) for name in graph.stamps()}
+    for old in paths.stamps.glob("*.json"):
+        if old not in stamps:
+            old.unlink()
+    write_stamps(graph)
+    hashes = _Hashes({})
+    outputs: dict[str, dict] = {}
+    for step in dag(graph):
+        for output in map(str, step.outputs):
+            if output not in kept:
+                continue
+            old = kept[output]["inputs"]
+            inputs = {str(i): (hashes(i) if i in stamps else old.get(str(i)) or rec.get(str(i), {}).get("sha256")
+                               or hashes(i)) for i in step.inputs}
+            if None not in inputs.values():
+                outputs[output] = {**kept[output], "inputs": inputs}
+    write_json(paths.results / RECORD, {**read_json(paths.results / RECORD), "outputs": outputs})
+    return {"kept": len(outputs), "dropped": sorted(set(rec) - set(outputs))}

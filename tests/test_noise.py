@@ -156,16 +156,21 @@ def test_one_noisy_level_runs_end_to_end_through_snakemake(parent_root, tmp_path
 
 def test_evaluation_noise_is_in_the_training_stamp_as_the_evaluation_points_see_it():
     from sdmb.config import get_profile, load_params
-    from sdmb.freshness import stamp_contents
+    from sdmb.jobs import Graph
     from sdmb.layout import Paths
     from sdmb.pipeline import plan
 
     params = load_params(REPO / "params.yaml")
-    noisy, clean = get_profile(params, "noise-eval0.2"), get_profile(params, "quick")
-    stamps = stamp_contents(params, noisy, plan(noisy, Paths.for_profile(params, noisy.name)))
-    assert stamps["train-pssa"]["evaluation_obs_noise"] == 0.2 and stamps["evaluation"]["obs_noise"] == 0.2
-    clean_stamps = stamp_contents(params, clean, plan(clean, Paths.for_profile(params, clean.name)))
-    assert "evaluation_obs_noise" not in clean_stamps["train-pssa"]  # clean profiles' stamps are unchanged
+
+    def stamps(name):
+        profile = get_profile(params, name)
+        paths = Paths.for_profile(params, profile.name)
+        return Graph(params, profile, paths, plan(profile, paths)).stamps()
+
+    noisy = stamps("noise-eval0.2")
+    assert noisy["train-pssa"]["profiles.noise-eval0.2.evaluation.obs_noise"] == 0.2
+    assert noisy["evaluate"]["profiles.noise-eval0.2.evaluation"]["obs_noise"] == 0.2
+    assert not any("obs_noise" in key for key in stamps("quick")["train-pssa"])  # clean profiles' stamps are unchanged
 
 
 def test_the_noise_profile_plans_the_parent_once_and_each_noisy_dataset_from_it():

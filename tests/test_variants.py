@@ -7,9 +7,9 @@ from pathlib import Path
 import pytest
 
 from sdmb.config import get_profile, load_params, run_settings
-from sdmb.dvc_stages import dvc_stages, stage_name
+from sdmb.dvc_stages import dvc_stages
 from sdmb.errors import UserError
-from sdmb.freshness import stamp_contents
+from sdmb.jobs import Graph
 from sdmb.layout import Paths
 from sdmb.methods import get_method
 from sdmb.pipeline import plan
@@ -90,11 +90,11 @@ def test_a_method_listed_and_swept_is_refused():
 
 
 def test_each_variant_has_its_own_settings_stamp():
+    """Its name holds what it changes (sdmb/variants.py): its stamp holds the keys its base method reads."""
     paths = Paths.for_profile(PARAMS, SENSITIVITY.name)
-    stamps = stamp_contents(PARAMS, SENSITIVITY, plan(SENSITIVITY, paths))
+    stamps = Graph(PARAMS, SENSITIVITY, paths, plan(SENSITIVITY, paths)).stamps()
     assert {f"train-{m}" for m in SENSITIVITY.methods} <= set(stamps)
-    assert stamps["train-sdmb@beta=0"]["model"]["beta"] == 0.0 != stamps["train-sdmb"]["model"]["beta"]
-    assert stamps["train-sdmb@bottleneck_layer=blocks.-1.attn.q_lif"]["model"]["bottleneck_layer"] == "blocks.-1.attn.q_lif"
+    assert stamps["train-sdmb@beta=0"] == stamps["train-sdmb"] and "methods.sdmb" in stamps["train-sdmb@beta=0"]
 
 
 def test_variant_folders_never_meet_the_base_methods():
@@ -107,7 +107,7 @@ def test_dvc_stage_names_keep_to_dvcs_characters():
     paths = Paths.for_profile(PARAMS, SENSITIVITY.name)
     stages = dvc_stages(PARAMS, SENSITIVITY, paths)["stages"]
     assert all(re.fullmatch(r"[A-Za-z0-9_-]+", name) for name in stages)  # '@' is DVC's foreach separator
-    train = stages[stage_name("train", "hopper-medium-sdmb@beta=0.1-seed0")]
+    train = stages["train-hopper-medium-sdmb_beta_0_1-seed0"]  # "@", "=", "." become "_"
     assert train["cmd"].endswith("train hopper-medium sdmb@beta=0.1 0")
     assert "methods.sdmb" in train["params"] and "sdmb/variants.py" in train["deps"]
     assert sum(name.startswith("train-") for name in stages) == 14 * 3
