@@ -28,10 +28,10 @@ from typing import Any, Union
 import yaml
 
 from sdmb.errors import UserError, unknown
+from sdmb.tasks import SOURCES
 from sdmb.variants import parse as parse_variant
 
 DEFAULT_PARAMS = Path("params.yaml")
-SOURCES = ("local", "d4rl", "minari", "standin", "generate")  # dataset sources, tried in a profile's order (sdmb/datasets.py)
 
 
 def load_params(path: str | Path = DEFAULT_PARAMS) -> dict:
@@ -161,6 +161,7 @@ def run_settings(params: dict, profile: Profile, method: str) -> dict:
     then the changes its name makes.
     """
     from sdmb.methods import get_method
+    from sdmb.training import TrainConfig
     from sdmb.variants import apply
 
     variant = parse_variant(method)
@@ -169,7 +170,7 @@ def run_settings(params: dict, profile: Profile, method: str) -> dict:
     settings = deep_merge(settings, profile.raw.get("overrides", {}).get(variant.base, {}))
     if variant.is_variant:
         settings = deep_merge(settings, profile.raw.get("overrides", {}).get(method, {}))
-        settings = apply(settings, variant, get_method(variant.base).config_cls)
+        settings = apply(settings, variant, get_method(variant.base).config_cls, TrainConfig)
     settings["evaluation"] = deep_merge({"episodes": 10, "seed": 10_000}, profile.raw.get("evaluation", {}))
     settings["device"] = params.get("device", "auto")
     return settings

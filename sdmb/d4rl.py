@@ -192,6 +192,8 @@ def import_into(path: Path, task_name: str | None, data_root: Path) -> dict[str,
 
 def import_file(path: Path, task: Task, folder: Path) -> dict[str, Any]:
     """Convert the D4RL file at `path` into `folder` (the task's data folder, replaced whole); return dataset.json."""
+    # Minari and the environments load here, not at import: plan() reads this module's tables at every
+    # Snakefile parse.
     import minari
     from minari.data_collector import EpisodeBuffer
 

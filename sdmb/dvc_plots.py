@@ -16,11 +16,11 @@ from pathlib import Path
 
 from sdmb.errors import UserError
 from sdmb.io import write_text
+from sdmb.layout import VIEWS_DIR
 from sdmb.reports.figures import color
 from sdmb.reports.paper import METHOD_ORDER
 
 SUMMARY = "summary.json"  # the DVC metrics file the tables stage writes beside tables.md
-VIEWS_DIR = "plots"  # <results>/plots/: the views
 VEGA_LITE = "https://vega.github.io/schema/vega-lite/v5.json"
 ANCHOR = "<DVC_METRIC_{}>"
 

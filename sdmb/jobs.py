@@ -20,14 +20,12 @@ from pathlib import Path
 from typing import Any
 
 from sdmb.config import Profile, profile_bases
-from sdmb.dvc_plots import VIEWS_DIR
 from sdmb.layout import Paths
 from sdmb.tasks import get_task
 from sdmb.variants import parse as parse_variant
 
 BOTH = ("snakemake", "dvc")
 NEVER = "(?!)"  # a pattern that matches nothing: a rule without jobs in this profile
-TABLES = ("tables.md", "tables.csv", "runs.csv", "figures", "manifest.json", VIEWS_DIR)  # what `sdmb tables` writes
 REPORTED_CSV = Path("paper/reported.csv")
 # The code a job runs beyond the CLI: DVC reruns a stage when it changes (Snakemake does not track code).
 TRAINING_SOURCES = ("sdmb/training.py", "sdmb/trajectories.py", "sdmb/evaluation.py", "sdmb/methods.py", "sdmb/datasets.py")
@@ -229,7 +227,7 @@ def _jobs(params: dict, profile: Profile, paths: Paths, plan: dict) -> list[Job]
     runs = [o for rule in ("evaluate", "energy") for j in jobs if j.rule == rule for o in j.outputs]
     jobs.append(Job("availability", (), "plan", (), (paths.availability,), (), (), engines=("snakemake",)))
     jobs.append(Job("tables", (), "tables", (paths.availability, *runs), tuple(paths.tables_outputs()),
-                    tuple(paths.results / name for name in TABLES), present(params, f"{prof}.bootstrap_reps"),
+                    tuple(paths.tables_written()), present(params, f"{prof}.bootstrap_reps"),
                     ("sdmb/reports", str(REPORTED_CSV)), cached=False))
     generated = sorted({get_task(t).domain for t in profile.tasks if get_task(t).generatable})
     listed = dict.fromkeys(k for d in generated for k in generation_keys(params, profile, d) if not k.startswith(prof))

@@ -22,6 +22,8 @@ from pathlib import Path
 
 from sdmb.errors import UserError
 
+VIEWS_DIR = "plots"  # <results>/plots/: the tables' plot views, which DVC's plots read (sdmb/dvc_plots.py)
+
 
 @dataclass(frozen=True)
 class Paths:
@@ -95,7 +97,12 @@ class Paths:
         return self.run_dir(task, method, seed) / "energy.json"
 
     def tables_outputs(self) -> list[Path]:
+        """The files of `sdmb tables` that Snakemake tracks."""
         return [self.results / name for name in ("tables.md", "tables.csv", "runs.csv", "manifest.json")]
+
+    def tables_written(self) -> list[Path]:
+        """Everything `sdmb tables` writes, folders included: what DVC tracks."""
+        return [self.results / name for name in ("tables.md", "tables.csv", "runs.csv", "figures", "manifest.json", VIEWS_DIR)]
 
     @property
     def availability(self) -> Path:

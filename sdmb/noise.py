@@ -16,47 +16,17 @@ from __future__ import annotations
 
 import hashlib
 import re
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from sdmb.datasets import INFO_FILE, dataset_hash, minari_root, record_dataset, task_dir
 from sdmb.errors import UserError
+from sdmb.tasks import KINDS, NoiseSpec
 
-KINDS = {"obs": "observations", "act": "actions"}
 LEVELS = (0.0, 0.1, 0.2, 0.5)  # the study's named levels (issue 11): fractions of each dimension's std
-_PART = re.compile(r"(obs|act)(\d+(?:\.\d+)?)")
 SOURCE = "derived"
-
-
-@dataclass(frozen=True)
-class NoiseSpec:
-    kind: str  # "obs" or "act"
-    level: float  # noise std as a fraction of each dimension's std in the parent dataset
-
-    @property
-    def part(self) -> str:
-        return f"{self.kind}{self.level:g}"
-
-    def as_dict(self) -> dict[str, Any]:
-        return {"on": KINDS[self.kind], "level": self.level, "of": "each dimension's std in the parent dataset"}
-
-
-def split_task_name(name: str) -> tuple[str, tuple[NoiseSpec, ...]]:
-    """`hopper-medium+obs0.1+act0.2` -> ("hopper-medium", (obs 0.1, act 0.2)); a clean name -> (name, ())."""
-    parent, *parts = name.split("+")
-    specs = []
-    for part in parts:
-        match = _PART.fullmatch(part)
-        if not match:
-            raise UserError(f"task '{name}' has a noise part '{part}' that is not obs<level> or act<level> "
-                            f"(e.g. {parent}+obs0.1): fix its name in params.yaml.")
-        specs.append(NoiseSpec(match.group(1), float(match.group(2))))
-    kinds = [s.kind for s in specs]
-    if len(set(kinds)) != len(kinds):
-        raise UserError(f"task '{name}' adds noise to the same data twice: keep one part per kind.")
-    return parent, tuple(specs)
 
 
 def noise_seed(task_name: str) -> int:
@@ -93,7 +63,6 @@ def derive_dataset(task, parent, data_root: Path) -> dict[str, Any]:
     import minari
     from minari.data_collector import EpisodeBuffer
 
-    from sdmb.datasets import INFO_FILE, dataset_hash, minari_root, record_dataset, task_dir
     from sdmb.io import atomic_path, read_json
 
     parent_folder, folder = task_dir(parent, data_root), task_dir(task, data_root)

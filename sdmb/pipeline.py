@@ -38,7 +38,7 @@ def _dataset_command(profile: Profile, task: str) -> str:
 
 def stage_dataset(params: dict, profile: Profile, task_name: str, paths: Paths) -> dict:
     from sdmb.behaviour import GenerationConfig
-    from sdmb.datasets import prepare_dataset
+    from sdmb.sources import prepare_dataset
 
     task = get_task(task_name)
     if task.parent is not None:  # a noisy task: derived from its parent's dataset (sdmb/noise.py)
@@ -214,7 +214,7 @@ def resolve(params: dict, profile_name: str | None, root: str | Path | None = No
 def dataset_unavailable_reason(task_name: str, profile: Profile, paths: Paths) -> str | None:
     """Why a task's dataset cannot be had under this profile's sources, or None if it can."""
     from sdmb import d4rl
-    from sdmb.datasets import minari_reachable
+    from sdmb.sources import minari_reachable
 
     task = get_task(task_name)
     if task.parent is not None:  # a noisy task can be had exactly when its parent can

@@ -8,7 +8,9 @@ which tasks run.
 
 from __future__ import annotations
 
+import re
 from dataclasses import dataclass, field, replace
+from typing import Any
 
 from sdmb.errors import UserError, unknown
 
@@ -85,6 +87,8 @@ TARGETS = {
 
 # dataset.json `source` of a dataset made by sdmb/standins.py in a published dataset's Minari format.
 STANDIN_SOURCE = "locally made D4RL-format stand-in"
+# Where a task's data may come from, tried in a profile's order (sdmb/sources.py).
+SOURCES = ("local", "d4rl", "minari", "standin", "generate")
 
 MUJOCO_QUALITIES = ("medium", "medium-replay", "medium-expert")
 ADROIT_QUALITIES = ("expert", "human", "cloned")
@@ -197,10 +201,42 @@ def get_task(name: str) -> Task:
     return TASKS[name]
 
 
+# A noisy task's name: its clean parent's, then one part per kind of noise (sdmb/noise.py derives its data).
+KINDS = {"obs": "observations", "act": "actions"}
+_PART = re.compile(r"(obs|act)(\d+(?:\.\d+)?)")
+
+
+@dataclass(frozen=True)
+class NoiseSpec:
+    kind: str  # "obs" or "act"
+    level: float  # noise std as a fraction of each dimension's std in the parent dataset
+
+    @property
+    def part(self) -> str:
+        return f"{self.kind}{self.level:g}"
+
+    def as_dict(self) -> dict[str, Any]:
+        return {"on": KINDS[self.kind], "level": self.level, "of": "each dimension's std in the parent dataset"}
+
+
+def split_task_name(name: str) -> tuple[str, tuple[NoiseSpec, ...]]:
+    """`hopper-medium+obs0.1+act0.2` -> ("hopper-medium", (obs 0.1, act 0.2)); a clean name -> (name, ())."""
+    parent, *parts = name.split("+")
+    specs = []
+    for part in parts:
+        match = _PART.fullmatch(part)
+        if not match:
+            raise UserError(f"task '{name}' has a noise part '{part}' that is not obs<level> or act<level> "
+                            f"(e.g. {parent}+obs0.1): fix its name in params.yaml.")
+        specs.append(NoiseSpec(match.group(1), float(match.group(2))))
+    kinds = [s.kind for s in specs]
+    if len(set(kinds)) != len(kinds):
+        raise UserError(f"task '{name}' adds noise to the same data twice: keep one part per kind.")
+    return parent, tuple(specs)
+
+
 def _noisy(name: str) -> Task:
     """The parent's task under the derived name: same environment, targets and reference; made only from the parent."""
-    from sdmb.noise import split_task_name
-
     parent_name, specs = split_task_name(name)
     parent = get_task(parent_name)
     return replace(parent, name=name, minari_ids=(), generatable=False, parent=parent.name, noise=specs,

@@ -22,6 +22,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+from sdmb.checkpoints import load_plain
 from sdmb.errors import UserError
 from sdmb.io import atomic_path
 from sdmb.methods import PolicyModel
@@ -187,8 +188,6 @@ def _save_state(path, model, optimizer, scheduler, generator, history, step, run
 
 def _load_state(path: Path) -> dict | None:
     """The saved state (on the CPU, where RNG states live), or None if it cannot be read: the run starts over."""
-    from sdmb.checkpoints import load_plain
-
     try:
         state = load_plain(path, map_location="cpu")
     except UserError as error:

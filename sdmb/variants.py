@@ -79,18 +79,17 @@ def make_name(base: str, changes: list[tuple[str, Any]]) -> str:
     return SEPARATOR.join([base, *(f"{k}={format_value(v)}" for k, v in changes)])
 
 
-def apply(settings: dict, variant: Variant, config_cls: type) -> dict:
-    """The base method's resolved settings with the variant's changes, each in its section (model, then train).
+def apply(settings: dict, variant: Variant, config_cls: type, train_cls: type) -> dict:
+    """The base method's resolved settings with the variant's changes, each in its section (model, then train:
+    `config_cls` and `train_cls` are the method's and the trainer's config classes).
 
     A key that neither the method's config nor the trainer knows stops with a sentence naming the
     base method's settings; a float setting given as an integer (`beta=0`) stays a float.
     """
     if not variant.is_variant:
         return settings
-    from sdmb.training import TrainConfig
-
     known = {"model": {f.name for f in dataclasses.fields(config_cls)},
-             "train": {f.name for f in dataclasses.fields(TrainConfig)}}
+             "train": {f.name for f in dataclasses.fields(train_cls)}}
     for key, value in variant.changes:
         section = next((s for s in SECTIONS if key in known[s]), None)
         if section is None:
@@ -99,7 +98,7 @@ def apply(settings: dict, variant: Variant, config_cls: type) -> dict:
                 f"use one of its model settings ({', '.join(sorted(known['model']))}) "
                 f"or training settings ({', '.join(sorted(known['train']))})."
             )
-        current = settings[section].get(key, _default(config_cls if section == "model" else TrainConfig, key))
+        current = settings[section].get(key, _default(config_cls if section == "model" else train_cls, key))
         if isinstance(current, float) and isinstance(value, int) and not isinstance(value, bool):
             value = float(value)
         settings[section][key] = value

@@ -13,7 +13,8 @@ import numpy as np
 import pytest
 
 from sdmb.behaviour import SMOKE, GenerationConfig, _Checkpoints, generated_id, train_behaviour
-from sdmb.datasets import load_dataset, minari_root, prepare_dataset, task_dir
+from sdmb.datasets import load_dataset, minari_root, task_dir
+from sdmb.sources import prepare_dataset
 from sdmb.errors import UserError
 from sdmb.io import read_json
 from sdmb.tasks import get_task

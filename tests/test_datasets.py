@@ -10,15 +10,8 @@ import numpy as np
 import pytest
 
 from sdmb.behaviour import GenerationConfig
-from sdmb.datasets import (
-    dataset_hash,
-    load_dataset,
-    minari_reachable,
-    minari_root,
-    prepare_dataset,
-    record_dataset,
-    task_dir,
-)
+from sdmb.datasets import dataset_hash, load_dataset, minari_root, record_dataset, task_dir
+from sdmb.sources import minari_reachable, prepare_dataset
 from sdmb.errors import UserError
 from sdmb.tasks import get_task
 

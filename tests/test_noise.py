@@ -18,7 +18,8 @@ from sdmb.errors import UserError
 from sdmb.evaluation import EvalSettings, rollout
 from sdmb.io import read_json
 from sdmb.methods import Dims
-from sdmb.noise import NoiseSpec, add_noise, derive_dataset, split_task_name
+from sdmb.noise import add_noise, derive_dataset
+from sdmb.tasks import NoiseSpec, split_task_name
 from sdmb.tasks import get_task
 from sdmb.trajectories import compute_normalization
 

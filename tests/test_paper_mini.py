@@ -19,7 +19,8 @@ import pandas as pd
 import pytest
 
 from sdmb.behaviour import GenerationConfig
-from sdmb.datasets import load_dataset, minari_root, prepare_dataset
+from sdmb.datasets import load_dataset, minari_root
+from sdmb.sources import prepare_dataset
 from sdmb.errors import UserError
 from sdmb.io import read_json
 from sdmb.standins import PUBLISHED_MAX_EPISODE_STEPS, check_published_format

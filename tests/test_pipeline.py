@@ -7,6 +7,7 @@ says is out of date: nothing after a rerun, nothing after every modification tim
 (a fresh clone, a `dvc pull`), exactly one method's jobs after one of its hyperparameters changes.
 """
 
+import json
 import os
 import random
 import re
@@ -152,13 +153,65 @@ def test_a_frozen_tree_without_its_files_compares_by_its_manifests_hashes(smoke_
     assert result["runs"] and all(r["checkpoint_equal"] and r["weights_equal"] for r in result["runs"].values())
 
 
-def test_dvc_repro_smoke_then_up_to_date(tmp_path):
-    workdir = _workspace(tmp_path)
+@pytest.fixture(scope="module")
+def dvc_smoke(tmp_path_factory):
+    """The smoke profile made by `dvc repro`, as a user runs it (no thread setting of their own)."""
+    workdir = _workspace(tmp_path_factory.mktemp("dvc"))
     _run(["git", "init", "-q"], workdir)
     _run(["dvc", "init", "-q"], workdir)
     _run(["dvc", "config", "core.analytics", "false"], workdir)
     _run(["sdmb", "--profile", "smoke", "dvc-yaml"], workdir)
-    _run(["dvc", "repro"], workdir, env={**os.environ, "SDMB_THREADS": "1"})  # 2 threads per stage thrash 2 cores
-    _check_tables(workdir / SMOKE_TABLES)
-    status = _run(["dvc", "status"], workdir)
+    _run(["dvc", "repro"], workdir)
+    return workdir
+
+
+def test_dvc_repro_smoke_then_up_to_date(dvc_smoke):
+    _check_tables(dvc_smoke / SMOKE_TABLES)
+    status = _run(["dvc", "status"], dvc_smoke)
     assert "up to date" in status.stdout.lower()
+
+
+# An edit of params.yaml -> the jobs it makes out of date, the same under both engines (sdmb/jobs.py).
+EDITS = {
+    "evaluation-seed": ("    evaluation: {episodes: 5}\n", "    evaluation: {episodes: 5, seed: 7}\n",
+                        {"train": 5, "evaluate": 5, "energy": 4, "tables": 1, "appendix": 1}),
+    "energy": ("  e_ac_pj: 0.9 ", "  e_ac_pj: 0.8 ", {"energy": 4, "tables": 1, "appendix": 1}),
+    "another-profile": ("    train: {steps: 4000,", "    train: {steps: 4001,", {}),
+}
+
+
+@pytest.mark.parametrize("edit", EDITS)
+def test_an_edited_setting_plans_the_same_jobs_under_snakemake_and_dvc(smoke_clone, dvc_smoke, edit):
+    from sdmb.config import get_profile, load_params
+    from sdmb.jobs import Graph
+    from sdmb.layout import Paths
+    from sdmb.pipeline import plan
+
+    old, new, expected = EDITS[edit]
+    planned, direct = {}, set()
+    for workdir in (smoke_clone, dvc_smoke):
+        params = workdir / "params.yaml"
+        original = params.read_text()
+        assert original.count(old) == 1
+        try:
+            params.write_text(original.replace(old, new))
+            if workdir == smoke_clone:
+                planned = _planned(workdir, "--config", "profile=smoke")
+            else:
+                status = json.loads(_run(["dvc", "status", "--json"], workdir).stdout or "{}")
+                direct = {name for name, changes in status.items()  # a changed param is a changed dep, params.yaml
+                          if any("params.yaml" in c.get("changed deps", {}) for c in changes if isinstance(c, dict))}
+        finally:
+            params.write_text(original)
+    planned.pop("all", None)
+    assert planned == expected
+    params = load_params(dvc_smoke / "params.yaml")
+    profile = get_profile(params, "smoke")
+    paths = Paths.for_profile(params, "smoke")
+    graph = Graph(params, profile, paths, plan(profile, paths))
+    made, downstream = set(), {}
+    for job in graph.jobs:  # what `dvc repro` runs: the changed stages and every stage downstream of them
+        if job.name in direct or made.intersection(job.inputs):
+            made.update(job.outputs)
+            downstream[job.rule] = downstream.get(job.rule, 0) + 1
+    assert downstream == expected

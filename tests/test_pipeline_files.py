@@ -85,10 +85,10 @@ def test_the_smoke_profile_runs_every_method_on_one_tiny_task():
 
 
 def test_paper_profile_plans_every_task_offline_and_reports_adroit_human_and_cloned_as_unavailable(monkeypatch, tmp_path):
-    import sdmb.datasets
+    import sdmb.sources
     from sdmb.pipeline import unavailable_tasks
 
-    monkeypatch.setattr(sdmb.datasets, "minari_reachable", lambda *a, **k: False)
+    monkeypatch.setattr(sdmb.sources, "minari_reachable", lambda *a, **k: False)
     params = _params()
     paths = Paths(tmp_path)
     profile = get_profile(params, "paper")

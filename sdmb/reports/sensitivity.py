@@ -25,7 +25,7 @@ from matplotlib.figure import Figure as MplFigure  # noqa: E402
 
 from sdmb.io import atomic_path, write_text  # noqa: E402
 from sdmb.reports.findings import findings, robustness_findings  # noqa: E402
-from sdmb.noise import split_task_name  # noqa: E402
+from sdmb.tasks import split_task_name  # noqa: E402
 from sdmb.reports.collect import RunRecord  # noqa: E402
 from sdmb.reports.statistics import t_interval as interval  # noqa: E402
 from sdmb.variants import format_value, parse  # noqa: E402
