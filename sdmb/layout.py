@@ -71,18 +71,32 @@ class Paths:
         """Settings stamps: rewritten only when a job's settings change, so their mtime drives reruns."""
         return self.results / "stamps"
 
+    @property
+    def runs(self) -> Path:
+        return self.results / "runs"
+
+    @property
+    def figures(self) -> Path:
+        return self.results / "figures"
+
+    def behaviour_dir(self, domain: str) -> Path:
+        return self.behaviour / domain
+
+    def dataset_dir(self, task: str) -> Path:
+        return self.data / task
+
     def run_dir(self, task: str, method: str, seed: int | str) -> Path:
-        return self.results / "runs" / task / method / f"seed{seed}"
+        return self.runs / task / method / f"seed{seed}"
 
     def checkpoint_dir(self, task: str, method: str, seed: int | str) -> Path:
         return self.checkpoints / task / method / f"seed{seed}"
 
     # The files Snakemake tracks, one function each, so the Snakefile and sdmb.freshness agree.
     def behaviour_info(self, domain: str) -> Path:
-        return self.behaviour / domain / "training.json"
+        return self.behaviour_dir(domain) / "training.json"
 
     def dataset_info(self, task: str) -> Path:
-        return self.data / task / "dataset.json"
+        return self.dataset_dir(task) / "dataset.json"
 
     def model(self, task: str, method: str, seed: int | str) -> Path:
         return self.checkpoint_dir(task, method, seed) / "model.pt"
@@ -102,7 +116,7 @@ class Paths:
 
     def tables_written(self) -> list[Path]:
         """Everything `sdmb tables` writes, folders included: what DVC tracks."""
-        return [self.results / name for name in ("tables.md", "tables.csv", "runs.csv", "figures", "manifest.json", VIEWS_DIR)]
+        return [*self.tables_outputs(), self.figures, self.results / VIEWS_DIR]
 
     @property
     def availability(self) -> Path:

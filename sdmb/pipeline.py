@@ -24,7 +24,7 @@ def stage_behaviour(params: dict, profile: Profile, domain: str, paths: Paths) -
     from sdmb.behaviour import GenerationConfig, train_behaviour
 
     config = dataclass_from(GenerationConfig, generation_settings(params, profile, domain), f"generation for '{domain}'")
-    check_behaviour(paths.behaviour / domain, domain, _behaviour_command(profile, domain))
+    check_behaviour(paths.behaviour_dir(domain), domain, _behaviour_command(profile, domain))
     return train_behaviour(domain, paths.behaviour, config)
 
 
@@ -49,9 +49,9 @@ def stage_dataset(params: dict, profile: Profile, task_name: str, paths: Paths) 
         config = dataclass_from(GenerationConfig, generation_settings(params, profile, task.domain),
                                 f"generation for '{task.domain}'")
         if task.generatable:
-            check_behaviour(paths.behaviour / task.domain, task.domain, _behaviour_command(profile, task.domain))
-        info = prepare_dataset(task, paths.data / task.name, list(profile.dataset_sources), config, paths.behaviour)
-    check_dataset(paths.data / task.name, info, task.name, _dataset_command(profile, task.name))
+            check_behaviour(paths.behaviour_dir(task.domain), task.domain, _behaviour_command(profile, task.domain))
+        info = prepare_dataset(task, paths.dataset_dir(task.name), list(profile.dataset_sources), config, paths.behaviour)
+    check_dataset(paths.dataset_dir(task.name), info, task.name, _dataset_command(profile, task.name))
     return info
 
 
@@ -69,8 +69,8 @@ def _setup(params: dict, profile: Profile, task_name: str, method: str, seed: in
     model_config = build_config(spec, settings["model"])  # a bad setting fails before any data is read
     train_config = dataclass_from(TrainConfig, settings["train"], f"methods.{method}.train")
     remake = _dataset_command(profile, task.name)
-    data = load_dataset(task, paths.data / task.name, remake=remake)
-    check_dataset(paths.data / task.name, data.info, task.name, remake)
+    data = load_dataset(task, paths.dataset_dir(task.name), remake=remake)
+    check_dataset(paths.dataset_dir(task.name), data.info, task.name, remake)
     return task, spec, settings, generator, device, data, model_config, train_config
 
 
@@ -103,7 +103,7 @@ def _load_run(params: dict, profile: Profile, task: str, method: str, seed: int,
 
     ckpt_dir, remake = paths.checkpoint_dir(task, method, seed), _train_command(profile, task, method, seed)
     model, normalization, payload = load_run_checkpoint(ckpt_dir, device, remake)
-    check_checkpoint(ckpt_dir / "model.pt", payload, method, task, seed, training_settings(params, profile, method), remake)
+    check_checkpoint(paths.model(task, method, seed), payload, method, task, seed, training_settings(params, profile, method), remake)
     return model, normalization, payload
 
 
@@ -140,10 +140,10 @@ def stage_train(params: dict, profile: Profile, task_name: str, method: str, see
                     fingerprint={"settings": settings, "dataset": data.info["sha256"]})
     meta = {"task": task.name, "seed": seed, "profile": profile.name, "settings": settings, "dataset": data.info,
             "device": str(device), **checkpoint_meta(training_settings(params, profile, method))}
-    digest = save_checkpoint(out_dir / "model.pt", method, model, model_config, dims, normalization, meta)
+    digest = save_checkpoint(paths.model(task.name, method, seed), method, model, model_config, dims, normalization, meta)
     write_history(out_dir, history, digest)
     (out_dir / "state.pt").unlink(missing_ok=True)  # last: until history.json exists, a rerun resumes from it
-    return out_dir / "model.pt"
+    return paths.model(task.name, method, seed)
 
 
 # -------------------------------------------------------------------------------------- evaluate
@@ -154,12 +154,11 @@ def stage_evaluate(params: dict, profile: Profile, task_name: str, method: str, 
 
     seed_everything(seed)
     task = get_task(task_name)
-    ckpt_dir = paths.checkpoint_dir(task.name, method, seed)
     settings = run_settings(params, profile, method)
     set_threads(evaluate_resources(method, settings, task.name).threads)
     device = pick_device(settings["device"])
     model, normalization, payload = _load_run(params, profile, task.name, method, seed, paths, device)
-    history = read_json(ckpt_dir / "history.json")
+    history = read_json(paths.history(task.name, method, seed))
     dataset = payload["meta"]["dataset"]
     targets = list(task.targets) if model.uses_returns else [None]
     episodes = int(settings["evaluation"]["episodes"])
@@ -197,7 +196,7 @@ def stage_evaluate(params: dict, profile: Profile, task_name: str, method: str, 
         "versions": versions(),
         "device": str(device),
     }
-    out = paths.run_dir(task.name, method, seed) / "metrics.json"
+    out = paths.metrics(task.name, method, seed)
     write_json(out, metrics)
     return out
 
@@ -220,7 +219,7 @@ def dataset_unavailable_reason(task_name: str, profile: Profile, paths: Paths) -
     if task.parent is not None:  # a noisy task can be had exactly when its parent can
         return dataset_unavailable_reason(task.parent, profile, paths)
     sources = profile.dataset_sources
-    if "local" in sources and (paths.data / task.name / "dataset.json").exists():
+    if "local" in sources and paths.dataset_info(task.name).exists():
         return None
     if "generate" in sources and task.generatable:
         return None
@@ -233,7 +232,7 @@ def dataset_unavailable_reason(task_name: str, profile: Profile, paths: Paths) -
     if task.minari_ids:
         ids = " ".join(task.minari_ids)
         return (f"needs the published Minari dataset(s) {ids} and no network is reachable: online, run "
-                f"`pip install 'minari[hf]' && MINARI_DATASETS_PATH={paths.data / task.name} minari download {ids}` "
+                f"`pip install 'minari[hf]' && MINARI_DATASETS_PATH={paths.dataset_dir(task.name)} minari download {ids}` "
                 f"or `sdmb dataset {task.name}`.")
     return f"cannot be generated locally and has no published dataset under sources {list(sources)}."
 
@@ -323,7 +322,7 @@ def stage_energy(params: dict, profile: Profile, task_name: str, method: str, se
     )
     result = measure_energy(model, contexts, e_mac_pj=float(energy_params.get("e_mac_pj", 4.6)),
                             e_ac_pj=float(energy_params.get("e_ac_pj", 0.9)))
-    out = paths.run_dir(task.name, method, seed) / "energy.json"
+    out = paths.energy(task.name, method, seed)
     write_json(out, {"task": task.name, "method": method, "seed": seed, "profile": profile.name,
                      "firing_rates_source": "evaluation rollouts of this checkpoint", **result})
     return out
@@ -347,7 +346,7 @@ def _base_methods_only(full: dict) -> dict:
 
 def _report_inputs(params: dict, profile: Profile, paths: Paths) -> dict:
     return {
-        "runs_root": paths.results / "runs",
+        "runs_root": paths.runs,
         "data_root": paths.data,
         "plan": _base_methods_only(_full_plan(profile, paths)),
         "profile_name": profile.name,
@@ -362,7 +361,7 @@ def stage_tables(params: dict, profile: Profile, paths: Paths):
     from sdmb.reports.published import committed_studies
     from sdmb.reports.sensitivity import write_studies
 
-    studies = write_studies(paths.results / "runs", _full_plan(profile, paths), paths.results)  # before tables.md links them
+    studies = write_studies(paths.runs, _full_plan(profile, paths), paths.results)  # before tables.md links them
     studies += committed_studies(paths.results)  # study profiles' reports published into this tree (publish-study)
     return build_tables(checkpoints_root=paths.checkpoints, out_dir=paths.results, studies=studies,
                         **_report_inputs(params, profile, paths))
@@ -391,5 +390,5 @@ def stage_appendix(params: dict, profile: Profile, paths: Paths):
                        for d in sorted({get_task(t).domain for t in profile.tasks if get_task(t).generatable})},
         "energy": params.get("energy", {}),
     }
-    return build_appendix(figures_dir=paths.results / "figures", out_path=paths.paper / "appendix.tex",
+    return build_appendix(figures_dir=paths.figures, out_path=paths.appendix,
                           params=used, **_report_inputs(params, profile, paths))
