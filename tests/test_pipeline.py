@@ -190,19 +190,22 @@ def test_an_edited_setting_plans_the_same_jobs_under_snakemake_and_dvc(smoke_clo
     old, new, expected = EDITS[edit]
     planned, direct = {}, set()
     for workdir in (smoke_clone, dvc_smoke):
-        params = workdir / "params.yaml"
-        original = params.read_text()
+        params, stages = workdir / "params.yaml", workdir / "dvc.yaml"
+        original, original_stages = params.read_text(), stages.read_text() if stages.exists() else None
         assert original.count(old) == 1
         try:
             params.write_text(original.replace(old, new))
             if workdir == smoke_clone:
                 planned = _planned(workdir, "--config", "profile=smoke")
-            else:
+            else:  # as the README says: after editing params.yaml, `sdmb dvc-yaml` (a key added is a param added)
+                _run(["sdmb", "--profile", "smoke", "dvc-yaml"], workdir)
                 status = json.loads(_run(["dvc", "status", "--json"], workdir).stdout or "{}")
                 direct = {name for name, changes in status.items()  # a changed param is a changed dep, params.yaml
                           if any("params.yaml" in c.get("changed deps", {}) for c in changes if isinstance(c, dict))}
         finally:
             params.write_text(original)
+            if original_stages is not None:
+                stages.write_text(original_stages)
     planned.pop("all", None)
     assert planned == expected
     params = load_params(dvc_smoke / "params.yaml")
