@@ -11,13 +11,14 @@ import torch
 from torch import nn
 
 from sdmb.methods import Batch, Dims, MethodSpec, PolicyModel, register
+from sdmb.schema import Count, NonNegative
 
 
 @dataclass
 class BCConfig:
-    hidden_dim: int = 256
-    n_hidden: int = 2
-    dropout: float = 0.0
+    hidden_dim: Count = 256
+    n_hidden: Count = 2
+    dropout: NonNegative = 0.0
 
 
 class BC(PolicyModel):

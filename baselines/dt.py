@@ -20,18 +20,19 @@ import torch.nn.functional as F
 from torch import nn
 
 from sdmb.methods import Batch, Dims, MethodSpec, PolicyModel, register
+from sdmb.schema import Count, NonNegative, Number, Text
 
 
 @dataclass
 class DTConfig:
-    context_length: int = 20  # K: 3K tokens
-    embed_dim: int = 128
-    n_layer: int = 3
-    n_head: int = 1
-    mlp_ratio: int = 4  # n_inner = 4 * embed_dim in the reference
-    dropout: float = 0.1  # embedding, attention and residual dropout (GPT-2's embd/attn/resid_pdrop)
-    activation: str = "relu"  # the reference's --activation_function default (GPT-2's own is gelu)
-    pad_attention_bias: float = -1e4  # added to scores of padded keys, as HF GPT-2's attention_mask
+    context_length: Count = 20  # K: 3K tokens
+    embed_dim: Count = 128
+    n_layer: Count = 3
+    n_head: Count = 1
+    mlp_ratio: Count = 4  # n_inner = 4 * embed_dim in the reference
+    dropout: NonNegative = 0.1  # embedding, attention and residual dropout (GPT-2's embd/attn/resid_pdrop)
+    activation: Text = "relu"  # the reference's --activation_function default (GPT-2's own is gelu)
+    pad_attention_bias: Number = -1e4  # added to scores of padded keys, as HF GPT-2's attention_mask
 
     def __post_init__(self) -> None:  # combinations params.yaml's per-key checks cannot see
         if self.embed_dim % self.n_head:

@@ -48,24 +48,25 @@ from torch import nn
 
 from baselines.dt import eval_mode, masked_mse
 from sdmb.methods import Batch, Dims, MethodSpec, PolicyModel, register
+from sdmb.schema import Bool, Count, NonNegative, NonNegativeInt
 from sdmb.spiking import LIF, PTNorm, set_progress
 
 
 @dataclass
 class PSSAConfig:
-    context_length: int = 20  # K
-    embed_dim: int = 256  # D (gym.sh --embed_dim=256)
-    n_layer: int = 3  # experiment.py default
-    time_steps: int = 4  # T: the token sequence is repeated T times
-    mlp_ratio: int = 4  # fc1: D -> 4D
-    attn_band: int = 7  # query i reads keys j with 0 <= i - j <= attn_band (reference window_size 8)
-    norm_warmup_fraction: float = 0.1  # PTNorm: LN -> BN over the first 10% of training (warmup_ratio)
-    lif_decay: float = 0.25
-    lif_threshold: float = 0.5
-    surrogate_width: float = 0.5  # rectangular surrogate on |u - threshold| < width, height 1/(2 width)
-    train_neurons: bool = False  # Algorithm 1: each LIF layer's decay and threshold trained from the values above
-    timestep_embedding: bool = False  # the reference builds it but never adds it
-    bn_real_tokens_only: bool = False  # True: BN statistics skip padded slots (the reference counts them)
+    context_length: Count = 20  # K
+    embed_dim: Count = 256  # D (gym.sh --embed_dim=256)
+    n_layer: Count = 3  # experiment.py default
+    time_steps: Count = 4  # T: the token sequence is repeated T times
+    mlp_ratio: Count = 4  # fc1: D -> 4D
+    attn_band: NonNegativeInt = 7  # query i reads keys j with 0 <= i - j <= attn_band (reference window_size 8)
+    norm_warmup_fraction: NonNegative = 0.1  # PTNorm: LN -> BN over the first 10% of training (warmup_ratio)
+    lif_decay: NonNegative = 0.25
+    lif_threshold: NonNegative = 0.5
+    surrogate_width: NonNegative = 0.5  # rectangular surrogate on |u - threshold| < width, height 1/(2 width)
+    train_neurons: Bool = False  # Algorithm 1: each LIF layer's decay and threshold trained from the values above
+    timestep_embedding: Bool = False  # the reference builds it but never adds it
+    bn_real_tokens_only: Bool = False  # True: BN statistics skip padded slots (the reference counts them)
 
 
 def make_lif(config: PSSAConfig) -> LIF:

@@ -45,6 +45,7 @@ from sdmb.errors import UserError
 from sdmb.integrity import Record, file_hash, held_by_git, note_made, note_made_hash, restore_hint, verify_artifact
 from sdmb.io import atomic_path, hashes_of, read_json, write_json
 from sdmb.policy_zip import load_policy
+from sdmb.schema import Bool, Count, NonNegative, NonNegativeInt, Number, Text
 from sdmb.tasks import D4RL_DATASETS, D4RL_REFERENCE, TASKS, Task
 
 ALGORITHMS: dict[str, type[BaseAlgorithm]] = {"sac": SAC, "ppo": PPO}
@@ -70,25 +71,25 @@ class GenerationConfig:
     documented choice for the CPU profiles (see SMOKE below and params.yaml).
     """
 
-    algorithm: str = "sac"  # "sac" (D4RL's protocol) or "ppo" (faster on CPU)
-    total_timesteps: int = 1_000_000  # the behaviour learner's budget of environment steps
-    eval_every: int = 10_000  # environment steps between evaluations (checkpoints)
-    eval_episodes: int = 10  # episodes per evaluation, the same seeds every time
-    deterministic_eval: bool = False  # False: judge the policy as it is rolled out (stochastically)
-    medium_return: float | None = None  # the medium data's target return; None: D4RL's medium dataset mean
-    medium_fraction: float = 1 / 3  # where D4RL has no medium dataset: this fraction of the expert return
-    calibration_episodes: int = 50  # fresh stochastic episodes that measure a medium candidate
-    calibration_window: float = 0.25  # a checkpoint within this fraction below the target is measured
-    calibration_tolerance: float = 0.05  # the first measured checkpoint within this fraction of the target is medium
-    expert_return: float | None = None  # expert target where D4RL has none (the smoke domain)
-    dataset_steps: int = 1_000_000  # steps per medium / expert dataset (D4RL: 1M)
-    random_episodes: int = 100  # episodes of the random policy for the reference minimum (Minari's default)
-    seed: int = 0
-    torch_threads: int = 1  # SB3's small MLPs run fastest on one thread; leaves the other cores free
+    algorithm: Text = "sac"  # "sac" (D4RL's protocol) or "ppo" (faster on CPU)
+    total_timesteps: Count = 1_000_000  # the behaviour learner's budget of environment steps
+    eval_every: Count = 10_000  # environment steps between evaluations (checkpoints)
+    eval_episodes: Count = 10  # episodes per evaluation, the same seeds every time
+    deterministic_eval: Bool = False  # False: judge the policy as it is rolled out (stochastically)
+    medium_return: Number | None = None  # the medium data's target return; None: D4RL's medium dataset mean
+    medium_fraction: NonNegative = 1 / 3  # where D4RL has no medium dataset: this fraction of the expert return
+    calibration_episodes: Count = 50  # fresh stochastic episodes that measure a medium candidate
+    calibration_window: NonNegative = 0.25  # a checkpoint within this fraction below the target is measured
+    calibration_tolerance: NonNegative = 0.05  # the first measured checkpoint within this fraction of the target is medium
+    expert_return: Number | None = None  # expert target where D4RL has none (the smoke domain)
+    dataset_steps: Count = 1_000_000  # steps per medium / expert dataset (D4RL: 1M)
+    random_episodes: Count = 100  # episodes of the random policy for the reference minimum (Minari's default)
+    seed: NonNegativeInt = 0
+    torch_threads: Count = 1  # SB3's small MLPs run fastest on one thread; leaves the other cores free
     hyperparameters: dict[str, Any] = field(default_factory=dict)  # passed to the SB3 constructor
     # Stop the learner once medium is settled: for profiles whose tasks need no expert data (medium and
     # medium-replay only). The first steps are the same either way; "expert" is then the best checkpoint so far.
-    stop_at_medium: bool = False
+    stop_at_medium: Bool = False
 
     def __post_init__(self) -> None:
         if self.algorithm not in ALGORITHMS:

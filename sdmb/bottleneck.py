@@ -28,6 +28,7 @@ from baselines.pssa import PSSA, PSSAConfig, lif_layer_names
 from sdmb.errors import UserError
 from sdmb.information import gram_matrix, joint_renyi_entropy, renyi_entropy, scaled_width
 from sdmb.methods import Batch, Dims, MethodSpec, register
+from sdmb.schema import Count, Integer, NonNegative, Text
 from sdmb.spiking import capture_spikes
 
 REWARD_TARGETS = ("return_to_go", "reward")
@@ -38,16 +39,16 @@ REWARD_HEAD_SEED_OFFSET = 7919  # the reward head's (and token draw's) stream: t
 class SDMBConfig(PSSAConfig):
     """PSSA's fields plus the bottleneck's; the paper gives none of these (docs/SDMB.md says why each)."""
 
-    alpha: float = 2.0  # Renyi order: 2 = tr(A^2), no eigendecomposition; 1 = von Neumann (Shannon)
-    beta: float = 0.01  # weight of I_alpha([S_t, A_t]; Z_t) in bits (eq. 6's beta)
-    reward_weight: float = 1.0  # weight of -log p(R_t | Z_t) (eq. 6: unit weight on I(Z; Y); eq. 11's beta)
-    lam: float = 0.001  # weight of -H_alpha(Z_t) in bits (eq. 9's lambda); < beta keeps the net effect compressive
-    bottleneck_layer: str = "blocks.{last}.mlp.lif2"  # Z: the last block's MLP hidden LIF layer (4D wide)
-    bottleneck_tokens: int | None = None  # n: None = the last real token of each window (n = batch size)
-    input_width: float = 1.0  # sigma_x = input_width * sqrt(dim [s, a]): states are standardised
-    rate_width: float = 0.25  # sigma_z = rate_width * sqrt(dim Z): rates are in [0, 1] and sparse
-    reward_target: str = "return_to_go"  # R_t: the scaled return-to-go of the token, or "reward" r_t
-    reward_head_hidden: int = 128  # p(R_t | Z_t): Linear(dim Z, hidden) - ReLU - Linear(hidden, 1)
+    alpha: NonNegative = 2.0  # Renyi order: 2 = tr(A^2), no eigendecomposition; 1 = von Neumann (Shannon)
+    beta: NonNegative = 0.01  # weight of I_alpha([S_t, A_t]; Z_t) in bits (eq. 6's beta)
+    reward_weight: NonNegative = 1.0  # weight of -log p(R_t | Z_t) (eq. 6: unit weight on I(Z; Y); eq. 11's beta)
+    lam: NonNegative = 0.001  # weight of -H_alpha(Z_t) in bits (eq. 9's lambda); < beta keeps the net effect compressive
+    bottleneck_layer: Text = "blocks.{last}.mlp.lif2"  # Z: the last block's MLP hidden LIF layer (4D wide)
+    bottleneck_tokens: Integer | None = None  # n: None = the last real token of each window (n = batch size)
+    input_width: NonNegative = 1.0  # sigma_x = input_width * sqrt(dim [s, a]): states are standardised
+    rate_width: NonNegative = 0.25  # sigma_z = rate_width * sqrt(dim Z): rates are in [0, 1] and sparse
+    reward_target: Text = "return_to_go"  # R_t: the scaled return-to-go of the token, or "reward" r_t
+    reward_head_hidden: Count = 128  # p(R_t | Z_t): Linear(dim Z, hidden) - ReLU - Linear(hidden, 1)
 
     def __post_init__(self) -> None:
         if self.alpha <= 0:
@@ -66,7 +67,7 @@ class SDMBConfig(PSSAConfig):
 class SDMBNoEntropyConfig(SDMBConfig):
     """The ablation of table 3: SDMB without L_entropy, i.e. lam = 0 and nothing else changed."""
 
-    lam: float = 0.0
+    lam: NonNegative = 0.0
 
     def __post_init__(self) -> None:
         super().__post_init__()

@@ -25,7 +25,7 @@ from urllib.parse import urlparse
 import minari
 import numpy as np
 
-from sdmb.config import SOURCES  # d4rl: sdmb/d4rl.py; standin: sdmb/standins.py, for profiles that say so
+from sdmb.schema import SOURCES  # d4rl: sdmb/d4rl.py; standin: sdmb/standins.py, for profiles that say so
 from sdmb.errors import UserError
 from sdmb.integrity import (CorruptArtifact, file_hash, held_by_git, made_here, manifest_dataset_sha256, not_frozen, note_made,
                             note_made_hash, restore_hint)

@@ -31,12 +31,13 @@ from baselines.pssa import PSSA, PositionalSpikingAttention
 from sdmb.errors import UserError
 from sdmb.evaluation import EvalSettings, rollout
 from sdmb.methods import PolicyModel
+from sdmb.schema import Energy
 from sdmb.spiking import FiringRateRecorder, PTNorm, lif_layers
 from sdmb.tasks import Task
 from sdmb.trajectories import Normalization
 
-E_MAC_PJ = 4.6  # 45 nm, 32-bit float multiply-accumulate (Horowitz 2014); params.yaml energy.e_mac_pj
-E_AC_PJ = 0.9  # 45 nm, 32-bit float accumulate; params.yaml energy.e_ac_pj
+DEFAULTS = Energy()  # params.yaml `energy`'s defaults (sdmb/schema.py): 45 nm, Horowitz 2014
+E_MAC_PJ, E_AC_PJ = DEFAULTS.e_mac_pj, DEFAULTS.e_ac_pj
 COMPONENTS = ("embedding", "self-attention", "mlp", "prediction-head")  # table 4's rows, then "total"
 AGREEMENT_TOLERANCE = 1e-6  # relative: counter and formulas see the same spikes, so only rounding differs
 
@@ -432,7 +433,7 @@ def collect_contexts(
     seed: int,
     reference: tuple[float, float],
     device: torch.device | str = "cpu",
-    max_steps: int = 200,
+    max_steps: int = DEFAULTS.max_steps,
     max_episode_steps: int | None = None,
     run: str = "the policy",
 ) -> list[Context]:

@@ -16,7 +16,9 @@ from sdmb.layout import Paths
 from sdmb.methods import Dims, build_config, get_method
 from sdmb.ownership import check_owner
 from sdmb.resources import evaluate_resources, train_resources
+from sdmb.schema import Energy
 from sdmb.tasks import get_task
+from sdmb.validation import validate
 
 
 # --------------------------------------------------------------------------------------- dataset
@@ -78,18 +80,8 @@ def _train_command(profile: Profile, task: str, method: str, seed: int) -> str:
     return f"sdmb --profile {profile.name} train {task} {method} {seed}"
 
 
-def _eval_seed(settings: dict, seed: int) -> int:
-    return int(settings["evaluation"]["seed"]) + 1000 * seed  # distinct starts per training seed
-
-
-def _obs_noise(settings: dict) -> float:
-    """The profile's evaluation-time observation noise (sdmb/noise.py), a fraction of each dimension's std."""
-    return float(settings["evaluation"].get("obs_noise", 0.0))
-
-
-def _eval_cap(settings: dict) -> int | None:
-    """The profile's cap on evaluation episode length (`evaluation.max_episode_steps`, checked by config.py), if any."""
-    return settings["evaluation"].get("max_episode_steps")
+def _eval_seed(profile: Profile, seed: int) -> int:
+    return profile.settings.evaluation.seed + 1000 * seed  # distinct starts per training seed
 
 
 def _run_name(task: str, method: str, seed: int) -> str:
@@ -125,8 +117,9 @@ def stage_train(params: dict, profile: Profile, task_name: str, method: str, see
     )
     targets = list(task.targets) if model.uses_returns else [None]
     reference = tuple(data.info["reference"])
-    eval_settings = EvalSettings(train_config.eval_episodes, _eval_seed(settings, seed), obs_noise=_obs_noise(settings),
-                                 max_episode_steps=_eval_cap(settings))
+    evaluation = profile.settings.evaluation
+    eval_settings = EvalSettings(train_config.eval_episodes, _eval_seed(profile, seed), obs_noise=evaluation.obs_noise,
+                                 max_episode_steps=evaluation.max_episode_steps)
 
     def evaluate(step: int) -> list[dict]:
         rates: dict | None = {} if spec.spiking else None
@@ -162,12 +155,13 @@ def stage_evaluate(params: dict, profile: Profile, task_name: str, method: str, 
     history = read_json(ckpt_dir / "history.json")
     dataset = payload["meta"]["dataset"]
     targets = list(task.targets) if model.uses_returns else [None]
-    episodes = int(settings["evaluation"]["episodes"])
+    evaluation = profile.settings.evaluation
+    episodes = evaluation.episodes
     firing_rates: dict | None = {} if get_method(method).spiking else None
     started = time.perf_counter()
     final = rollout(model, task, normalization, targets,
-                    EvalSettings(episodes, _eval_seed(settings, seed), obs_noise=_obs_noise(settings),
-                                 max_episode_steps=_eval_cap(settings)),
+                    EvalSettings(episodes, _eval_seed(profile, seed), obs_noise=evaluation.obs_noise,
+                                 max_episode_steps=evaluation.max_episode_steps),
                     tuple(dataset["reference"]), device, firing_rates=firing_rates, run=_run_name(task.name, method, seed))
     eval_time = time.perf_counter() - started
     steps = history["steps"]
@@ -179,9 +173,9 @@ def stage_evaluate(params: dict, profile: Profile, task_name: str, method: str, 
                                                 "returns", "d4rl")},
         "protocol": {
             "eval_episodes": episodes, "train_eval_episodes": history["config"]["eval_episodes"],
-            "obs_noise": _obs_noise(settings),
+            "obs_noise": evaluation.obs_noise,
             "targets": targets, "return_scale": task.return_scale,
-            **({"max_episode_steps": _eval_cap(settings)} if _eval_cap(settings) else {}),  # only where capped
+            **({"max_episode_steps": evaluation.max_episode_steps} if evaluation.max_episode_steps else {}),  # only where capped
             "last": "final evaluation, primary (first) target",
             "best": "max over evaluation points and targets (DSFormer's published protocol)",
         },
@@ -310,19 +304,18 @@ def stage_energy(params: dict, profile: Profile, task_name: str, method: str, se
     task = get_task(task_name)
     settings = run_settings(params, profile, method)
     set_threads(evaluate_resources(method, settings, task.name).threads)  # rollouts, like the evaluation's
-    energy_params = params.get("energy", {})
+    energy = validate(Energy, params.get("energy"), "energy")
     device = pick_device(settings["device"])
     model, normalization, payload = _load_run(params, profile, task.name, method, seed, paths, device)
     target = task.targets[0] if model.uses_returns else None
     contexts = collect_contexts(
         model, task, normalization, target,
-        episodes=int(energy_params.get("episodes", 2)), seed=_eval_seed(settings, seed),
+        episodes=energy.episodes, seed=_eval_seed(profile, seed),
         reference=tuple(payload["meta"]["dataset"]["reference"]), device=device,
-        max_steps=int(energy_params.get("max_steps", 200)), max_episode_steps=_eval_cap(settings),
+        max_steps=energy.max_steps, max_episode_steps=profile.settings.evaluation.max_episode_steps,
         run=_run_name(task.name, method, seed),
     )
-    result = measure_energy(model, contexts, e_mac_pj=float(energy_params.get("e_mac_pj", 4.6)),
-                            e_ac_pj=float(energy_params.get("e_ac_pj", 0.9)))
+    result = measure_energy(model, contexts, e_mac_pj=energy.e_mac_pj, e_ac_pj=energy.e_ac_pj)
     out = paths.run_dir(task.name, method, seed) / "energy.json"
     write_json(out, {"task": task.name, "method": method, "seed": seed, "profile": profile.name,
                      "firing_rates_source": "evaluation rollouts of this checkpoint", **result})
@@ -353,7 +346,7 @@ def _report_inputs(params: dict, profile: Profile, paths: Paths) -> dict:
         "profile_name": profile.name,
         "profile_config": profile.raw,
         "reported_csv": REPORTED_CSV,
-        "bootstrap_reps": int(profile.raw.get("bootstrap_reps", 2000)),
+        "bootstrap_reps": profile.settings.bootstrap_reps,
     }
 
 

@@ -26,6 +26,7 @@ from sdmb.errors import UserError
 from sdmb.io import atomic_path
 from sdmb.methods import PolicyModel
 from sdmb.runtime import bf16_supported
+from sdmb.schema import Bool, Count, NonNegative, Text
 from sdmb.trajectories import TrajectorySampler
 
 log = logging.getLogger(__name__)
@@ -35,17 +36,17 @@ SCHEDULES = ("constant", "linear-warmup", "cosine")
 
 @dataclass
 class TrainConfig:
-    steps: int = 100_000
-    batch_size: int = 64
-    lr: float = 1e-4
-    weight_decay: float = 1e-4
-    warmup_fraction: float = 0.1  # DT: 10k of 100k steps; DSFormer: 10% of training
-    schedule: str = "linear-warmup"  # DT: warm-up then constant; DSFormer: warm-up then cosine
-    grad_clip: float = 0.25  # 0 disables clipping
-    eval_every: int = 10_000  # evaluation points during training (the final one is `sdmb evaluate`)
-    eval_episodes: int = 10
-    log_every: int = 100
-    bf16: bool | Literal["auto"] = False  # autocast matmuls to bfloat16 (spikes are exact in bf16); "auto": where native (runtime.py)
+    steps: Count = 100_000
+    batch_size: Count = 64
+    lr: NonNegative = 1e-4
+    weight_decay: NonNegative = 1e-4
+    warmup_fraction: NonNegative = 0.1  # DT: 10k of 100k steps; DSFormer: 10% of training
+    schedule: Text = "linear-warmup"  # DT: warm-up then constant; DSFormer: warm-up then cosine
+    grad_clip: NonNegative = 0.25  # 0 disables clipping
+    eval_every: Count = 10_000  # evaluation points during training (the final one is `sdmb evaluate`)
+    eval_episodes: Count = 10
+    log_every: Count = 100
+    bf16: Bool | Literal["auto"] = False  # autocast matmuls to bfloat16 (spikes are exact in bf16); "auto": where native (runtime.py)
 
     def __post_init__(self):
         if self.schedule not in SCHEDULES:

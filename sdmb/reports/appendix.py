@@ -37,8 +37,8 @@ from sdmb.reports.grids import (
 )
 from sdmb.reports.markdown import improvement_text, interval_text
 from sdmb.reports.report import Report
-
-E_MAC_PJ, E_AC_PJ = 4.6, 0.9  # DESIGN.md "Energy": 45 nm, Horowitz 2014; params.yaml `energy` overrides
+from sdmb.schema import Energy
+from sdmb.validation import validate
 
 _SPECIAL = {
     "\\": r"\textbackslash{}", "&": r"\&", "%": r"\%", "$": r"\$", "#": r"\#", "_": r"\_", "{": r"\{",
@@ -220,8 +220,8 @@ def _results(report: Report) -> str:
 
 
 def _energy(report: Report, params: Mapping[str, Any]) -> str:
-    energy = params.get("energy") if isinstance(params.get("energy"), Mapping) else {}
-    e_mac, e_ac = float(energy.get("e_mac_pj", E_MAC_PJ)), float(energy.get("e_ac_pj", E_AC_PJ))
+    energy = validate(Energy, params.get("energy"), "energy")  # its defaults where params.yaml sets none
+    e_mac, e_ac = energy.e_mac_pj, energy.e_ac_pj
     return "\n\n".join([
         r"\subsection{Energy}",
         "Following the paper's eq.~(14), the theoretical inference energy is "
