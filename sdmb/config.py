@@ -25,7 +25,7 @@ import yaml
 
 from sdmb.errors import UserError, unknown
 from sdmb.schema import Evaluation, Generation, MethodEntry, Params, ProfileSettings
-from sdmb.validation import partial, validate
+from sdmb.validation import validate, validate_fields
 from sdmb.variants import parse as parse_variant
 
 DEFAULT_PARAMS = Path("params.yaml")
@@ -132,16 +132,6 @@ def _swept_methods(params: dict, name: str, raw: dict) -> list[str]:
         return run_settings(params, probe, base)
 
     return expand_sweeps(raw.get("sweeps"), name, base_settings)
-
-
-def dataclass_from(cls, values: dict, where: str):
-    """`cls(**values)`, after pydantic checked them against the dataclass's fields and its own checks.
-
-    Built from the values as written, not pydantic's coerced copy (`lr: 1` stays the int 1), so
-    that the config a checkpoint records and hashes is what it was before the schema existed.
-    """
-    validate(cls, values, where)
-    return cls(**values)
 
 
 def deep_merge(base: dict, override: dict) -> dict:
@@ -261,9 +251,9 @@ def _check_method_entry(method: str, entry: MethodEntry, where: str, train_confi
     from sdmb.methods import get_method
 
     spec = _named(get_method, method, where)
-    schema = (lambda cls: cls) if whole else partial
-    validate(schema(spec.config_cls), entry.model, f"{where}.model")
-    validate(schema(train_config), entry.train, f"{where}.train")
+    check = validate if whole else validate_fields
+    check(spec.config_cls, entry.model, f"{where}.model")
+    check(train_config, entry.train, f"{where}.train")
 
 
 def _check_generation(section: Generation, where: str, generation_config: type) -> None:

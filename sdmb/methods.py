@@ -250,6 +250,6 @@ def plugin_source(name: str) -> Path:
 
 def build_config(spec: MethodSpec, params: dict[str, Any]):
     """The method's config dataclass from params.yaml values, refusing unknown keys."""
-    from sdmb.config import dataclass_from
+    from sdmb.validation import validate
 
-    return dataclass_from(spec.config_cls, params, f"methods.{spec.name}.model")
+    return validate(spec.config_cls, params, f"methods.{spec.name}.model")

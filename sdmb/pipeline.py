@@ -9,7 +9,7 @@ from __future__ import annotations
 import time
 from pathlib import Path
 
-from sdmb.config import Profile, dataclass_from, generation_settings, get_profile, run_settings, training_settings
+from sdmb.config import Profile, generation_settings, get_profile, run_settings, training_settings
 from sdmb.identity import check_behaviour, check_checkpoint, check_dataset, checkpoint_meta
 from sdmb.io import read_json, write_json
 from sdmb.layout import Paths
@@ -25,7 +25,7 @@ from sdmb.validation import validate
 def stage_behaviour(params: dict, profile: Profile, domain: str, paths: Paths) -> dict:
     from sdmb.behaviour import GenerationConfig, train_behaviour
 
-    config = dataclass_from(GenerationConfig, generation_settings(params, profile, domain), f"generation for '{domain}'")
+    config = validate(GenerationConfig, generation_settings(params, profile, domain), f"generation for '{domain}'")
     check_behaviour(paths.behaviour / domain, domain, _behaviour_command(profile, domain))
     return train_behaviour(domain, paths.behaviour, config)
 
@@ -48,7 +48,7 @@ def stage_dataset(params: dict, profile: Profile, task_name: str, paths: Paths) 
 
         info = derive_dataset(task, get_task(task.parent), paths.data)
     else:
-        config = dataclass_from(GenerationConfig, generation_settings(params, profile, task.domain),
+        config = validate(GenerationConfig, generation_settings(params, profile, task.domain),
                                 f"generation for '{task.domain}'")
         if task.generatable:
             check_behaviour(paths.behaviour / task.domain, task.domain, _behaviour_command(profile, task.domain))
@@ -69,7 +69,7 @@ def _setup(params: dict, profile: Profile, task_name: str, method: str, seed: in
     generator = seed_everything(seed)
     device = pick_device(settings["device"])
     model_config = build_config(spec, settings["model"])  # a bad setting fails before any data is read
-    train_config = dataclass_from(TrainConfig, settings["train"], f"methods.{method}.train")
+    train_config = validate(TrainConfig, settings["train"], f"methods.{method}.train")
     remake = _dataset_command(profile, task.name)
     data = load_dataset(task, paths.data / task.name, remake=remake)
     check_dataset(paths.data / task.name, data.info, task.name, remake)

@@ -4,6 +4,11 @@
 `UserError` in the form params.yaml's users read: `<key.path>: expected <what>, got <value>.`, where
 <what> is read from the field's declared type and constraints (sdmb/schema.py), not from pydantic's
 wording. Unknown keys name the keys allowed there.
+
+A config dataclass (TrainConfig, a method's config, a plugin's too) is read through a model of its
+fields, as strictly as the schema's sections, and then built from the values as written, so that
+its own __post_init__ checks (combinations such as embed_dim and n_head) and the config a
+checkpoint records (and hashes) see `lr: 1` as the int 1, as they did before pydantic.
 """
 
 from __future__ import annotations
@@ -15,49 +20,55 @@ import typing
 from typing import Any, Union
 
 import annotated_types
-from pydantic import BaseModel, ConfigDict, TypeAdapter, ValidationError, create_model, with_config
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, create_model
 
 from sdmb.errors import UserError
 from sdmb.schema import Invalid
 
 UNIONS = (Union, types.UnionType)  # `Optional[int]` and `int | None`
 UNKNOWN_KEY = ("extra_forbidden", "unexpected_keyword_argument")
-DATACLASS_CONFIG = ConfigDict(extra="forbid")  # config dataclasses refuse unknown keys as the models do
+FIELDS_CONFIG = ConfigDict(extra="forbid", strict=True, allow_inf_nan=False)  # as sdmb.schema.Section's
 
 
 def validate(schema: Any, values: Any, where: str = "") -> Any:
     """`values` as a `schema` object, or one UserError naming the first bad key below `where`."""
+    values = {} if values is None else values
+    if not dataclasses.is_dataclass(schema):
+        return _checked(schema, values, where)
+    _checked(fields_model(schema), values, where)
     try:
-        return _adapter(schema).validate_python({} if values is None else values)
-    except ValidationError as error:
-        raise UserError(_sentence(schema, values, error, where)) from None
-    except UserError as error:  # a config dataclass's own __post_init__ message
+        return schema(**values)
+    except (ValueError, TypeError) as error:  # the dataclass's own __post_init__ checks
+        raise UserError(f"{where}: {error}; fix it in params.yaml.") from None
+    except UserError as error:
         raise UserError(f"{where}: {error}") from None
 
 
-def partial(cls: type) -> type:
-    """A model of dataclass `cls` with every field optional and none of its cross-field checks: for a
-    profile's overrides, which are checked whole only once merged with the values they override."""
-    return _partial(cls)
+def validate_fields(cls: type, values: Any, where: str) -> None:
+    """Each value alone against dataclass `cls`'s fields, none required and none of its own checks: for
+    a profile's overrides, which are checked whole once merged with the values they override."""
+    _checked(fields_model(cls, partial=True), {} if values is None else values, where)
 
 
 @functools.lru_cache(maxsize=None)
-def _partial(cls: type) -> type:
-    hints = _hints(cls)
-    fields = {f.name: (hints[f.name], None) for f in dataclasses.fields(cls)}
-    return create_model(f"Partial{cls.__name__}", __config__=DATACLASS_CONFIG, **fields)
+def fields_model(cls: type, partial: bool = False) -> type[BaseModel]:
+    """A pydantic model of dataclass `cls`'s fields: their types and defaults (optional, if `partial`)."""
+    hints = typing.get_type_hints(cls, include_extras=True)
+    fields = {f.name: (hints[f.name], None if partial else _default(f)) for f in dataclasses.fields(cls)}
+    return create_model(cls.__name__, __config__=FIELDS_CONFIG, **fields)
 
 
-@functools.lru_cache(maxsize=None)
-def _adapter(schema: Any) -> TypeAdapter:
-    if dataclasses.is_dataclass(schema):  # a config dataclass, a plugin's included: left as it is
-        schema = with_config(DATACLASS_CONFIG)(type(schema.__name__, (schema,), {"__module__": schema.__module__}))
-    return TypeAdapter(schema)
+def _default(f: dataclasses.Field) -> Any:
+    if f.default_factory is not dataclasses.MISSING:
+        return Field(default_factory=f.default_factory)
+    return ... if f.default is dataclasses.MISSING else f.default
 
 
-@functools.lru_cache(maxsize=None)
-def _hints(cls: type) -> dict[str, Any]:
-    return typing.get_type_hints(cls, include_extras=True)
+def _checked(model: Any, values: Any, where: str) -> Any:
+    try:
+        return model.model_validate(values)
+    except ValidationError as error:
+        raise UserError(_sentence(model, values, error, where)) from None
 
 
 # ------------------------------------------------------------------------------------- messages
@@ -153,17 +164,11 @@ def _lower_bound(hint: Any) -> Any:
 
 
 def _field_names(schema: Any) -> tuple[str, ...]:
-    if isinstance(schema, type) and issubclass(schema, BaseModel):
-        return tuple(schema.model_fields)
-    if dataclasses.is_dataclass(schema):
-        return tuple(f.name for f in dataclasses.fields(schema))
-    return ()
+    return tuple(schema.model_fields) if isinstance(schema, type) and issubclass(schema, BaseModel) else ()
 
 
-def _field_hints(schema: type) -> dict[str, Any]:
-    if issubclass(schema, BaseModel):
-        return {name: f.rebuild_annotation() for name, f in schema.model_fields.items()}
-    return _hints(schema)
+def _field_hints(model: type[BaseModel]) -> dict[str, Any]:
+    return {name: f.rebuild_annotation() for name, f in model.model_fields.items()}
 
 
 def _path(where: str, loc: tuple) -> str:
