@@ -98,3 +98,94 @@ def test_the_cli_refuses_a_malformed_params_file_in_one_sentence(tmp_path):
                             capture_output=True, text=True)
     assert result.returncode == 2 and "Traceback" not in result.stderr
     assert result.stderr.strip() == "sdmb: error: profiles.smoke.train.steps: expected a positive integer, got 'abc'."
+
+
+# ------------------------------------------------------------------------------------ the schema (issue 25)
+def run_plan(tmp_path: Path, edit) -> subprocess.CompletedProcess:
+    """`sdmb --profile smoke plan` on the repository's params.yaml after `edit`: the first thing a user runs."""
+    params = copy.deepcopy(PARAMS)
+    edit(params)
+    (tmp_path / "params.yaml").write_text(yaml.safe_dump(params))
+    return subprocess.run([sys.executable, "-m", "sdmb.cli", "--profile", "smoke", "plan"], cwd=tmp_path,
+                          capture_output=True, text=True)
+
+
+def test_an_evaluation_seed_of_zero_is_valid(tmp_path):
+    """A range is what a field declares: evaluation.seed is a seed (>= 0), not a count that had to be >= 1."""
+    result = run_plan(tmp_path, lambda p: p["profiles"]["quick"]["evaluation"].update(seed=0))
+    assert result.returncode == 0, result.stderr
+    params = load_params(tmp_path / "params.yaml")
+    assert get_profile(params, "quick").settings.evaluation.seed == 0
+
+
+@pytest.mark.parametrize("edit, message", [
+    # a bad range, at the key's path (the evaluation cap was named at its section, the seed called a count)
+    (lambda p: p["profiles"]["smoke"]["evaluation"].update(seed=-1),
+     "profiles.smoke.evaluation.seed: expected a non-negative integer, got -1."),
+    (lambda p: p["profiles"]["smoke"]["evaluation"].update(max_episode_steps=0),
+     "profiles.smoke.evaluation.max_episode_steps: expected a positive integer or null, got 0."),
+    # a bad type: every section of settings is "a mapping of settings"
+    (lambda p: p["profiles"]["smoke"].update(train=[1]), "profiles.smoke.train: expected a mapping of settings, got [1]."),
+    # an unknown key names the keys of its model
+    (lambda p: p["energy"].update(e_mac=1.0),
+     "energy.e_mac: unknown key (allowed here: e_ac_pj, e_mac_pj, episodes, max_steps); remove it or fix its spelling."),
+])
+def test_the_cli_names_a_fault_by_its_path_in_one_sentence(tmp_path, edit, message):
+    result = run_plan(tmp_path, edit)
+    assert result.returncode == 2 and "Traceback" not in result.stderr
+    assert result.stderr.strip() == f"sdmb: error: {message}"
+
+
+def test_cross_field_checks_live_in_the_models():
+    from pydantic import ValidationError
+
+    from sdmb.schema import Params, ProfileSettings
+    from sdmb.validation import validate
+
+    twice = {"tasks": ["pendulum-medium"], "seeds": [0, 0], "methods": ["bc"]}
+    with pytest.raises(ValidationError):
+        ProfileSettings.model_validate(twice)
+    with pytest.raises(UserError, match=r"^profiles\.x\.seeds: 0 is listed twice; list each once\.$"):
+        validate(ProfileSettings, twice, "profiles.x")
+    with pytest.raises(UserError, match=r"^paths\.frozen_profile: 'qick' is not one of the profiles"):
+        validate(Params, {**PARAMS, "paths": {**PARAMS["paths"], "frozen_profile": "qick"}})
+
+
+def test_the_stages_read_the_typed_settings_and_their_defaults():
+    """Each default lives once, on its model: a profile that sets only some keys gets the rest from there."""
+    from sdmb.schema import Energy, Evaluation
+
+    assert get_profile(PARAMS, "smoke").settings.evaluation == Evaluation(episodes=5)
+    assert Evaluation(episodes=5).seed == 10_000 and Evaluation().max_episode_steps is None
+    assert validate_params({k: v for k, v in PARAMS.items() if k != "energy"}).energy == Energy()
+    assert (Energy().e_mac_pj, Energy().e_ac_pj, Energy().episodes, Energy().max_steps) == (4.6, 0.9, 2, 200)
+
+
+def test_resolved_settings_are_unchanged_for_every_profile_and_method():
+    """run_settings / training_settings / generation_settings are hashed into stamps, checkpoints and
+    metrics.json: for every profile they resolve to exactly what ebe45cc's hand-written validator let
+    through (tests/data/resolved_settings.json, the ordered JSON's digests), and the frozen profile's
+    to its committed stamps."""
+    import hashlib
+    import json
+
+    from sdmb.config import generation_settings, run_settings, training_settings
+    from sdmb.tasks import get_task
+
+    def ordered(settings) -> str:
+        return hashlib.sha256(json.dumps(settings).encode()).hexdigest()[:16]
+
+    found = {}
+    for name in PARAMS["profiles"]:
+        profile = get_profile(PARAMS, name)
+        for method in profile.methods:
+            found[f"{name} {method} run"] = ordered(run_settings(PARAMS, profile, method))
+            found[f"{name} {method} train"] = ordered(training_settings(PARAMS, profile, method))
+        for domain in sorted({get_task(t).domain for t in profile.tasks if get_task(t).generatable}):
+            found[f"{name} {domain} generation"] = ordered(generation_settings(PARAMS, profile, domain))
+    assert found == json.loads((ROOT / "tests" / "data" / "resolved_settings.json").read_text())
+    quick = get_profile(PARAMS, "quick")
+    stamps = ROOT / "results" / "stamps"
+    for method in quick.methods:
+        assert training_settings(PARAMS, quick, method) == json.loads((stamps / f"train-{method}.json").read_text())
+    assert run_settings(PARAMS, quick, "bc")["evaluation"] == json.loads((stamps / "evaluation.json").read_text())
