@@ -207,7 +207,7 @@ class ProfileResources:
         self._generation = {t: generation_settings(params, profile, get_task(t).domain) for t in generated_tasks}
         self._domains = {get_task(t).domain: self._generation[t] for t in generated_tasks}
         self._report = report_resources(len(profile.tasks) * len(profile.methods) * len(profile.seeds),
-                                        int(profile.raw.get("bootstrap_reps", 2000)))
+                                        profile.settings.bootstrap_reps)
 
     @functools.lru_cache(maxsize=None)
     def train(self, task: str, method: str) -> JobResources:

@@ -23,20 +23,22 @@ import torch
 from torch import nn
 
 from sdmb.methods import Batch, Dims, PolicyModel
+from sdmb.schema import Bool, Count, NonNegative
 from sdmb.spiking import LIF
 
 
 @dataclass
 class SpikingMLPConfig:
-    """params.yaml `methods.spiking-mlp.model`; an unknown key there is refused by name."""
+    """params.yaml `methods.spiking-mlp.model`; an unknown key there is refused by name, and a value
+    outside the range its type declares (sdmb.schema: Count >= 1, NonNegative >= 0) by its path."""
 
-    hidden_dim: int = 256  # D
-    n_hidden: int = 2  # LIF -> Linear -> LayerNorm layers
-    time_steps: int = 4  # T: the embedded input is repeated T times
-    condition_on_returns: bool = True  # input [s_t, R_t] and evaluation at every target return
-    lif_decay: float = 0.25  # sdmb.spiking.LIF defaults (DSFormer's)
-    lif_threshold: float = 0.5
-    surrogate_width: float = 0.5
+    hidden_dim: Count = 256  # D
+    n_hidden: Count = 2  # LIF -> Linear -> LayerNorm layers
+    time_steps: Count = 4  # T: the embedded input is repeated T times
+    condition_on_returns: Bool = True  # input [s_t, R_t] and evaluation at every target return
+    lif_decay: NonNegative = 0.25  # sdmb.spiking.LIF defaults (DSFormer's)
+    lif_threshold: NonNegative = 0.5
+    surrogate_width: NonNegative = 0.5
 
 
 class SpikingLayer(nn.Module):
