@@ -26,6 +26,8 @@ import yaml
 from sdmb.errors import UserError, unknown
 from sdmb.schema import Evaluation, Generation, MethodEntry, Params, ProfileSettings
 from sdmb.validation import validate, validate_fields
+from sdmb.tasks import TASKS, get_task
+from sdmb.variants import apply, expand_sweeps
 from sdmb.variants import parse as parse_variant
 
 DEFAULT_PARAMS = Path("params.yaml")
@@ -122,8 +124,6 @@ def profile_bases(profiles: dict, name: str) -> list[str]:
 
 def _swept_methods(params: dict, name: str, raw: dict) -> list[str]:
     """The variants a profile's `sweeps:` section expands into (sdmb/variants.py), after its listed methods."""
-    from sdmb.variants import expand_sweeps
-
     probe = Profile(name, tuple(raw["tasks"]), (), tuple(raw["seeds"]), (), raw)
 
     def base_settings(base: str) -> dict:
@@ -154,7 +154,6 @@ def run_settings(params: dict, profile: Profile, method: str) -> dict:
     """
     from sdmb.methods import get_method
     from sdmb.training import TrainConfig
-    from sdmb.variants import apply
 
     variant = parse_variant(method)
     settings = deep_merge({"model": {}, "train": {}}, params["methods"][variant.base])
@@ -221,7 +220,6 @@ def validate_params(params: dict) -> Params:
 
 def _check_profile(params: dict, name: str, raw: Any, train_config: type, generation_config: type) -> None:
     from sdmb.methods import get_method
-    from sdmb.tasks import get_task
 
     where = f"profiles.{name}"
     settings = validate(ProfileSettings, raw, where)
@@ -258,8 +256,6 @@ def _check_method_entry(method: str, entry: MethodEntry, where: str, train_confi
 
 
 def _check_generation(section: Generation, where: str, generation_config: type) -> None:
-    from sdmb.tasks import TASKS
-
     validate(generation_config, section.defaults, f"{where}.defaults")
     domains = sorted({t.domain for t in TASKS.values() if t.generatable})
     for domain, values in section.domains.items():

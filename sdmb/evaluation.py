@@ -23,6 +23,7 @@ from sdmb.envs import make_env
 from sdmb.errors import UserError
 from sdmb.methods import PolicyModel
 from sdmb.noise import episode_noise
+from sdmb.spiking import FiringRateRecorder
 from sdmb.tasks import Task
 from sdmb.trajectories import Normalization
 
@@ -204,6 +205,4 @@ class _NoRecorder(contextlib.nullcontext):
 def _recorder(model: PolicyModel, firing_rates: dict | None):
     if firing_rates is None:
         return _NoRecorder()
-    from sdmb.spiking import FiringRateRecorder
-
     return FiringRateRecorder(model)

@@ -21,6 +21,7 @@ from typing import Any
 
 from sdmb.config import Profile, profile_bases
 from sdmb.layout import Paths
+from sdmb.methods import get_method, plugin_source
 from sdmb.tasks import get_task
 from sdmb.variants import parse as parse_variant
 
@@ -179,8 +180,6 @@ def method_sources(method: str) -> tuple[str, ...]:
     variants = ("sdmb/variants.py",) if base != method else ()
     if base in METHOD_SOURCES:
         return (*METHOD_SOURCES[base], *variants)
-    from sdmb.methods import get_method, plugin_source
-
     source, root = plugin_source(base), Path.cwd().resolve()
     source = source.relative_to(root) if source.is_relative_to(root) else source  # outside: an absolute external dep
     return (source.as_posix(), *(("sdmb/spiking.py",) if get_method(base).spiking else ()), *variants)

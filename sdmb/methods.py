@@ -26,6 +26,8 @@ import torch
 from torch import nn
 
 from sdmb.errors import UserError, unknown
+from sdmb.validation import validate
+from sdmb.variants import parse as parse_variant
 
 
 @dataclass(frozen=True)
@@ -211,9 +213,7 @@ def get_method(name: str) -> MethodSpec:
     A variant (`sdmb@beta=0.1`, sdmb/variants.py) is built by its base method: its spec is the base's.
     Every installed plugin's name is checked first, so a clash stops even a built-in method's run.
     """
-    from sdmb.variants import parse
-
-    name = parse(name).base
+    name = parse_variant(name).base
     plugins = plugin_entry_points()
     if name in _BUILTIN:
         return _BUILTIN[name]
@@ -250,6 +250,4 @@ def plugin_source(name: str) -> Path:
 
 def build_config(spec: MethodSpec, params: dict[str, Any]):
     """The method's config dataclass from params.yaml values, refusing unknown keys."""
-    from sdmb.validation import validate
-
     return validate(spec.config_cls, params, f"methods.{spec.name}.model")

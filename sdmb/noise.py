@@ -23,6 +23,7 @@ import numpy as np
 
 from sdmb.datasets import INFO_FILE, dataset_hash, minari_root, record_dataset, task_dir
 from sdmb.errors import UserError
+from sdmb.io import atomic_path, read_json
 from sdmb.tasks import KINDS, NoiseSpec
 
 LEVELS = (0.0, 0.1, 0.2, 0.5)  # the study's named levels (issue 11): fractions of each dimension's std
@@ -62,8 +63,6 @@ def derive_dataset(task, parent, data_root: Path) -> dict[str, Any]:
     """
     import minari
     from minari.data_collector import EpisodeBuffer
-
-    from sdmb.io import atomic_path, read_json
 
     parent_folder, folder = task_dir(parent, data_root), task_dir(task, data_root)
     parent_info_path = parent_folder / INFO_FILE

@@ -18,6 +18,7 @@ import json
 import math
 from dataclasses import dataclass
 
+from sdmb.config import generation_settings, run_settings
 from sdmb.methods import Dims, build_config, get_method
 from sdmb.variants import parse as parse_variant
 from sdmb.tasks import get_task
@@ -108,8 +109,6 @@ def _measured_like(method: str) -> str:
     A variant (sdmb@beta=0.1) costs what its base costs at its sizes; a plugin method, never
     measured here, follows the built-in of its kind (spiking: PSSA, else DT).
     """
-    from sdmb.methods import get_method
-
     base = parse_variant(method).base
     base = SAME_COST_AS.get(base, base)
     if base in MEASURED_STEP_S:
@@ -201,8 +200,6 @@ class ProfileResources:
     """Every rule's request under one profile: what the Snakefile's `threads:` / `resources:` call."""
 
     def __init__(self, params: dict, profile, generated_tasks: list[str]):
-        from sdmb.config import generation_settings, run_settings
-
         self._settings = {m: run_settings(params, profile, m) for m in profile.methods}
         self._generation = {t: generation_settings(params, profile, get_task(t).domain) for t in generated_tasks}
         self._domains = {get_task(t).domain: self._generation[t] for t in generated_tasks}

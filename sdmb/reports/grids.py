@@ -12,6 +12,7 @@ from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
+from sdmb.d4rl import versions_note
 from sdmb.reports.collect import LAST_K, PROTOCOL_LABELS
 from sdmb.reports.paper import ENERGY_COMPONENTS, ENERGY_TASK, PAPER_ENERGY_REDUCTION_PCT, display_name
 from sdmb.reports.tables import MEAN_ROW, EnergyTable, ScoreRow, ScoreTable
@@ -244,8 +245,6 @@ def _seeds(table: ScoreTable) -> str:
 
 def env_versions_note(datasets: Mapping[str, Any]) -> str:
     """The footnote of D4RL's own MuJoCo data, made on other environment versions than those evaluated here ("" if none)."""
-    from sdmb.d4rl import versions_note
-
     return versions_note([task for task, info in datasets.items() if info.d4rl_data])
 
 

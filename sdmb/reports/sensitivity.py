@@ -26,7 +26,7 @@ from matplotlib.figure import Figure as MplFigure  # noqa: E402
 from sdmb.io import atomic_path, write_text  # noqa: E402
 from sdmb.reports.findings import findings, robustness_findings  # noqa: E402
 from sdmb.tasks import split_task_name  # noqa: E402
-from sdmb.reports.collect import RunRecord  # noqa: E402
+from sdmb.reports.collect import Plan, RunRecord, collect_runs  # noqa: E402
 from sdmb.reports.statistics import t_interval as interval  # noqa: E402
 from sdmb.variants import format_value, parse  # noqa: E402
 
@@ -342,8 +342,6 @@ def study_links(records: list[RunRecord]) -> list[str]:
 
 def write_studies(runs_root, plan, out_dir: Path) -> list[str]:
     """Every study report a profile's plan calls for, written beside tables.md; returns their names (for its links)."""
-    from sdmb.reports.collect import Plan, collect_runs
-
     records = collect_runs(runs_root, Plan.coerce(plan))
     builders = {"sensitivity": build_sensitivity, "robustness": build_robustness}
     names = study_links(records)
@@ -355,7 +353,5 @@ def write_studies(runs_root, plan, out_dir: Path) -> list[str]:
 def robustness_across(results_dirs: list[Path], out_dir: Path) -> list[Path]:
     """One robustness report over several profiles' trees (the noise profile and the noise-eval ones):
     every run found under each `<results>/runs`, side by side by noise kind and level."""
-    from sdmb.reports.collect import Plan, collect_runs
-
     records = [r for d in results_dirs for r in collect_runs(Path(d) / "runs", Plan.discover(Path(d) / "runs"))]
     return build_robustness(records, out_dir)
