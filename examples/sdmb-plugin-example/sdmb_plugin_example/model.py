@@ -81,7 +81,7 @@ class SpikingMLPPolicy(PolicyModel):
 
     def loss(self, batch: Batch, progress: float) -> tuple[torch.Tensor, dict[str, float]]:
         # K = 1: the window's only step is real (the sampler's windows end on a real transition),
-        # so no mask is needed; with K > 1, weight the loss by batch.mask (baselines.dt.masked_mse).
+        # so no mask is needed; with K > 1, weight the loss by batch.mask (sdmb.model_helpers.masked_mse).
         predicted = self(batch.states[:, -1], batch.returns_to_go[:, -1])  # [B, A]
         loss = ((predicted - batch.actions[:, -1]) ** 2).mean()
         return loss, {"action_loss": loss.item()}
