@@ -46,4 +46,18 @@ class BC(PolicyModel):
         return self(states[:, -1])
 
 
-register(MethodSpec(name="bc", config_cls=BCConfig, build=BC, description="behaviour cloning (MLP 256-256)"))
+register(
+    MethodSpec(
+        name="bc",
+        config_cls=BCConfig,
+        build=BC,
+        description="behaviour cloning (MLP 256-256)",
+        display_name="BC",
+        order=1,
+        paper_name="BC",
+        energy=False,
+        # (work, seconds) per training step at the smoke, quick and reference sizes (sdmb/resources.py says how)
+        step_seconds=((17_826_560, 0.0021), (17_826_560, 0.0025), (17_826_560, 0.0023)),
+        sources=("baselines/bc.py",),
+    )
+)

@@ -12,7 +12,6 @@ the residual stream and the head stay float32.
 
 from __future__ import annotations
 
-import contextlib
 from dataclasses import dataclass
 
 import torch
@@ -20,6 +19,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from sdmb.methods import Batch, Dims, MethodSpec, PolicyModel, register
+from sdmb.model_helpers import eval_mode, masked_mse
 
 
 @dataclass
@@ -172,26 +172,6 @@ class DecisionTransformer(PolicyModel):
             return self(states, actions, returns_to_go, timesteps, mask)[:, -1]
 
 
-def masked_mse(predicted: torch.Tensor, target: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
-    """Mean squared error over the real steps and action dims (the reference's masked MSE)."""
-    m = mask[..., None].to(predicted.dtype)  # [B, K, 1]
-    return (((predicted - target) ** 2) * m).sum() / (m.sum() * target.shape[-1]).clamp(min=1.0)
-
-
-@contextlib.contextmanager
-def eval_mode(model: nn.Module):
-    """Eval mode for the duration (no dropout, BatchNorm running statistics), then back."""
-    was_training = model.training
-    if not was_training:  # already evaluating (the evaluator sets it once): skip two walks of the module tree
-        yield
-        return
-    model.eval()
-    try:
-        yield
-    finally:
-        model.train(was_training)
-
-
 register(
     MethodSpec(
         name="dt",
@@ -199,5 +179,12 @@ register(
         build=DecisionTransformer,
         spiking=False,
         description="Decision Transformer (GPT-2 blocks, 3K tokens)",
+        display_name="DT",
+        order=2,
+        paper_name="DT",
+        energy=True,  # table 4's dense reference
+        # (work, seconds) per training step at the smoke, quick and reference sizes (sdmb/resources.py says how)
+        step_seconds=((29_124_480, 0.0078), (105_965_440, 0.0317), (929_304_320, 0.393)),
+        sources=("baselines/dt.py",),
     )
 )

@@ -46,8 +46,8 @@ from dataclasses import dataclass
 import torch
 from torch import nn
 
-from baselines.dt import eval_mode, masked_mse
 from sdmb.methods import Batch, Dims, MethodSpec, PolicyModel, register
+from sdmb.model_helpers import eval_mode, masked_mse
 from sdmb.spiking import LIF, PTNorm, set_progress
 
 
@@ -260,5 +260,11 @@ register(
         build=PSSA,
         spiking=True,
         description="DSFormer's spiking transformer with positional spiking self-attention",
+        display_name="PSSA",
+        order=3,
+        paper_name="PSSA",
+        # (work, seconds) per training step at the smoke, quick and reference sizes (sdmb/resources.py says how)
+        step_seconds=((37_455_360, 0.0109), (271_019_520, 0.0527), (12_295_470_080, 0.927)),
+        sources=("baselines/pssa.py", "sdmb/spiking.py"),
     )
 )

@@ -23,11 +23,11 @@ from dataclasses import dataclass
 import torch
 from torch import nn
 
-from baselines.dt import eval_mode
 from baselines.pssa import PSSA, PSSAConfig, lif_layer_names
 from sdmb.errors import UserError
 from sdmb.information import gram_matrix, joint_renyi_entropy, renyi_entropy, scaled_width
 from sdmb.methods import Batch, Dims, MethodSpec, register
+from sdmb.model_helpers import eval_mode
 from sdmb.spiking import capture_spikes
 
 REWARD_TARGETS = ("return_to_go", "reward")
@@ -170,6 +170,8 @@ class SDMB(PSSA):
         return {"mi_input": h_x + h_z - h_xz, "reward_nll": reward_nll, "entropy_z": h_z}
 
 
+# What both SDMB methods' training depends on beyond the shared trainer.
+SOURCES = ("baselines/pssa.py", "sdmb/spiking.py", "sdmb/bottleneck.py", "sdmb/information.py")
 register(
     MethodSpec(
         name="sdmb",
@@ -177,6 +179,12 @@ register(
         build=SDMB,
         spiking=True,
         description="PSSA + spiking decision-making bottleneck (Renyi MI compression, reward relevance, max entropy)",
+        display_name="SDMB",
+        order=4,
+        paper_name="SDMB",
+        # (work, seconds) per training step at the smoke, quick and reference sizes (sdmb/resources.py says how)
+        step_seconds=((80_056_320, 0.0132), (355_563_520, 0.0506), (12_967_874_560, 1.419)),
+        sources=SOURCES,
     )
 )
 register(
@@ -186,5 +194,10 @@ register(
         build=SDMB,
         spiking=True,
         description="SDMB without the maximum-entropy term (lam = 0; table 3's ablation)",
+        display_name="SDMB w/o entropy",
+        order=5,  # the ablation, after the methods it ablates
+        paper_name="SDMB-noentropy",
+        costs_as="sdmb",  # lam = 0 drops one term, not one matmul
+        sources=SOURCES,
     )
 )

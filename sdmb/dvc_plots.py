@@ -16,8 +16,8 @@ from pathlib import Path
 
 from sdmb.errors import UserError
 from sdmb.io import write_text
+from sdmb.methods import builtin_methods
 from sdmb.reports.figures import color
-from sdmb.reports.paper import METHOD_ORDER
 
 SUMMARY = "summary.json"  # the DVC metrics file the tables stage writes beside tables.md
 VIEWS_DIR = "plots"  # <results>/plots/: the views
@@ -70,9 +70,10 @@ def _axis(name: str, type_: str, **more) -> dict:
     return {"field": _anchor(name), "type": type_, "title": _anchor(f"{name}_label"), **more}
 
 
-# The colours of results/figures/, so a method looks the same in every plot.
-METHOD_COLOR = {"field": "method", "type": "nominal",
-                "scale": {"domain": list(METHOD_ORDER), "range": [color(m) for m in METHOD_ORDER]}}
+def _method_color() -> dict:
+    """The colours of results/figures/, so a method looks the same in every plot."""
+    order = [spec.name for spec in builtin_methods()]
+    return {"field": "method", "type": "nominal", "scale": {"domain": order, "range": [color(m) for m in order]}}
 
 
 def _template(layer: dict, rows: tuple[str, str] | None = None, independent_y: bool = False) -> dict:
@@ -99,7 +100,7 @@ def _mean_line(x_type: str, **x_more) -> dict:
         "encoding": {
             "x": _axis("x", x_type, **x_more),
             "y": {**_axis("y", "quantitative"), "aggregate": "mean"},
-            "color": METHOD_COLOR,
+            "color": _method_color(),
             "strokeDash": {"field": "rev", "type": "nominal", "title": "revision"},
         },
     }
@@ -116,7 +117,7 @@ def templates() -> dict[str, dict]:
             "encoding": {
                 "x": _axis("x", "quantitative", scale={"type": "log"}),
                 "y": _axis("y", "quantitative"),
-                "color": METHOD_COLOR,
+                "color": _method_color(),
                 "shape": {"field": "rev", "type": "nominal", "title": "revision"},
             },
         }),

@@ -15,6 +15,7 @@ from __future__ import annotations
 import dataclasses
 import importlib
 import importlib.util
+import math
 import re
 import sys
 from dataclasses import dataclass
@@ -92,13 +93,32 @@ class PolicyModel(nn.Module):
 
 @dataclass(frozen=True)
 class MethodSpec:
-    """A registered method: how to build its model and how it is trained."""
+    """A registered method: every fact about it, so that no other module names it.
+
+    How to build and train it, how the reports show it, what its runs cost and which sources its
+    training depends on. Every field after `build` has a default, so a plugin's spec stays short.
+    """
 
     name: str
     config_cls: type
     build: Callable[[Any, Dims], PolicyModel]
     spiking: bool = False  # has LIF layers: firing rates are recorded and energy counted in SOPs
     description: str = ""
+    display_name: str = ""  # its name in tables and figures ("SDMB w/o entropy"); "": the method name
+    order: float = math.inf  # its column in every table and figure, ascending; ties (and inf) alphabetical
+    paper_name: str = ""  # its name in paper/reported.csv ("SDMB-noentropy"); "": the paper does not report it
+    energy: bool | None = None  # each run gets an energy.json (table 4); None: when it is spiking
+    # Seconds per training step measured at a few sizes, as (work, seconds) (sdmb/resources.py); ()
+    # for an unmeasured method, which costs as `costs_as` does.
+    step_seconds: tuple[tuple[float, float], ...] = ()
+    costs_as: str = ""  # the measured method whose cost curve stands for this one; "": as PSSA if spiking, else DT
+    # Repository-relative files its training depends on beyond the shared trainer (DVC reruns only what
+    # they touch); () for a plugin, whose package source stands in (`method_sources`).
+    sources: tuple[str, ...] = ()
+
+    @property
+    def measures_energy(self) -> bool:
+        return self.spiking if self.energy is None else self.energy
 
 
 # ----------------------------------------------------------------------------------------------
@@ -225,6 +245,23 @@ def get_method(name: str) -> MethodSpec:
                   f", or install the package that provides it (entry-point group '{ENTRY_POINT_GROUP}')")
 
 
+def registered(name: str) -> MethodSpec | None:
+    """The spec registered under exactly this name (a variant is not its base), or None.
+
+    For the reports, which show whatever runs lie on disk: one may name a method no longer installed.
+    """
+    _load_builtins()
+    if name in _BUILTIN or name in _PLUGINS:
+        return _BUILTIN.get(name) or _PLUGINS[name]
+    return _load_plugin(name) if name in plugin_entry_points() else None
+
+
+def builtin_methods() -> list[MethodSpec]:
+    """The built-in methods in their table order."""
+    _load_builtins()
+    return sorted(_BUILTIN.values(), key=lambda spec: (spec.order, spec.name))
+
+
 def method_origin(name: str) -> str:
     """'built-in', or the plugin's package and version, for `sdmb methods`."""
     entry_point = plugin_entry_points().get(name)
@@ -237,7 +274,7 @@ def method_origin(name: str) -> str:
 def plugin_source(name: str) -> Path:
     """The source of a plugin method: the top-level package (folder) or module its entry point names.
 
-    Found without importing it; `sdmb/dvc_stages.py` makes the method's training stage depend on it.
+    Found without importing it; `method_sources` makes the method's training stage depend on it.
     """
     top = plugin_entry_points()[name].module.partition(".")[0]
     spec = importlib.util.find_spec(top)
@@ -246,6 +283,20 @@ def plugin_source(name: str) -> Path:
                         f"reinstall the package that provides it.")
     origin = Path(spec.origin).resolve()
     return origin.parent if spec.submodule_search_locations else origin
+
+
+def method_sources(name: str) -> list[str]:
+    """The files a method's training depends on beyond the shared trainer, for DVC and the freshness stamps.
+
+    A built-in method's are its spec's `sources`; a plugin's, its package source (relative when
+    inside the repository, else absolute: an external dependency) and, if it spikes, the spiking layers.
+    """
+    spec = get_method(name)  # a variant's are its base method's
+    if spec.name in _BUILTIN:
+        return list(spec.sources)
+    source, root = plugin_source(spec.name), Path.cwd().resolve()
+    source = source.relative_to(root) if source.is_relative_to(root) else source
+    return [source.as_posix(), *(["sdmb/spiking.py"] if spec.spiking else [])]
 
 
 def build_config(spec: MethodSpec, params: dict[str, Any]):

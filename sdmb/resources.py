@@ -18,22 +18,14 @@ import json
 import math
 from dataclasses import dataclass
 
-from sdmb.methods import Dims, build_config, get_method
-from sdmb.variants import parse as parse_variant
+from sdmb.methods import Dims, MethodSpec, PolicyModel, build_config, get_method
 from sdmb.tasks import get_task
 
-# Seconds per training step (fp32, CPU, one torch thread) at the smoke, quick and reference
-# (paper) sizes, as (work, seconds). Smoke and reference: `tools/gpu-check --threads 1`; quick:
-# the frozen quick runs' wall time / 4000 steps (results/runs/hopper-medium/*/seed0, which
-# include their 3 evaluation points). Work = parameters (Hopper's dimensions) x batch x
-# context length x time steps.
-MEASURED_STEP_S: dict[str, tuple[tuple[float, float], ...]] = {
-    "bc": ((17_826_560, 0.0021), (17_826_560, 0.0025), (17_826_560, 0.0023)),
-    "dt": ((29_124_480, 0.0078), (105_965_440, 0.0317), (929_304_320, 0.393)),
-    "pssa": ((37_455_360, 0.0109), (271_019_520, 0.0527), (12_295_470_080, 0.927)),
-    "sdmb": ((80_056_320, 0.0132), (355_563_520, 0.0506), (12_967_874_560, 1.419)),
-}
-SAME_COST_AS = {"sdmb-noentropy": "sdmb"}  # lam = 0 drops one term, not one matmul
+# Each method's spec holds its seconds per training step (fp32, CPU, one torch thread) at the
+# smoke, quick and reference (paper) sizes, as (work, seconds) (`MethodSpec.step_seconds`).
+# Smoke and reference: `tools/gpu-check --threads 1`; quick: the frozen quick runs' wall time /
+# 4000 steps (results/runs/hopper-medium/*/seed0, which include their 3 evaluation points).
+# Work = parameters (Hopper's dimensions) x batch x context length x time steps.
 WORK_DIMS = Dims(state_dim=11, action_dim=3, max_episode_steps=1000)
 
 GPU_SPEEDUP = 20.0  # ASSUMED, one GPU against one CPU thread; measure with tools/gpu-check
@@ -65,16 +57,20 @@ class JobResources:
 
 
 @functools.lru_cache(maxsize=None)
-def _parameters(method: str, model_json: str) -> int:
+def _work_model(method: str, model_json: str) -> PolicyModel:
+    """The method's model at WORK_DIMS, built once per size."""
     spec = get_method(method)
-    model = spec.build(build_config(spec, json.loads(model_json)), WORK_DIMS)
-    return sum(p.numel() for p in model.parameters())
+    return spec.build(build_config(spec, json.loads(model_json)), WORK_DIMS)
+
+
+def _model(method: str, settings: dict) -> PolicyModel:
+    return _work_model(method, json.dumps(settings["model"], sort_keys=True))
 
 
 def training_work(method: str, settings: dict) -> float:
     """Parameters x batch x context x time steps: what a training step's cost grows with."""
     model = settings["model"]
-    parameters = _parameters(method, json.dumps(model, sort_keys=True))
+    parameters = sum(p.numel() for p in _model(method, settings).parameters())
     context = _context_length(method, model)
     return parameters * int(settings["train"].get("batch_size", 64)) * context * int(model.get("time_steps", 1))
 
@@ -90,7 +86,7 @@ def cpu_step_seconds(method: str, settings: dict) -> float:
     Small models are overhead-bound and large ones matmul-bound, so time is close to a straight
     line in log(work) vs log(seconds) between neighbouring sizes, not in work itself.
     """
-    points = sorted(MEASURED_STEP_S[_measured_like(method)])
+    points = sorted(_measured_like(method).step_seconds)
     work = training_work(method, settings)
     if points[-1][0] <= points[0][0] * 1.01:  # one size measured (BC): its mean
         return sum(t for _, t in points) / len(points)
@@ -102,19 +98,17 @@ def cpu_step_seconds(method: str, settings: dict) -> float:
     return t0 * (work / w0) ** exponent
 
 
-def _measured_like(method: str) -> str:
+def _measured_like(method: str) -> MethodSpec:
     """The measured method whose cost curve stands for `method`, scaled by its own work.
 
-    A variant (sdmb@beta=0.1) costs what its base costs at its sizes; a plugin method, never
-    measured here, follows the built-in of its kind (spiking: PSSA, else DT).
+    A variant (sdmb@beta=0.1) costs what its base costs at its sizes; an unmeasured method costs as
+    its spec's `costs_as` says, else (a plugin, never measured here) as the built-in of its kind
+    (spiking: PSSA, else DT).
     """
-    from sdmb.methods import get_method
-
-    base = parse_variant(method).base
-    base = SAME_COST_AS.get(base, base)
-    if base in MEASURED_STEP_S:
-        return base
-    return "pssa" if get_method(base).spiking else "dt"
+    spec = get_method(method)
+    if spec.step_seconds:
+        return spec
+    return get_method(spec.costs_as or ("pssa" if spec.spiking else "dt"))
 
 
 def gpu_step_seconds(method: str, settings: dict) -> float:
@@ -124,7 +118,7 @@ def gpu_step_seconds(method: str, settings: dict) -> float:
 def rollout_seconds(method: str, settings: dict, task_name: str, episodes: int) -> float:
     """One evaluation point: every target's episodes in one batch, one policy call per step."""
     task = get_task(task_name)
-    uses_targets = parse_variant(method).base != "bc"
+    uses_targets = _model(method, settings).uses_returns
     batch = episodes * (len(task.targets) if uses_targets else 1)
     forward = cpu_step_seconds(method, settings) / 3 * batch / int(settings["train"].get("batch_size", 64))
     return task.max_episode_steps * (forward + batch * ENV_STEP_S)

@@ -10,6 +10,7 @@ from sdmb import resources
 from sdmb.config import get_profile, load_params, run_settings
 from sdmb.pipeline import plan
 from sdmb.layout import Paths
+from sdmb.methods import builtin_methods, get_method
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -20,10 +21,11 @@ def params():
 
 
 def test_measured_points_match_the_sizes_they_were_measured_at(params):
-    """Recalibrate MEASURED_STEP_S (tools/gpu-check) when a model's size changes."""
+    """Recalibrate a spec's step_seconds (tools/gpu-check) when a model's size changes."""
+    measured = {spec.name: spec.step_seconds for spec in builtin_methods() if spec.step_seconds}
     for index, name in enumerate(("smoke", "quick", "paper")):
         profile = get_profile(params, name)
-        for method, points in resources.MEASURED_STEP_S.items():
+        for method, points in measured.items():
             work = resources.training_work(method, run_settings(params, profile, method))
             assert points[index][0] == work, f"{method} at the {name} size: work {work}, measured at {points[index][0]}"
 
@@ -31,9 +33,9 @@ def test_measured_points_match_the_sizes_they_were_measured_at(params):
 def test_step_time_interpolates_between_and_through_the_measured_points(params):
     profile = get_profile(params, "paper")
     settings = run_settings(params, profile, "pssa")
-    assert resources.cpu_step_seconds("pssa", settings) == pytest.approx(resources.MEASURED_STEP_S["pssa"][2][1])
+    assert resources.cpu_step_seconds("pssa", settings) == pytest.approx(get_method("pssa").step_seconds[2][1])
     wider = {**settings, "model": {**settings["model"], "embed_dim": 128}}
-    (_, quick), (_, paper) = resources.MEASURED_STEP_S["pssa"][1:]
+    (_, quick), (_, paper) = get_method("pssa").step_seconds[1:]
     assert quick < resources.cpu_step_seconds("pssa", wider) < paper
 
 

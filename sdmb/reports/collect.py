@@ -7,6 +7,7 @@ finish, or its dataset could not be had), so that no table row silently disappea
 from __future__ import annotations
 
 import json
+import math
 import os
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
@@ -18,7 +19,7 @@ import pandas as pd
 
 from sdmb.errors import UserError
 from sdmb.io import read_json
-from sdmb.reports.paper import METHOD_ORDER
+from sdmb.methods import registered
 from sdmb.variants import parse
 
 # How a run's learning curve becomes one score (every table, statistic and CSV row names its protocol):
@@ -30,8 +31,6 @@ LAST_K = 3
 PROTOCOL_LABELS = {"last": "last", "best": "best", "last3": f"mean of last {LAST_K}"}
 # The protocols metrics.json stores itself; the others are computed from its evaluations.
 STORED_PROTOCOLS = ("last", "best")
-# Methods that get an energy.json (ARCHITECTURE.md: dt and the spiking methods).
-ENERGY_METHODS = ("dt", "pssa", "sdmb", "sdmb-noentropy")
 _METRICS_KEYS = ("task", "method", "seed", "evaluations", "last", "best")
 
 
@@ -48,7 +47,7 @@ class Plan:
 
     runs: list[PlannedRun]
     unavailable: dict[str, str] = field(default_factory=dict)  # task -> reason
-    energy_runs: set[PlannedRun] | None = None  # None: every run of an ENERGY_METHODS method
+    energy_runs: set[PlannedRun] | None = None  # None: every run of a method whose spec measures energy
 
     @classmethod
     def coerce(cls, plan: Any) -> "Plan":
@@ -90,7 +89,8 @@ class Plan:
     def expects_energy(self, run: PlannedRun) -> bool:
         if self.energy_runs is not None:
             return run in self.energy_runs
-        return parse(run.method).base in ENERGY_METHODS  # a variant is measured as its base method is
+        spec = registered(parse(run.method).base)  # a variant is measured as its base method is
+        return spec is not None and spec.measures_energy
 
     @property
     def seeds(self) -> list[int]:
@@ -118,9 +118,8 @@ def _planned(entry: Any) -> PlannedRun:
 
 
 def order_methods(methods: Iterable[str]) -> list[str]:
-    """The paper's order, unknown names after it alphabetically."""
-    methods = set(methods)
-    return [m for m in METHOD_ORDER if m in methods] + sorted(methods - set(METHOD_ORDER))
+    """In their specs' `order` (the paper's), then the rest (variants, unknown names) alphabetically."""
+    return sorted(set(methods), key=lambda m: (getattr(registered(m), "order", math.inf), m))
 
 
 @dataclass

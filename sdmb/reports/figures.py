@@ -21,14 +21,17 @@ from rliable import plot_utils  # noqa: E402
 
 from sdmb.io import atomic_path  # noqa: E402
 from sdmb.reports.collect import LAST_K, PROTOCOL_LABELS, learning_curve, order_methods  # noqa: E402
-from sdmb.reports.paper import ENERGY_COMPONENTS, ENERGY_TASK, METHOD_ORDER, display_name  # noqa: E402
+from sdmb.methods import builtin_methods  # noqa: E402
+from sdmb.reports.paper import ENERGY_COMPONENTS, ENERGY_TASK, display_name  # noqa: E402
 
 FORMATS = ("png", "pdf")
 _PALETTE = ("#0072B2", "#E69F00", "#009E73", "#D55E00", "#CC79A7", "#56B4E9", "#F0E442", "#000000")
 
 
 def color(method: str) -> str:
-    index = METHOD_ORDER.index(method) if method in METHOD_ORDER else len(METHOD_ORDER)
+    """A built-in method's colour by its place in the table order; every other method shares the next one."""
+    order = [spec.name for spec in builtin_methods()]
+    index = order.index(method) if method in order else len(order)
     return _PALETTE[index % len(_PALETTE)]
 
 

@@ -1,7 +1,8 @@
 """The paper's reported numbers (paper/reported.csv) and the method names that link them to runs.
 
 Runs name methods as the registry does (`sdmb-noentropy`); the paper's tables as the paper does
-(`SDMB-noentropy`, shown as "SDMB w/o entropy"). This module is the one place that maps them.
+(`SDMB-noentropy`, shown as "SDMB w/o entropy"). Each method's spec (sdmb/methods.py) declares both
+names; this module reads them.
 """
 
 from __future__ import annotations
@@ -13,11 +14,8 @@ from dataclasses import dataclass
 import pandas as pd
 
 from sdmb.errors import UserError
+from sdmb.methods import builtin_methods, registered
 
-# Methods this harness runs, in the order the paper's tables list them (ablation last).
-METHOD_ORDER = ("bc", "dt", "pssa", "sdmb", "sdmb-noentropy")
-PAPER_NAME = {"bc": "BC", "dt": "DT", "pssa": "PSSA", "sdmb": "SDMB", "sdmb-noentropy": "SDMB-noentropy"}
-DISPLAY_NAME = {"bc": "BC", "dt": "DT", "pssa": "PSSA", "sdmb": "SDMB", "sdmb-noentropy": "SDMB w/o entropy"}
 # Baselines the paper reports but this harness does not reproduce.
 PAPER_ONLY_METHODS = ("CQL", "FCNet", "SpikeGPT", "SpikeBert")
 
@@ -32,7 +30,20 @@ SUITE_MEAN_TASK = {1: "mujoco-mean", 2: "adroit-mean", 3: "average"}
 
 
 def display_name(method: str) -> str:
-    return DISPLAY_NAME.get(method, method)
+    """A run's method as the tables show it: its spec's display name, else the name itself (a variant)."""
+    spec = registered(method)
+    return (spec.display_name if spec else "") or method
+
+
+def paper_name(method: str) -> str:
+    """A run's method as reported.csv names it; a paper-only name (`CQL`) is itself."""
+    spec = registered(method)
+    return (spec.paper_name if spec else "") or method
+
+
+def paper_methods() -> list[str]:
+    """The built-in methods the paper reports, in table order (the rest of a paper column is reported.csv's)."""
+    return [spec.name for spec in builtin_methods() if spec.paper_name]
 
 
 @dataclass(frozen=True)
@@ -67,7 +78,7 @@ class Reported:
 
         `method` is a run name (`sdmb-noentropy`) or a paper-only name (`CQL`).
         """
-        return self._values.get((table, task, PAPER_NAME.get(method, method)))
+        return self._values.get((table, task, paper_name(method)))
 
     def energy(self, component: str, method: str) -> PaperValue | None:
         return self.get(4, f"{ENERGY_TASK}:{component}", method)

@@ -20,6 +20,7 @@ from sdmb.reports.paper import (
     SUITE_MEAN_TASK,
     PaperValue,
     Reported,
+    paper_methods,
 )
 from sdmb.reports.statistics import Aggregates, Summary, summarize
 from sdmb.tasks import STANDIN_SOURCE, TASKS
@@ -28,7 +29,6 @@ MEAN_ROW = "mean"
 ABLATION_METHODS = ("sdmb", "sdmb-noentropy", "pssa")
 ABLATION_TASKS = ("door-expert", "door-human", "door-cloned")  # table 3 of the paper
 NOT_IN_PAPER = "not in the paper"
-PAPER_METHODS = ("bc", "dt", "pssa", "sdmb")  # the reproduced methods of the paper's tables 1 and 2
 
 
 @dataclass
@@ -165,7 +165,7 @@ def score_tables(records: list[RunRecord], plan: Plan, reported: Reported, profi
         paper_tasks = reported.tasks(number)
         tasks = [t for t in paper_tasks if t in planned_tasks]
         # The paper's methods always, so its numbers stand beside whatever the profile ran.
-        shown = order_methods(set(methods) | {m for m in PAPER_METHODS if reported.get(number, paper_tasks[0], m)})
+        shown = order_methods(set(methods) | {m for m in paper_methods() if reported.get(number, paper_tasks[0], m)})
         rows = _task_rows(by_run, plan, reported, number, tasks, shown, not_planned=f"not in profile '{profile}'")
         rows += _mean_rows(rows, reported, number, tasks, shown, paper_tasks)
         footnotes = []
