@@ -34,8 +34,6 @@ SPEC = MethodSpec(name="{METHOD}", config_cls=PSSAConfig, build=PSSA, spiking=Tr
                   display_name="{DISPLAY}", order=0, step_seconds=((1.0, 100.0),))
 '''
 
-pytestmark = pytest.mark.slow
-
 
 def _env(site: Path) -> dict:
     return {**os.environ, "PYTHONPATH": os.pathsep.join([str(site), str(ROOT)]), "SDMB_THREADS": "1"}
@@ -84,6 +82,7 @@ def _train_job_resources(dry_run: str, method: str) -> str:
     raise AssertionError(f"no training job of {method} in the dry run:\n{dry_run[-3000:]}")
 
 
+@pytest.mark.slow
 def test_the_spec_alone_sets_column_order_display_name_energy_and_resources(workspace):
     workdir, env = workspace
 
@@ -104,3 +103,13 @@ def test_the_spec_alone_sets_column_order_display_name_energy_and_resources(work
     assert next(workdir.glob(f"**/runs/{TASK}/{METHOD}/seed0/energy.json"), None) is not None
     energy = text[text.index("Table 4"):]
     assert DISPLAY in energy.split("\n\n## ")[0]
+
+
+def test_a_builtin_methods_sources_are_its_specs_and_those_dvc_yaml_declares():
+    """`methods.method_sources` is to replace dvc_stages' own table; until then both must agree."""
+    from sdmb import dvc_stages
+    from sdmb.methods import builtin_methods, method_sources
+
+    for spec in builtin_methods():
+        assert method_sources(spec.name) == list(spec.sources) == dvc_stages.method_sources(spec.name), spec.name
+        assert all((ROOT / source).is_file() for source in spec.sources), spec.name
