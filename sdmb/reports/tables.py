@@ -33,7 +33,7 @@ NOT_IN_PAPER = "not in the paper"
 
 @dataclass
 class ScoreRow:
-    """One task (or the mean over tasks) and one method, under both protocols."""
+    """One task (or the mean over tasks) and one method, under every protocol."""
 
     task: str
     method: str
