@@ -118,6 +118,7 @@ class MethodSpec:
 
     @property
     def measures_energy(self) -> bool:
+        """Whether its runs get an energy.json: `energy` as declared, else whether it spikes."""
         return self.spiking if self.energy is None else self.energy
 
 

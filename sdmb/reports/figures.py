@@ -20,8 +20,8 @@ from matplotlib.figure import Figure as MplFigure  # noqa: E402
 from rliable import plot_utils  # noqa: E402
 
 from sdmb.io import atomic_path  # noqa: E402
-from sdmb.reports.collect import LAST_K, PROTOCOL_LABELS, learning_curve, order_methods  # noqa: E402
 from sdmb.methods import builtin_methods  # noqa: E402
+from sdmb.reports.collect import LAST_K, PROTOCOL_LABELS, learning_curve, order_methods  # noqa: E402
 from sdmb.reports.paper import ENERGY_COMPONENTS, ENERGY_TASK, display_name  # noqa: E402
 
 FORMATS = ("png", "pdf")
