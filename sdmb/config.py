@@ -76,7 +76,7 @@ class Profile:
     def energy_methods(self) -> tuple[str, ...]:
         from sdmb.methods import get_method
 
-        return tuple(m for m in self.methods if parse_variant(m).base == "dt" or get_method(m).spiking)
+        return tuple(m for m in self.methods if get_method(m).measures_energy)
 
 
 def get_profile(params: dict, name: str | None = None) -> Profile:

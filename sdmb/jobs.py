@@ -21,7 +21,7 @@ from typing import Any
 
 from sdmb.config import Profile, profile_bases
 from sdmb.layout import Paths
-from sdmb.methods import get_method, plugin_source
+from sdmb.methods import method_sources
 from sdmb.tasks import get_task
 from sdmb.variants import parse as parse_variant
 
@@ -30,13 +30,6 @@ NEVER = "(?!)"  # a pattern that matches nothing: a rule without jobs in this pr
 REPORTED_CSV = Path("paper/reported.csv")
 # The code a job runs beyond the CLI: DVC reruns a stage when it changes (Snakemake does not track code).
 TRAINING_SOURCES = ("sdmb/training.py", "sdmb/trajectories.py", "sdmb/evaluation.py", "sdmb/methods.py", "sdmb/datasets.py")
-METHOD_SOURCES = {
-    "bc": ("baselines/bc.py",),
-    "dt": ("baselines/dt.py",),
-    "pssa": ("baselines/pssa.py", "sdmb/spiking.py"),
-    "sdmb": ("baselines/pssa.py", "sdmb/spiking.py", "sdmb/bottleneck.py", "sdmb/information.py"),
-    "sdmb-noentropy": ("baselines/pssa.py", "sdmb/spiking.py", "sdmb/bottleneck.py", "sdmb/information.py"),
-}
 
 
 @dataclass(frozen=True)
@@ -174,15 +167,9 @@ def _base(method: str) -> str:
     return parse_variant(method).base
 
 
-def method_sources(method: str) -> tuple[str, ...]:
-    """The code a method's training runs: METHOD_SOURCES of a built-in method, a plugin's package source."""
-    base = parse_variant(method).base
-    variants = ("sdmb/variants.py",) if base != method else ()
-    if base in METHOD_SOURCES:
-        return (*METHOD_SOURCES[base], *variants)
-    source, root = plugin_source(base), Path.cwd().resolve()
-    source = source.relative_to(root) if source.is_relative_to(root) else source  # outside: an absolute external dep
-    return (source.as_posix(), *(("sdmb/spiking.py",) if get_method(base).spiking else ()), *variants)
+def _variants(method: str) -> tuple[str, ...]:
+    """A variant's training runs sdmb/variants.py on top of its base method's code."""
+    return ("sdmb/variants.py",) if _base(method) != method else ()
 
 
 # ------------------------------------------------------------------------------------------ jobs
@@ -214,7 +201,7 @@ def _jobs(params: dict, profile: Profile, paths: Paths, plan: dict) -> list[Job]
         model, history, metrics = paths.model(*key), paths.history(*key), paths.metrics(*key)
         jobs.append(Job("train", wildcards, f"train {task} {method} {seed}", (paths.dataset_info(task),),
                         (model, history), (model, history), training_keys(params, profile, method),
-                        (*TRAINING_SOURCES, *method_sources(method))))
+                        (*TRAINING_SOURCES, *method_sources(method), *_variants(method))))
         jobs.append(Job("evaluate", wildcards, f"evaluate {task} {method} {seed}", (model, history),
                         (metrics,), (metrics,), device + evaluation, (), cached=False))
         if key in energy_runs:  # its rollouts start from the evaluation's seeds and keep its episode cap
