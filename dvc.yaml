@@ -1297,9 +1297,9 @@ stages:
         cache: false
     - results/runs.csv:
         cache: false
-    - results/manifest.json:
-        cache: false
     - results/figures:
+        cache: false
+    - results/manifest.json:
         cache: false
     - results/plots:
         cache: false

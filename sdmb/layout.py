@@ -116,7 +116,8 @@ class Paths:
 
     def tables_written(self) -> list[Path]:
         """Everything `sdmb tables` writes, folders included: what DVC tracks."""
-        return [*self.tables_outputs(), self.figures, self.results / VIEWS_DIR]
+        tables_md, tables_csv, runs_csv, manifest = self.tables_outputs()
+        return [tables_md, tables_csv, runs_csv, self.figures, manifest, self.results / VIEWS_DIR]
 
     @property
     def availability(self) -> Path:
