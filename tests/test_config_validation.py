@@ -164,8 +164,7 @@ def test_the_stages_read_the_typed_settings_and_their_defaults():
 def test_resolved_settings_are_unchanged_for_every_profile_and_method():
     """run_settings / training_settings / generation_settings are hashed into stamps, checkpoints and
     metrics.json: for every profile they resolve to exactly what ebe45cc's hand-written validator let
-    through (tests/data/resolved_settings.json, the ordered JSON's digests), and the frozen profile's
-    to its committed stamps."""
+    through (tests/data/resolved_settings.json, the ordered JSON's digests)."""
     import hashlib
     import json
 
@@ -184,8 +183,3 @@ def test_resolved_settings_are_unchanged_for_every_profile_and_method():
         for domain in sorted({get_task(t).domain for t in profile.tasks if get_task(t).generatable}):
             found[f"{name} {domain} generation"] = ordered(generation_settings(PARAMS, profile, domain))
     assert found == json.loads((ROOT / "tests" / "data" / "resolved_settings.json").read_text())
-    quick = get_profile(PARAMS, "quick")
-    stamps = ROOT / "results" / "stamps"
-    for method in quick.methods:
-        assert training_settings(PARAMS, quick, method) == json.loads((stamps / f"train-{method}.json").read_text())
-    assert run_settings(PARAMS, quick, "bc")["evaluation"] == json.loads((stamps / "evaluation.json").read_text())

@@ -158,7 +158,7 @@ def test_a_record_that_is_not_json_is_named(ws, record, command):
     (lambda smoke: smoke["overrides"]["dt"]["model"].update(dropout=1.5), "dropout must be in [0, 1), not 1.5"),
     (lambda smoke: smoke["overrides"]["sdmb"]["model"].update(bottleneck_layer="blocks.0.mlp.lif3"),
      "bottleneck_layer 'blocks.0.mlp.lif3' is not a LIF layer"),
-    (lambda smoke: smoke["evaluation"].update(max_episode_steps=0), "max_episode_steps must be a positive integer"),
+    (lambda smoke: smoke["evaluation"].update(max_episode_steps=0), "max_episode_steps: expected a positive integer or null"),
     (lambda smoke: smoke.update(seeds=[0, 0]), "profiles.smoke.seeds: 0 is listed twice"),
 ], ids=["n_head", "dropout", "bottleneck_layer", "max_episode_steps", "seeds"])
 def test_settings_that_would_crash_or_miscount_are_refused_when_params_yaml_is_loaded(workspace, change, named):  # noqa: F811
