@@ -9,6 +9,9 @@ GenerationConfig, each method's config), so a field added there is a valid key h
 the other sections are the pydantic models of sdmb/schema.py. `Profile` is one
 resolved profile; `run_settings` merges a method's reference hyperparameters with the
 profile's overrides.
+
+The method registry, the trainer and the behaviour module are imported where they are used:
+at the top they would load torch and SB3 for every `sdmb` call, `sdmb --help` included.
 """
 
 from __future__ import annotations
