@@ -17,7 +17,8 @@ from pathlib import Path
 
 import yaml
 
-from sdmb.config import Profile
+from sdmb.config import Profile, profile_bases
+from sdmb.errors import UserError
 from sdmb.dvc_plots import SUMMARY, plot_definitions, write_templates
 from sdmb.io import write_text
 from sdmb.jobs import Graph, Job
@@ -33,12 +34,21 @@ HEADER = (
 def dvc_stages(params: dict, profile: Profile, paths) -> dict:
     """dvc.yaml's content: one stage per job of the graph that DVC runs, its deps the folders or files
     DVC tracks for the jobs it reads from, then the code it runs."""
+    _addressable(params, profile)
     graph = Graph(params, profile, paths, plan(profile, paths))
     tracked_by = {output: tracked for job in graph.jobs for tracked in job.tracked for output in job.outputs
                   if output == tracked or output.is_relative_to(tracked)}
     stages = {job.name: _stage(job, profile, tracked_by) for job in graph.jobs if "dvc" in job.engines}
     stages["tables"]["metrics"] = [{f"{paths.results}/{SUMMARY}": {"cache": False}}]
     return {"stages": stages, "plots": plot_definitions(paths)}
+
+
+def _addressable(params: dict, profile: Profile) -> None:
+    """DVC splits a param's key on every '.', so it cannot reach the settings of a profile named with one."""
+    dotted = [n for n in (profile.name, *profile_bases(params["profiles"], profile.name)) if "." in n]
+    if dotted:
+        raise UserError(f"DVC cannot address the settings of profile '{dotted[0]}' (its name holds a '.', DVC's key "
+                        f"separator): run it with Snakemake (`snakemake --config profile={profile.name}`), or rename it.")
 
 
 def _stage(job: Job, profile: Profile, tracked_by: dict) -> dict:

@@ -117,7 +117,7 @@ def _unvalidated_profile(params: dict, profile):
                    tuple(raw.get("dataset_sources", profile.dataset_sources)), raw)
 
 
-@pytest.mark.parametrize("name", PROFILES)
+@pytest.mark.parametrize("name", [p for p in PROFILES if "." not in p])
 def test_dvc_params_and_snakemake_stamps_are_the_same_keys(name):
     profile = get_profile(PARAMS, name)
     paths = Paths.for_profile(PARAMS, name)
@@ -143,3 +143,12 @@ def test_the_evaluation_seed_is_read_by_training_and_energy_but_no_other_profile
         "train-bc", "train-dt", "train-pssa", "train-sdmb", "train-sdmb-noentropy", "evaluate", "energy", "appendix"}
     other = _set(PARAMS, ("profiles", "smoke", "train", "steps"), 7)
     assert Graph(other, profile, paths, plan(profile, paths)).stamps() == before
+
+
+def test_a_profile_dvc_cannot_address_is_refused_in_one_sentence():
+    """DVC splits param keys on '.': the settings of `noise-eval0.2` would be missing to it, never tracked."""
+    from sdmb.errors import UserError
+
+    profile = get_profile(PARAMS, "noise-eval0.2")
+    with pytest.raises(UserError, match="DVC cannot address the settings of profile 'noise-eval0.2'"):
+        dvc_stages(PARAMS, profile, Paths.for_profile(PARAMS, profile.name))
