@@ -58,24 +58,6 @@ def stage_dataset(params: dict, profile: Profile, task_name: str, paths: Paths) 
 
 
 # ----------------------------------------------------------------------------------------- train
-def _setup(params: dict, profile: Profile, task_name: str, method: str, seed: int, paths: Paths):
-    from sdmb.datasets import load_dataset
-    from sdmb.runtime import pick_device, seed_everything, set_threads
-    from sdmb.training import TrainConfig
-
-    task, spec = get_task(task_name), get_method(method)
-    settings = run_settings(params, profile, method)
-    set_threads(train_resources(method, settings, task.name).threads)
-    generator = seed_everything(seed)
-    device = pick_device(settings["device"])
-    model_config = build_config(spec, settings["model"])  # a bad setting fails before any data is read
-    train_config = validate(TrainConfig, settings["train"], f"methods.{method}.train")
-    remake = _dataset_command(profile, task.name)
-    data = load_dataset(task, paths.dataset_dir(task.name), remake=remake)
-    check_dataset(paths.dataset_dir(task.name), data.info, task.name, remake)
-    return task, spec, settings, generator, device, data, model_config, train_config
-
-
 def _train_command(profile: Profile, task: str, method: str, seed: int) -> str:
     return f"sdmb --profile {profile.name} train {task} {method} {seed}"
 
@@ -101,13 +83,22 @@ def _load_run(params: dict, profile: Profile, task: str, method: str, seed: int,
 
 def stage_train(params: dict, profile: Profile, task_name: str, method: str, seed: int, paths: Paths) -> Path:
     from sdmb.checkpoints import save_checkpoint, write_history
+    from sdmb.datasets import load_dataset
     from sdmb.evaluation import EvalSettings, rollout
-    from sdmb.training import train
+    from sdmb.runtime import pick_device, seed_everything, set_threads
+    from sdmb.training import TrainConfig, train
     from sdmb.trajectories import TrajectorySampler, compute_normalization
 
-    task, spec, settings, generator, device, data, model_config, train_config = _setup(
-        params, profile, task_name, method, seed, paths
-    )
+    task, spec = get_task(task_name), get_method(method)
+    settings = run_settings(params, profile, method)
+    set_threads(train_resources(method, settings, task.name).threads)
+    generator = seed_everything(seed)
+    device = pick_device(settings["device"])
+    model_config = build_config(spec, settings["model"])  # a bad setting fails before any data is read
+    train_config = validate(TrainConfig, settings["train"], f"methods.{method}.train")
+    remake = _dataset_command(profile, task.name)
+    data = load_dataset(task, paths.dataset_dir(task.name), remake=remake)
+    check_dataset(paths.dataset_dir(task.name), data.info, task.name, remake)
     first = data.trajectories[0]
     dims = Dims(first["observations"].shape[1], first["actions"].shape[1], task.max_episode_steps)
     model = spec.build(model_config, dims).to(device)

@@ -22,6 +22,7 @@ from collections.abc import Iterable
 from importlib import metadata
 from pathlib import Path
 
+from sdmb.checkpoints import weights_digest
 from sdmb.integrity import CorruptArtifact, made_here
 from sdmb.io import read_json, sha256_of, write_json
 
@@ -81,8 +82,6 @@ def _file_entry(path: Path) -> dict[str, str] | None:
 
 def _checkpoint_entry(path: Path) -> dict[str, str | None] | None:
     """The file's sha256 and its weights' (sdmb.checkpoints.weights_digest; None where it cannot be read)."""
-    from sdmb.checkpoints import weights_digest
-
     entry = _file_entry(path)
     if entry is None:
         return None
