@@ -16,11 +16,9 @@ from pathlib import Path
 
 from sdmb.errors import UserError
 from sdmb.io import write_text
-from sdmb.layout import VIEWS_DIR
 from sdmb.methods import builtin_methods
 from sdmb.reports.figures import color
 
-SUMMARY = "summary.json"  # the DVC metrics file the tables stage writes beside tables.md
 VEGA_LITE = "https://vega.github.io/schema/vega-lite/v5.json"
 ANCHOR = "<DVC_METRIC_{}>"
 
@@ -56,7 +54,7 @@ PLOTS = (
 def plot_definitions(paths) -> list[dict]:
     """dvc.yaml's top-level `plots:` over the views in <results>/plots/."""
     return [
-        {plot.name: {"template": plot.template, "x": plot.x, "y": {f"{paths.results}/{VIEWS_DIR}/{plot.view}": plot.y},
+        {plot.name: {"template": plot.template, "x": plot.x, "y": {(paths.views / plot.view).as_posix(): plot.y},
                      "title": plot.title, "x_label": plot.x_label, "y_label": plot.y_label}}
         for plot in PLOTS
     ]

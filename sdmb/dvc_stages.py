@@ -19,7 +19,7 @@ import yaml
 
 from sdmb.config import Profile, profile_bases
 from sdmb.errors import UserError
-from sdmb.dvc_plots import SUMMARY, plot_definitions, write_templates
+from sdmb.dvc_plots import plot_definitions, write_templates
 from sdmb.io import write_text
 from sdmb.jobs import Graph, Job
 from sdmb.pipeline import plan
@@ -39,7 +39,7 @@ def dvc_stages(params: dict, profile: Profile, paths) -> dict:
     tracked_by = {output: tracked for job in graph.jobs for tracked in job.tracked for output in job.outputs
                   if output == tracked or output.is_relative_to(tracked)}
     stages = {job.name: _stage(job, profile, tracked_by) for job in graph.jobs if "dvc" in job.engines}
-    stages["tables"]["metrics"] = [{f"{paths.results}/{SUMMARY}": {"cache": False}}]
+    stages["tables"]["metrics"] = [{paths.summary.as_posix(): {"cache": False}}]
     return {"stages": stages, "plots": plot_definitions(paths)}
 
 
@@ -65,7 +65,7 @@ def _without_empty(stage: dict) -> dict:
 
 def render(params: dict, profile: Profile, paths) -> str:
     body = yaml.safe_dump(dvc_stages(params, profile, paths), sort_keys=False, width=120, allow_unicode=True)
-    return HEADER.format(profile=profile.name, summary=f"{paths.results}/{SUMMARY}") + body
+    return HEADER.format(profile=profile.name, summary=paths.summary.as_posix()) + body
 
 
 def write_dvc_yaml(params: dict, profile: Profile, paths, output: str | Path = "dvc.yaml") -> list[Path]:

@@ -217,7 +217,7 @@ def _jobs(params: dict, profile: Profile, paths: Paths, plan: dict) -> list[Job]
                     ("sdmb/reports", str(REPORTED_CSV)), cached=False))
     generated = sorted({get_task(t).domain for t in profile.tasks if get_task(t).generatable})
     listed = dict.fromkeys(k for d in generated for k in generation_keys(params, profile, d) if not k.startswith(prof))
-    jobs.append(Job("appendix", (), "appendix", (paths.results / "tables.md",), (paths.appendix,), (paths.appendix,),
+    jobs.append(Job("appendix", (), "appendix", (paths.tables_md,), (paths.appendix,), (paths.appendix,),
                     # it lists the profile, every method's settings, the generation and the energy settings
                     device + present(params, "energy", *(f"methods.{m}" for m in dict.fromkeys(map(_base, profile.methods))), prof) + tuple(listed),
                     ("sdmb/reports",), cached=False))

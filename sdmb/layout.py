@@ -22,8 +22,6 @@ from pathlib import Path
 
 from sdmb.errors import UserError
 
-VIEWS_DIR = "plots"  # <results>/plots/: the tables' plot views, which DVC's plots read (sdmb/dvc_plots.py)
-
 
 @dataclass(frozen=True)
 class Paths:
@@ -110,14 +108,49 @@ class Paths:
     def energy(self, task: str, method: str, seed: int | str) -> Path:
         return self.run_dir(task, method, seed) / "energy.json"
 
+    @property
+    def tables_md(self) -> Path:
+        return self.results / "tables.md"
+
+    @property
+    def tables_csv(self) -> Path:
+        return self.results / "tables.csv"
+
+    @property
+    def runs_csv(self) -> Path:
+        return self.results / "runs.csv"
+
+    @property
+    def manifest(self) -> Path:
+        return self.results / "manifest.json"
+
+    @property
+    def summary(self) -> Path:
+        """The tables' headline numbers, which DVC's metrics read."""
+        return self.results / "summary.json"
+
+    @property
+    def views(self) -> Path:
+        """The tables' plot views, which DVC's plots read (sdmb/dvc_plots.py)."""
+        return self.results / "plots"
+
     def tables_outputs(self) -> list[Path]:
         """The files of `sdmb tables` that Snakemake tracks."""
-        return [self.results / name for name in ("tables.md", "tables.csv", "runs.csv", "manifest.json")]
+        return [self.tables_md, self.tables_csv, self.runs_csv, self.manifest]
 
     def tables_written(self) -> list[Path]:
         """Everything `sdmb tables` writes, folders included: what DVC tracks."""
-        tables_md, tables_csv, runs_csv, manifest = self.tables_outputs()
-        return [tables_md, tables_csv, runs_csv, self.figures, manifest, self.results / VIEWS_DIR]
+        return [self.tables_md, self.tables_csv, self.runs_csv, self.figures, self.manifest, self.views]
+
+    def finished_runs(self) -> list[tuple[str, str, int]]:
+        """(task, method, seed) of every run with a metrics.json in this tree, for a report without a plan."""
+        found = []
+        for path in sorted(self.runs.glob("*/*/seed*/metrics.json")):
+            seed_dir = path.parent
+            seed = seed_dir.name.removeprefix("seed")
+            if seed.isdigit():
+                found.append((seed_dir.parent.parent.name, seed_dir.parent.name, int(seed)))
+        return found
 
     @property
     def availability(self) -> Path:

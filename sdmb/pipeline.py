@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import time
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from sdmb.config import Profile, generation_settings, get_profile, run_settings, training_settings
 from sdmb.identity import check_behaviour, check_checkpoint, check_dataset, checkpoint_meta
@@ -19,6 +20,9 @@ from sdmb.resources import evaluate_resources, train_resources
 from sdmb.schema import Energy
 from sdmb.tasks import get_task
 from sdmb.validation import validate
+
+if TYPE_CHECKING:  # the reports import matplotlib: only the report stages load them
+    from sdmb.reports import Plan, ReportSettings
 
 
 # --------------------------------------------------------------------------------------- dataset
@@ -316,28 +320,27 @@ def stage_energy(params: dict, profile: Profile, task_name: str, method: str, se
 REPORTED_CSV = Path("paper/reported.csv")
 
 
-def _full_plan(profile: Profile, paths: Paths) -> dict:
-    return {**plan(profile, paths), "unavailable": unavailable_tasks(profile, paths)}
+def _report_plan(profile: Profile, paths: Paths) -> Plan:
+    """The plan every report takes: the pipeline's, with the tasks whose data cannot be had right now."""
+    from sdmb.reports import Plan
+
+    return Plan.from_pipeline(plan(profile, paths), unavailable_tasks(profile, paths))
 
 
-def _base_methods_only(full: dict) -> dict:
+def _base_methods_only(full: Plan) -> Plan:
     """The plan the main tables and the appendix report: variants (sdmb@beta=0.1) have their own study report."""
+    from dataclasses import replace
+
     from sdmb.variants import parse
 
-    keep = lambda runs: [r for r in runs if not parse(r["method"]).is_variant]  # noqa: E731
-    return {**full, "runs": keep(full["runs"]), "energy_runs": keep(full["energy_runs"])}
+    keep = lambda runs: [r for r in runs if not parse(r.method).is_variant]  # noqa: E731
+    return replace(full, runs=keep(full.runs), energy_runs=set(keep(full.energy_runs)))
 
 
-def _report_inputs(params: dict, profile: Profile, paths: Paths) -> dict:
-    return {
-        "runs_root": paths.runs,
-        "data_root": paths.data,
-        "plan": _base_methods_only(_full_plan(profile, paths)),
-        "profile_name": profile.name,
-        "profile_config": profile.raw,
-        "reported_csv": REPORTED_CSV,
-        "bootstrap_reps": profile.settings.bootstrap_reps,
-    }
+def _report_settings(profile: Profile) -> ReportSettings:
+    from sdmb.reports import ReportSettings
+
+    return ReportSettings(profile.name, profile.raw, REPORTED_CSV, bootstrap_reps=profile.settings.bootstrap_reps)
 
 
 def stage_tables(params: dict, profile: Profile, paths: Paths):
@@ -345,10 +348,10 @@ def stage_tables(params: dict, profile: Profile, paths: Paths):
     from sdmb.reports.published import committed_studies
     from sdmb.reports.sensitivity import write_studies
 
-    studies = write_studies(paths.runs, _full_plan(profile, paths), paths.results)  # before tables.md links them
+    full = _report_plan(profile, paths)
+    studies = write_studies(paths, full)  # before tables.md links them
     studies += committed_studies(paths.results)  # study profiles' reports published into this tree (publish-study)
-    return build_tables(checkpoints_root=paths.checkpoints, out_dir=paths.results, studies=studies,
-                        **_report_inputs(params, profile, paths))
+    return build_tables(paths, _base_methods_only(full), _report_settings(profile), studies)
 
 
 def _recorded_settings(paths: Paths, profile: Profile, method: str) -> dict | None:
@@ -374,5 +377,4 @@ def stage_appendix(params: dict, profile: Profile, paths: Paths):
                        for d in sorted({get_task(t).domain for t in profile.tasks if get_task(t).generatable})},
         "energy": params.get("energy", {}),
     }
-    return build_appendix(figures_dir=paths.figures, out_path=paths.appendix,
-                          params=used, **_report_inputs(params, profile, paths))
+    return build_appendix(paths, _base_methods_only(_report_plan(profile, paths)), _report_settings(profile), used)

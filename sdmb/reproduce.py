@@ -91,15 +91,14 @@ def _cells(path: Path) -> dict[tuple, dict]:
 def _recorded(paths: Paths) -> dict:
     """The tree's manifest (results/manifest.json): the hashes of its datasets and checkpoints even where
     the files themselves are absent, as in a fresh clone before `dvc pull`."""
-    manifest = paths.results / "manifest.json"
-    return read_json(manifest) if manifest.exists() else {}
+    return read_json(paths.manifest) if paths.manifest.exists() else {}
 
 
 def _runs(paths: Paths, manifest: dict) -> dict[str, dict]:
     recorded = manifest.get("runs", {})
     out = {}
-    for metrics in sorted((paths.results / "runs").glob("*/*/seed*/metrics.json")):
-        data = read_json(metrics)
+    for run in paths.finished_runs():
+        data = read_json(paths.metrics(*run))
         key = f"{data['task']}/{data['method']}/seed{data['seed']}"
         model = paths.model(data["task"], data["method"], data["seed"])
         entry = recorded.get(key, {}).get("checkpoint") or {}

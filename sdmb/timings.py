@@ -59,7 +59,7 @@ def stage_times(paths: Paths) -> list[StageTime]:
     """Per stage, in pipeline order, from every benchmark file in the profile's tree."""
     stages: dict[str, StageTime] = {}
     for path in sorted(paths.results.rglob("*.benchmark.tsv")):
-        name = _stage(path, paths.results / "runs")
+        name = _stage(path, paths.runs)
         stages.setdefault(name, StageTime(name)).add(*_read(path))
     order = ["behaviour", "dataset", "noisy_dataset", "download"]
     return sorted(stages.values(), key=lambda s: (order.index(s.stage) if s.stage in order else len(order), s.stage))

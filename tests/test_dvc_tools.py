@@ -10,6 +10,7 @@ import csv
 import io
 import json
 import re
+from dataclasses import replace
 from pathlib import Path
 
 import pytest
@@ -18,7 +19,8 @@ from test_pipeline import ROOT, _run, _workspace
 
 from sdmb.config import load_params
 from sdmb.dvc_plots import PLOTS
-from sdmb.pipeline import _report_inputs, resolve
+from sdmb.layout import Paths
+from sdmb.pipeline import _base_methods_only, _report_plan, _report_settings, resolve
 from sdmb.reports.plot_views import write_plot_views
 from sdmb.reports.report import assemble_report
 from sdmb.reports.summary import build_summary
@@ -36,10 +38,9 @@ def _resolve(root: Path, profile_name: str | None):
 
 def _report(root: Path, profile_name: str | None):
     params, profile, paths = _resolve(root, profile_name)
-    inputs = _report_inputs(params, profile, paths)
-    inputs = {k: root / v if k in ("runs_root", "data_root", "reported_csv") else v for k, v in inputs.items()}
-    report = assemble_report(inputs["runs_root"], inputs["data_root"], inputs["plan"], inputs["profile_name"],
-                             inputs["profile_config"], inputs["reported_csv"], inputs["bootstrap_reps"])
+    tree, settings = Paths(root / paths.root), _report_settings(profile)
+    plan = _base_methods_only(_report_plan(profile, tree))
+    report = assemble_report(tree, plan, replace(settings, reported_csv=root / settings.reported_csv))
     return report, profile, paths
 
 

@@ -7,7 +7,7 @@ from pathlib import Path
 from sdmb.config import get_profile, load_params
 from sdmb.layout import Paths
 from sdmb.pipeline import plan, stage_appendix
-from sdmb.reports import build_tables
+from sdmb.reports import Plan, ReportSettings, build_tables
 from sdmb.reports.published import committed_studies
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -16,15 +16,15 @@ ROOT = Path(__file__).resolve().parents[1]
 def test_committed_tables_regenerate_from_the_committed_runs(tmp_path):
     params = load_params(ROOT / "params.yaml")
     profile = get_profile(params)
-    paths = Paths(ROOT / Paths.for_profile(params, profile.name).root)
-    build_tables(
-        runs_root=paths.results / "runs", data_root=tmp_path / "no-data",  # datasets come from the runs' metrics
-        checkpoints_root=paths.checkpoints, plan=plan(profile, paths), profile_name=profile.name,
-        profile_config=profile.raw, out_dir=tmp_path, reported_csv=ROOT / "paper/reported.csv",
-        bootstrap_reps=int(profile.raw["bootstrap_reps"]), studies=committed_studies(ROOT / "results"),
-    )
-    assert (tmp_path / "tables.md").read_text() == (ROOT / "results/tables.md").read_text()
-    assert (tmp_path / "tables.csv").read_text() == (ROOT / "results/tables.csv").read_text()
+    frozen = Paths(ROOT / Paths.for_profile(params, profile.name).root)
+    scratch = Paths(tmp_path)  # the committed runs, no datasets: they come from the runs' metrics
+    scratch.results.mkdir()
+    scratch.runs.symlink_to(frozen.runs)
+    settings = ReportSettings(profile.name, profile.raw, ROOT / "paper/reported.csv",
+                              bootstrap_reps=int(profile.raw["bootstrap_reps"]))
+    build_tables(scratch, Plan.from_pipeline(plan(profile, frozen), {}), settings, committed_studies(frozen.results))
+    assert scratch.tables_md.read_text() == frozen.tables_md.read_text()
+    assert scratch.tables_csv.read_text() == frozen.tables_csv.read_text()
 
 
 def test_committed_appendix_regenerates_from_the_committed_runs(tmp_path, monkeypatch):

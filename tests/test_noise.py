@@ -17,6 +17,7 @@ from sdmb.datasets import load_dataset, minari_root, record_dataset
 from sdmb.errors import UserError
 from sdmb.evaluation import EvalSettings, rollout
 from sdmb.io import read_json
+from sdmb.layout import Paths
 from sdmb.methods import Dims
 from sdmb.noise import add_noise, derive_dataset
 from sdmb.tasks import NoiseSpec, split_task_name
@@ -210,11 +211,11 @@ def test_one_robustness_report_reads_several_profiles_trees(tmp_path):
     trees = []
     for profile, task, noise, score in (("noise", "hopper-medium", 0.0, 50.0), ("noise", "hopper-medium+obs0.2", 0.0, 40.0),
                                         ("noise-eval0.2", "hopper-medium", 0.2, 30.0)):
-        results = tmp_path / profile / "results"
-        trees.append(results)
+        tree = Paths(tmp_path / profile)
+        trees.append(tree)
         for seed in (0, 1):
-            _write_run(results, profile, task, "bc", seed, score + seed, noise)
-    robustness_across(sorted(set(trees)), tmp_path / "all")
+            _write_run(tree.results, profile, task, "bc", seed, score + seed, noise)
+    robustness_across(list(dict.fromkeys(trees)), tmp_path / "all")  # two tasks share the noise tree
     text = (tmp_path / "all" / "robustness.md").read_text()
     assert "## dataset obs" in text and "## evaluation obs" in text
     assert "| bc | 50.5 [" in text and "| 40.5 [" in text and "| 30.5 [" in text
@@ -224,12 +225,12 @@ def test_one_robustness_report_reads_several_profiles_trees(tmp_path):
 def test_the_robustness_findings_say_which_method_falls_and_whether_sdmb_falls_less(tmp_path):
     from sdmb.reports.sensitivity import robustness_across
 
-    results = tmp_path / "noise" / "results"
+    tree = Paths(tmp_path / "noise")
     for seed, jitter in enumerate((-1.0, 0.0, 1.0)):
         for task, pssa, sdmb in (("hopper-medium", 60.0, 20.0), ("hopper-medium+obs0.5", 30.0, 18.0)):
-            _write_run(results, "noise", task, "pssa", seed, pssa + jitter)
-            _write_run(results, "noise", task, "sdmb", seed, sdmb + jitter)
-    robustness_across([results], tmp_path / "all")
+            _write_run(tree.results, "noise", task, "pssa", seed, pssa + jitter)
+            _write_run(tree.results, "noise", task, "sdmb", seed, sdmb + jitter)
+    robustness_across([tree], tmp_path / "all")
     text = (tmp_path / "all" / "robustness.md").read_text()
     assert "### What the numbers say: dataset obs noise" in text
     assert "**pssa**: clean 60.0 [" in text and "0.5: -30.0 (-50%); falls at 0.5." in text
@@ -251,7 +252,7 @@ def test_a_published_noise_study_merges_the_evaluation_noise_profiles_into_one_r
     for seed in (0, 1):
         _write_run(noise.results, "noise", "hopper-medium", "bc", seed, 50.0 + seed)
         _write_run(noise.results, "noise", "hopper-medium+obs0.2", "bc", seed, 40.0 + seed)
-    robustness_across([noise.results], noise.results)  # what the noise profile's tables stage writes
+    robustness_across([noise], noise.results)  # what the noise profile's tables stage writes
     assert "## evaluation obs" not in (noise.results / "robustness.md").read_text()
     with pytest.raises(UserError, match="has no runs"):
         publish_study(noise, "noise", frozen, {"noise-eval0.2": evaluation})

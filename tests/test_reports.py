@@ -12,7 +12,8 @@ import pytest
 from rliable import metrics as rly
 
 from sdmb.io import read_json, sha256_of, write_json
-from sdmb.reports import Plan, PlannedRun, build_appendix, build_tables
+from sdmb.layout import Paths
+from sdmb.reports import Plan, PlannedRun, ReportSettings, build_appendix, build_tables
 from sdmb.reports.appendix import compile_pdf, escape
 from sdmb.reports.collect import collect_runs, mean_of_last
 from sdmb.reports.grids import Section, hyperparameter_grid
@@ -134,6 +135,7 @@ PARAMS = {
     "methods": {"sdmb": {"beta": 0.01, "alpha": 2, "entropy_lambda": 0.1}, "dt": {"model": {"embed_dim": 64}}},
     "note": "50% of 10 & more_things #1",
 }
+SETTINGS = ReportSettings("synthetic", PARAMS, REPORTED, bootstrap_reps=REPS)
 
 
 def _metrics(task: str, method: str, seed: int, last: float) -> dict:
@@ -173,7 +175,7 @@ def _metrics(task: str, method: str, seed: int, last: float) -> dict:
 @pytest.fixture(scope="module")
 def workspace(tmp_path_factory) -> dict:
     root = tmp_path_factory.mktemp("reports")
-    runs, data, ckpt = root / "results" / "runs", root / "data", root / "checkpoints"
+    runs, data, ckpt = root / "results" / "runs", root / "data", root / "checkpoints"  # the layout of sdmb.layout
     for task in (TASK_MR, TASK_DOOR, TASK_SMOKE):
         info = {"task": task, "source": "generated", "ids": [f"local/{task}"], "sha256": f"sha-{task}" + "0" * 50,
                 "episodes": 10, "steps": 1000, "reference": [-20.272305, 3234.3], "reference_source": "d4rl"}
@@ -194,15 +196,12 @@ def workspace(tmp_path_factory) -> dict:
             write_json(folder / "energy.json", {"task": run.task, "method": run.method, "seed": run.seed,
                                                 "components": {**parts, "total": total}, "counts": {},
                                                 "firing_rates_source": "metrics.json"})
-    plan = {"runs": [{"task": r.task, "method": r.method, "seed": r.seed} for r in planned],
-            "unavailable": {TASK_PEN: PEN_REASON},
-            "energy_runs": [{"task": r.task, "method": r.method, "seed": r.seed} for r in planned
-                            if r.task == TASK_MR and r.method in ("dt", "pssa", "sdmb", "sdmb-noentropy")]}
-    out = build_tables(runs, data, ckpt, plan, "synthetic", PARAMS, root / "results", REPORTED, bootstrap_reps=REPS)
-    paper_dir = root / "paper"
-    tex = build_appendix(runs, data, plan, "synthetic", PARAMS, REPORTED, root / "results" / "figures",
-                         paper_dir / "appendix.tex", bootstrap_reps=REPS)
-    return {"root": root, "runs": runs, "data": data, "ckpt": ckpt, "plan": plan, "out": out, "tex": tex,
+    plan = Plan(planned, {TASK_PEN: PEN_REASON},
+                {r for r in planned if r.task == TASK_MR and r.method in ("dt", "pssa", "sdmb", "sdmb-noentropy")})
+    paths = Paths(root)
+    out = build_tables(paths, plan, SETTINGS)
+    tex = build_appendix(paths, plan, SETTINGS)
+    return {"root": root, "paths": paths, "runs": runs, "data": data, "ckpt": ckpt, "plan": plan, "out": out, "tex": tex,
             "md": out.tables_md.read_text()}
 
 
@@ -388,10 +387,13 @@ def test_manifest_hashes_inputs_and_outputs(workspace):
 
 def test_rebuild_is_deterministic(workspace, tmp_path):
     w = workspace
-    again = build_tables(w["runs"], w["data"], w["ckpt"], w["plan"], "synthetic", PARAMS, tmp_path, REPORTED,
-                         bootstrap_reps=REPS)
-    assert again.tables_md.read_text() == w["md"]
-    assert again.tables_csv.read_bytes() == w["out"].tables_csv.read_bytes()
+    for folder in ("data", "checkpoints", "results/runs"):  # the same inputs in another tree
+        (tmp_path / folder).parent.mkdir(parents=True, exist_ok=True)
+        (tmp_path / folder).symlink_to(w["root"] / folder)
+    again = build_tables(Paths(tmp_path), w["plan"], SETTINGS)
+    in_workspace = lambda path: path.read_text().replace(str(tmp_path), str(w["root"]))  # noqa: E731  notes name the runs' folder
+    assert in_workspace(again.tables_md) == w["md"]
+    assert in_workspace(again.tables_csv) == w["out"].tables_csv.read_text()
 
 
 def test_appendix_has_every_table_in_the_papers_layout(workspace):
@@ -446,25 +448,26 @@ def test_appendix_compiles_with_pdflatex_without_overfull_boxes(workspace, tmp_p
     assert [p for p in compiled.overfull if p > 1.0] == [], compiled.overfull
 
 
-def test_plan_forms_and_discovery(workspace):
-    as_list = Plan.coerce([{"task": "a", "method": "dt", "seed": 0}, {"task": "b", "reason": "no data"}])
-    assert as_list.runs == [PlannedRun("a", "dt", 0)] and as_list.unavailable == {"b": "no data"}
-    found = Plan.discover(workspace["runs"])
+def test_the_pipelines_plan_and_discovery(workspace):
+    pipeline = {"runs": [{"task": "a", "method": "dt", "seed": 0}], "energy_runs": []}
+    plan = Plan.from_pipeline(pipeline, {"b": "no data"})
+    assert plan.runs == [PlannedRun("a", "dt", 0)] and plan.unavailable == {"b": "no data"} and plan.tasks == ["a", "b"]
+    assert not plan.expects_energy(PlannedRun("a", "dt", 0))
+    found = Plan.discover(workspace["paths"])
     assert PlannedRun(TASK_MR, "sdmb", 0) in found.runs and PlannedRun(TASK_MR, "dt", 2) not in found.runs
-    records = collect_runs(workspace["runs"], Plan.coerce(workspace["plan"]))
+    records = collect_runs(workspace["paths"], workspace["plan"])
     assert sum(not r.ok for r in records) == len(MISSING)
 
 
 def test_a_smoke_sized_report_with_a_plugin_method_and_an_empty_one(tmp_path):
     # One seed of two methods and a method the paper does not have on the smoke task, and a
     # planned run with nothing on disk.
-    runs = tmp_path / "runs"
-    methods = ("bc", "dt", "newmethod")
+    paths, methods = Paths(tmp_path), ("bc", "dt", "newmethod")
     for method in methods:
-        write_json(runs / TASK_SMOKE / method / "seed0" / "metrics.json", _metrics(TASK_SMOKE, method, 0, 40.0))
-    plan = [{"task": TASK_SMOKE, "method": m, "seed": 0} for m in methods]
-    out = build_tables(runs, tmp_path / "data", tmp_path / "ckpt", plan, "smoke", {}, tmp_path / "out", REPORTED,
-                       bootstrap_reps=REPS)
+        write_json(paths.metrics(TASK_SMOKE, method, 0), _metrics(TASK_SMOKE, method, 0, 40.0))
+    plan = Plan([PlannedRun(TASK_SMOKE, m, 0) for m in methods])
+    settings = ReportSettings("smoke", {}, REPORTED, bootstrap_reps=REPS)
+    out = build_tables(paths, plan, settings)
     md = out.tables_md.read_text()
     row = _pivot(md, "Ea")[TASK_SMOKE]
     assert (row["DT"], row["newmethod"]) == ("40.0 ± 0.0", "40.0 ± 0.0")  # a tie: nothing in bold
@@ -472,12 +475,11 @@ def test_a_smoke_sized_report_with_a_plugin_method_and_an_empty_one(tmp_path):
     assert "| DT | 1 | 40.0 [40.0, 40.0] |" in _section(md, "Aggregate statistics")
     assert "No task of this table is in the profile." in _section(md, "Table 1")
     assert "Missing energy.json (see tables.csv): column DT" in _footnotes(md, "4")  # dt is an energy method
-    empty = build_tables(tmp_path / "none", tmp_path / "data", tmp_path / "ckpt", plan, "smoke", {}, tmp_path / "e",
-                         REPORTED, bootstrap_reps=REPS)
+    empty_tree = Paths(tmp_path / "empty")
+    empty = build_tables(empty_tree, plan, settings)
     text = empty.tables_md.read_text()
     assert "missing run: no metrics.json for seed0" in text and "No figure: no run has finished yet." in text
-    tex = build_appendix(tmp_path / "none", tmp_path / "data", plan, "smoke", {}, REPORTED, tmp_path / "e" / "figures",
-                         tmp_path / "paper" / "appendix.tex", bootstrap_reps=REPS)
+    tex = build_appendix(empty_tree, plan, settings)
     assert r"\tablenumber{4}" in tex.read_text()
     if shutil.which("pdflatex"):
         assert compile_pdf(tex, tmp_path / "empty.pdf").pages >= 1

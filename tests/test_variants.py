@@ -216,8 +216,9 @@ def test_a_published_study_is_copied_whole_and_linked_from_the_frozen_tables(tmp
 
 
 def test_a_report_without_a_plan_reads_a_variants_energy_as_its_base_methods():
+    from sdmb.layout import Paths
     from sdmb.reports.collect import Plan, PlannedRun
 
-    plan = Plan.discover(Path("nowhere"))
+    plan = Plan.discover(Paths(Path("nowhere")))
     assert plan.expects_energy(PlannedRun("hopper-medium", "sdmb@beta=0", 0))
     assert not plan.expects_energy(PlannedRun("hopper-medium", "bc", 0))

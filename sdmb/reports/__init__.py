@@ -15,5 +15,6 @@
 
 from sdmb.reports.build import TablesOutput, build_appendix, build_tables
 from sdmb.reports.collect import Plan, PlannedRun
+from sdmb.reports.report import ReportSettings
 
-__all__ = ["Plan", "PlannedRun", "TablesOutput", "build_appendix", "build_tables"]
+__all__ = ["Plan", "PlannedRun", "ReportSettings", "TablesOutput", "build_appendix", "build_tables"]

@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -19,6 +18,7 @@ import pandas as pd
 
 from sdmb.errors import UserError
 from sdmb.io import read_json
+from sdmb.layout import Paths
 from sdmb.methods import registered
 from sdmb.variants import parse
 
@@ -50,41 +50,15 @@ class Plan:
     energy_runs: set[PlannedRun] | None = None  # None: every run of a method whose spec measures energy
 
     @classmethod
-    def coerce(cls, plan: Any) -> "Plan":
-        """Accept a Plan, `sdmb plan`'s dict ({"runs", "unavailable", "energy_runs"}) or a list of runs.
-
-        In a list, an entry with a "reason" marks its task as unavailable.
-        """
-        if isinstance(plan, Plan):
-            return plan
-        if isinstance(plan, Mapping):
-            runs = [_planned(r) for r in plan.get("runs", [])]
-            unavailable = plan.get("unavailable") or {}
-            if not isinstance(unavailable, Mapping):  # [{"task", "reason"}, ...]
-                unavailable = {u["task"]: u["reason"] for u in unavailable}
-            energy = plan.get("energy_runs")
-            return cls(runs, dict(unavailable), None if energy is None else {_planned(r) for r in energy})
-        if isinstance(plan, Iterable):
-            runs, unavailable = [], {}
-            for entry in plan:
-                if isinstance(entry, Mapping) and entry.get("reason"):
-                    unavailable[entry["task"]] = entry["reason"]
-                    if entry.get("method") is None:
-                        continue
-                runs.append(_planned(entry))
-            return cls(runs, unavailable)
-        raise TypeError(f"cannot read a plan from {type(plan).__name__}")
+    def from_pipeline(cls, plan: Mapping[str, Any], unavailable: Mapping[str, str]) -> "Plan":
+        """The report's plan from `sdmb.pipeline.plan`'s ({"runs", "energy_runs"}) and the tasks that cannot be had."""
+        planned = lambda runs: [PlannedRun(str(r["task"]), str(r["method"]), int(r["seed"])) for r in runs]  # noqa: E731
+        return cls(planned(plan["runs"]), dict(unavailable), set(planned(plan["energy_runs"])))
 
     @classmethod
-    def discover(cls, runs_root: str | os.PathLike) -> "Plan":
-        """Every run found on disk, for a report without a plan."""
-        root = Path(runs_root)
-        runs = []
-        for path in sorted(root.glob("*/*/seed*/metrics.json")):
-            seed = path.parent.name.removeprefix("seed")
-            if seed.isdigit():
-                runs.append(PlannedRun(path.parent.parent.parent.name, path.parent.parent.name, int(seed)))
-        return cls(runs)
+    def discover(cls, paths: Paths) -> "Plan":
+        """Every run found in the tree, for a report without a plan."""
+        return cls([PlannedRun(*run) for run in paths.finished_runs()])
 
     def expects_energy(self, run: PlannedRun) -> bool:
         if self.energy_runs is not None:
@@ -106,15 +80,6 @@ class Plan:
         seen = dict.fromkeys(r.task for r in self.runs)
         seen.update(dict.fromkeys(self.unavailable))
         return list(seen)
-
-
-def _planned(entry: Any) -> PlannedRun:
-    if isinstance(entry, PlannedRun):
-        return entry
-    if isinstance(entry, Mapping):
-        return PlannedRun(str(entry["task"]), str(entry["method"]), int(entry["seed"]))
-    task, method, seed = entry
-    return PlannedRun(str(task), str(method), int(seed))
 
 
 def order_methods(methods: Iterable[str]) -> list[str]:
@@ -152,16 +117,12 @@ class RunRecord:
         return float(self.metrics[protocol]["normalized_mean"])
 
 
-def run_dir(runs_root: str | os.PathLike, task: str, method: str, seed: int) -> Path:
-    return Path(runs_root) / task / method / f"seed{seed}"
-
-
-def collect_runs(runs_root: str | os.PathLike, plan: Plan) -> list[RunRecord]:
+def collect_runs(paths: Paths, plan: Plan) -> list[RunRecord]:
     """One record per planned run, in plan order; runs of unavailable tasks say why."""
     records = []
     for run in plan.runs:
-        folder = run_dir(runs_root, run.task, run.method, run.seed)
-        record = RunRecord(run.task, run.method, run.seed, folder / "metrics.json", folder / "energy.json")
+        where = (run.task, run.method, run.seed)
+        record = RunRecord(*where, paths.metrics(*where), paths.energy(*where))
         reason = plan.unavailable.get(run.task)
         if record.metrics_path.exists():
             record.metrics = _read_metrics(record)
@@ -201,13 +162,9 @@ def _read_checked(path: Path, record: RunRecord, keys: tuple[str, ...]) -> dict:
     return data
 
 
-def load_datasets(data_root: str | os.PathLike, tasks: Iterable[str]) -> dict[str, dict | None]:
-    """Each task's data/<task>/dataset.json, None where there is none."""
-    out = {}
-    for task in tasks:
-        path = Path(data_root) / task / "dataset.json"
-        out[task] = read_json(path) if path.exists() else None
-    return out
+def load_datasets(paths: Paths, tasks: Iterable[str]) -> dict[str, dict | None]:
+    """Each task's dataset.json, None where there is none."""
+    return {task: read_json(paths.dataset_info(task)) if paths.dataset_info(task).exists() else None for task in tasks}
 
 
 def scores_frame(records: Iterable[RunRecord]) -> pd.DataFrame:

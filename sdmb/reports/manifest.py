@@ -25,6 +25,7 @@ from pathlib import Path
 from sdmb.checkpoints import weights_digest
 from sdmb.integrity import CorruptArtifact, made_here
 from sdmb.io import read_json, sha256_of, write_json
+from sdmb.layout import Paths
 
 log = logging.getLogger(__name__)
 BOOKKEEPING = ("created", "git")  # about the command that wrote the manifest, not about what it records
@@ -60,14 +61,12 @@ def git_state(repo: str | os.PathLike | None = None) -> dict[str, object]:
     return {"commit": commit, "dirty": None if status is None else bool(status)}
 
 
-def update_manifest(path: str | os.PathLike, report, data_root: str | os.PathLike, checkpoints_root: str | os.PathLike,
-                    outputs: Iterable[str | os.PathLike] = ()) -> dict:
-    """Write the report's manifest to `path`, keeping the records of the one there (see the module's docstring)."""
-    path = Path(path)
-    previous = read_json(path) if path.exists() else {}
-    manifest = build_manifest(report, data_root, checkpoints_root, outputs, previous=previous)
+def update_manifest(paths: Paths, report, outputs: Iterable[str | os.PathLike] = ()) -> dict:
+    """Write the report's manifest into the tree, keeping the records of the one there (see the module's docstring)."""
+    previous = read_json(paths.manifest) if paths.manifest.exists() else {}
+    manifest = build_manifest(report, paths, outputs, previous=previous)
     if _records(manifest) != _records(previous):
-        write_json(path, manifest)
+        write_json(paths.manifest, manifest)
     return manifest
 
 
@@ -109,8 +108,7 @@ def _kept(path: Path, previous: dict | None, entry_of) -> dict | None:
 
 def build_manifest(
     report,
-    data_root: str | os.PathLike,
-    checkpoints_root: str | os.PathLike,
+    paths: Paths,
     outputs: Iterable[str | os.PathLike] = (),
     now: dt.datetime | None = None,
     previous: dict | None = None,
@@ -122,18 +120,18 @@ def build_manifest(
     previous = previous or {}
     datasets = {}
     for task, info in report.datasets.items():
-        folder = Path(data_root) / task
+        dataset_json = paths.dataset_info(task)
         before = previous.get("datasets", {}).get(task) or {}
         entry = {"sha256": info.sha256, "source": info.source, "ids": info.ids, "recorded_in": info.origin}
         if task in report.plan.unavailable:
             entry["unavailable"] = report.plan.unavailable[task]
-        if not (folder / "dataset.json").exists() and before:  # not here to read: what it recorded stands
+        if not dataset_json.exists() and before:  # not here to read: what it recorded stands
             entry |= {key: before.get(key) for key in ("sha256", "recorded_in")}
-        entry["dataset_json"] = _kept(folder / "dataset.json", before.get("dataset_json"), _file_entry)
+        entry["dataset_json"] = _kept(dataset_json, before.get("dataset_json"), _file_entry)
         datasets[task] = entry
     runs = {}
     for r in report.records:
-        checkpoint = Path(checkpoints_root) / r.task / r.method / f"seed{r.seed}" / "model.pt"
+        checkpoint = paths.model(r.task, r.method, r.seed)
         before = previous.get("runs", {}).get(r.key) or {}
         runs[r.key] = {
             "status": "ok" if r.ok else ("unavailable" if r.unavailable else "missing"),

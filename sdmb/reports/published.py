@@ -44,8 +44,8 @@ def publish_study(study: Paths, profile: str, frozen: Paths, merged: dict[str, P
         raise UserError(f"profile '{profile}' is the frozen profile: its reports are already in {frozen.results}; "
                         "publish a study profile instead (e.g. `sdmb --profile sensitivity publish-study`).")
     for name, tree in merged.items():
-        if not (tree.results / "runs").is_dir():
-            raise UserError(f"profile '{name}' has no runs in {tree.results / 'runs'}; "
+        if not tree.runs.is_dir():
+            raise UserError(f"profile '{name}' has no runs in {tree.runs}; "
                             f"run it first (snakemake --cores 2 --config profile={name}) or leave it out of --merge.")
     reports = [name for name in REPORTS if (study.results / f"{name}.md").exists() or (name == "robustness" and merged)]
     if not reports:
@@ -56,12 +56,12 @@ def publish_study(study: Paths, profile: str, frozen: Paths, merged: dict[str, P
         (tmp / "figures").mkdir(parents=True)
         for name in reports:
             if name == "robustness" and merged:
-                robustness_across([study.results] + [tree.results for tree in merged.values()], tmp)
+                robustness_across([study, *merged.values()], tmp)
                 continue
             for suffix in (".md", ".csv"):
                 if (study.results / f"{name}{suffix}").exists():
                     shutil.copy2(study.results / f"{name}{suffix}", tmp / f"{name}{suffix}")
-            for figure in sorted((study.results / "figures").glob(f"{name}-*")):
+            for figure in sorted(study.figures.glob(f"{name}-*")):
                 shutil.copy2(figure, tmp / "figures" / figure.name)
         write_json(tmp / "source.json", {
             "profile": profile, "tree": study.root.as_posix(), "commit": _commit(),

@@ -13,6 +13,7 @@ from typing import Any
 
 import pandas as pd
 
+from sdmb.layout import Paths
 from sdmb.reports.collect import PROTOCOLS, Plan, RunRecord, collect_runs, load_datasets, order_methods, scores_frame
 from sdmb.reports.grids import flatten, format_value
 from sdmb.reports.paper import Reported
@@ -86,37 +87,41 @@ class Report:
         return self.plan.seeds
 
 
-def assemble_report(
-    runs_root: str | os.PathLike,
-    data_root: str | os.PathLike,
-    plan: Any,
-    profile_name: str,
-    profile_config: Mapping[str, Any] | None,
-    reported_csv: str | os.PathLike,
-    bootstrap_reps: int = DEFAULT_REPS,
-    bootstrap_seed: int = DEFAULT_SEED,
-) -> Report:
-    plan = Plan.discover(runs_root) if plan is None else Plan.coerce(plan)
-    reported = Reported.from_csv(reported_csv)
-    records = collect_runs(runs_root, plan)
-    datasets, warnings = dataset_infos(records, load_datasets(data_root, plan.tasks), plan.tasks)
+@dataclass(frozen=True)
+class ReportSettings:
+    """How a profile's report is made, beside what it reports: its name and raw settings, the paper's
+    numbers to compare with, and the bootstrap (fixed, so that the tables and the appendix agree)."""
+
+    profile_name: str
+    profile_config: Mapping[str, Any] = field(default_factory=dict)
+    reported_csv: str | os.PathLike = "paper/reported.csv"
+    bootstrap_reps: int = DEFAULT_REPS
+    bootstrap_seed: int = DEFAULT_SEED
+
+
+def assemble_report(paths: Paths, plan: Plan, settings: ReportSettings) -> Report:
+    """The report of `plan`'s runs in the tree `paths`."""
+    reported = Reported.from_csv(settings.reported_csv)
+    records = collect_runs(paths, plan)
+    datasets, warnings = dataset_infos(records, load_datasets(paths, plan.tasks), plan.tasks)
     scores = scores_frame(records)
-    aggregates = {p: compute_aggregates(scores, p, bootstrap_reps, bootstrap_seed) for p in PROTOCOLS} if len(scores) else {}
+    aggregates = ({p: compute_aggregates(scores, p, settings.bootstrap_reps, settings.bootstrap_seed) for p in PROTOCOLS}
+                  if len(scores) else {})
     return Report(
-        profile_name=profile_name,
-        profile_config=dict(profile_config or {}),
+        profile_name=settings.profile_name,
+        profile_config=dict(settings.profile_config),
         plan=plan,
         records=records,
         datasets=datasets,
         warnings=warnings,
         scores=scores,
-        tables=score_tables(records, plan, reported, profile_name, datasets),
+        tables=score_tables(records, plan, reported, settings.profile_name, datasets),
         energy=energy_tables(records, plan, reported),
         aggregates=aggregates,
         settings=run_settings(records),
         episodes=episode_counts(records),
-        bootstrap_reps=bootstrap_reps,
-        bootstrap_seed=bootstrap_seed,
+        bootstrap_reps=settings.bootstrap_reps,
+        bootstrap_seed=settings.bootstrap_seed,
     )
 
 

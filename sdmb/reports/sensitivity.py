@@ -24,6 +24,7 @@ import pandas as pd  # noqa: E402
 from matplotlib.figure import Figure as MplFigure  # noqa: E402
 
 from sdmb.io import atomic_path, write_text  # noqa: E402
+from sdmb.layout import Paths  # noqa: E402
 from sdmb.reports.findings import findings, robustness_findings  # noqa: E402
 from sdmb.tasks import split_task_name  # noqa: E402
 from sdmb.reports.collect import Plan, RunRecord, collect_runs  # noqa: E402
@@ -340,18 +341,18 @@ def study_links(records: list[RunRecord]) -> list[str]:
     return links
 
 
-def write_studies(runs_root, plan, out_dir: Path) -> list[str]:
+def write_studies(paths: Paths, plan: Plan) -> list[str]:
     """Every study report a profile's plan calls for, written beside tables.md; returns their names (for its links)."""
-    records = collect_runs(runs_root, Plan.coerce(plan))
+    records = collect_runs(paths, plan)
     builders = {"sensitivity": build_sensitivity, "robustness": build_robustness}
     names = study_links(records)
     for name in names:
-        builders[name](records, out_dir)
+        builders[name](records, paths.results)
     return names
 
 
-def robustness_across(results_dirs: list[Path], out_dir: Path) -> list[Path]:
+def robustness_across(trees: list[Paths], out_dir: Path) -> list[Path]:
     """One robustness report over several profiles' trees (the noise profile and the noise-eval ones):
-    every run found under each `<results>/runs`, side by side by noise kind and level."""
-    records = [r for d in results_dirs for r in collect_runs(Path(d) / "runs", Plan.discover(Path(d) / "runs"))]
+    every run found in each, side by side by noise kind and level."""
+    records = [r for tree in trees for r in collect_runs(tree, Plan.discover(tree))]
     return build_robustness(records, out_dir)
