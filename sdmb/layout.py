@@ -142,6 +142,10 @@ class Paths:
         """Everything `sdmb tables` writes, folders included: what DVC tracks."""
         return [self.tables_md, self.tables_csv, self.runs_csv, self.figures, self.manifest, self.views]
 
+    def datasets_on_disk(self) -> list[str]:
+        """The tasks with a dataset.json in this tree."""
+        return sorted(info.parent.name for info in self.data.glob("*/dataset.json"))
+
     def finished_runs(self) -> list[tuple[str, str, int]]:
         """(task, method, seed) of every run with a metrics.json in this tree, for a report without a plan."""
         found = []

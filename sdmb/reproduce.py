@@ -109,7 +109,7 @@ def _runs(paths: Paths, manifest: dict) -> dict[str, dict]:
 
 
 def _datasets(paths: Paths, manifest: dict) -> dict[str, str | None]:
-    found = {info.parent.name: read_json(info).get("sha256") for info in sorted(paths.data.glob("*/dataset.json"))}
+    found = {task: read_json(paths.dataset_info(task)).get("sha256") for task in paths.datasets_on_disk()}
     recorded = {task: entry.get("sha256") for task, entry in manifest.get("datasets", {}).items()}
     return {**recorded, **found}
 
@@ -117,10 +117,10 @@ def _datasets(paths: Paths, manifest: dict) -> dict[str, str | None]:
 def compare(frozen: Paths, rerun: Paths) -> dict:
     """The comparison record of `rerun` against `frozen` (two trees, each holding tables.csv and runs)."""
     _check_distinct(frozen, rerun)
-    if not (frozen.results / "tables.csv").exists():
-        raise UserError(f"no frozen tables at {frozen.results / 'tables.csv'}: build them first (`snakemake --cores 2 results/tables.md`).")
-    if not (rerun.results / "tables.csv").exists():
-        raise UserError(f"no rerun tables at {rerun.results / 'tables.csv'}: run `sdmb reproduce` first.")
+    if not frozen.tables_csv.exists():
+        raise UserError(f"no frozen tables at {frozen.tables_csv}: build them first (`snakemake --cores 2 results/tables.md`).")
+    if not rerun.tables_csv.exists():
+        raise UserError(f"no rerun tables at {rerun.tables_csv}: run `sdmb reproduce` first.")
     frozen_manifest, rerun_manifest = _recorded(frozen), _recorded(rerun)  # each read once
     frozen_data, rerun_data = _datasets(frozen, frozen_manifest), _datasets(rerun, rerun_manifest)
     datasets = {task: {"frozen": frozen_data.get(task), "rerun": sha, "equal": frozen_data.get(task) == sha}
@@ -138,7 +138,7 @@ def compare(frozen: Paths, rerun: Paths) -> dict:
             "checkpoint_equal": _same(old["checkpoint"], new["checkpoint"]),  # the file
             "weights_equal": _same(old["weights"], new["weights"]),  # its tensors: the policy itself
         }
-    frozen_cells, rerun_cells = _cells(frozen.results / "tables.csv"), _cells(rerun.results / "tables.csv")
+    frozen_cells, rerun_cells = _cells(frozen.tables_csv), _cells(rerun.tables_csv)
     cells = []
     for key, row in rerun_cells.items():
         value, old = _float(row.get("mean")), frozen_cells.get(key)
