@@ -262,7 +262,7 @@ def _data_source(table: ScoreTable) -> str:
 
 
 def _mean_note(table: ScoreTable) -> str:
-    sources = {r.note.split("; paper: ", 1)[1] for r in table.rows if r.is_mean and "; paper: " in r.note}
+    sources = {r.paper_source for r in table.rows if r.is_mean and r.paper_source}
     paper = f" The paper's mean: {'; '.join(sorted(sources))}." if sources else ""
     return f"Mean row: the mean over the tasks each method has results on.{paper}"
 

@@ -44,6 +44,7 @@ class ScoreRow:
     note: str = ""  # why some or all seeds have no result
     is_mean: bool = False
     summaries: dict[str, Summary | None] = field(default_factory=dict)  # protocol -> over seeds
+    paper_source: str = ""  # a mean row's: where the paper's mean comes from (its note says it too, for tables.csv)
 
     def __post_init__(self):
         for protocol in PROTOCOLS:
@@ -321,7 +322,7 @@ def _mean_rows(rows: list[ScoreRow], reported: Reported, table: int | None, task
         label = f"mean over {len(names)} task{'s' if len(names) != 1 else ''} ({', '.join(names)})"
         label += f"; paper: {source}" if source else ""
         out.append(ScoreRow(MEAN_ROW, method, max(r.planned or 0 for r in mine), per_seed, paper, paper_note,
-                            label, is_mean=True, summaries=summaries))
+                            label, is_mean=True, summaries=summaries, paper_source=source))
     return out
 
 
