@@ -142,7 +142,7 @@ def run(argv: list[str] | None = None) -> int:
         frozen = Paths.for_profile(params, params["paths"]["frozen_profile"])
         merged = {name: pipeline.resolve(params, name, None)[1] for name in args.merge}
         written = publish_study(paths, profile.name, frozen, merged)
-        print(f"wrote {len(written)} files to {frozen.results / 'studies' / profile.name}; rebuild the frozen tables "
+        print(f"wrote {len(written)} files to {frozen.study_dir(profile.name)}; rebuild the frozen tables "
               "to link them: snakemake --cores 1 --forcerun tables results/tables.md")
     elif args.command == "timings":
         from sdmb.timings import timings_markdown

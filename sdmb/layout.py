@@ -77,6 +77,14 @@ class Paths:
     def figures(self) -> Path:
         return self.results / "figures"
 
+    @property
+    def studies(self) -> Path:
+        """Study profiles' reports published into this tree (sdmb/reports/published.py)."""
+        return self.results / "studies"
+
+    def study_dir(self, profile: str) -> Path:
+        return self.studies / profile
+
     def behaviour_dir(self, domain: str) -> Path:
         return self.behaviour / domain
 

@@ -350,7 +350,7 @@ def stage_tables(params: dict, profile: Profile, paths: Paths):
 
     full = _report_plan(profile, paths)
     studies = write_studies(paths, full)  # before tables.md links them
-    studies += committed_studies(paths.results)  # study profiles' reports published into this tree (publish-study)
+    studies += committed_studies(paths)  # study profiles' reports published into this tree (publish-study)
     return build_tables(paths, _base_methods_only(full), _report_settings(profile), studies)
 
 

@@ -38,7 +38,7 @@ def test_the_metrics_schema_names_every_key_a_real_metrics_json_has():
 
 # The names of sdmb.layout's tree. A study report's folder has a figures/ of its own
 # (sdmb/reports/sensitivity.py), which is not the tree's, so "figures" is not among them.
-LAYOUT_NAMES = {"runs", "data", "behaviour", "checkpoints", "results", "paper", "stamps", "logs", "plots",
+LAYOUT_NAMES = {"runs", "data", "behaviour", "checkpoints", "results", "paper", "stamps", "logs", "plots", "studies",
                 "metrics.json", "energy.json", "dataset.json", "model.pt", "history.json", "training.json",
                 "tables.md", "tables.csv", "runs.csv", "manifest.json", "summary.json", "availability.json", "appendix.tex"}
 # The modules that read or write a profile's tree through sdmb.layout.Paths, as docs/ARCHITECTURE.md's "Layout" says.

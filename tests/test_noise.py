@@ -259,7 +259,7 @@ def test_a_published_noise_study_merges_the_evaluation_noise_profiles_into_one_r
     for seed in (0, 1):
         _write_run(evaluation.results, "noise-eval0.2", "hopper-medium", "bc", seed, 30.0 + seed, noise=0.2)
     publish_study(noise, "noise", frozen, {"noise-eval0.2": evaluation})
-    dest = frozen.results / "studies" / "noise"
+    dest = frozen.study_dir("noise")
     text = (dest / "robustness.md").read_text()
     assert "## dataset obs" in text and "## evaluation obs" in text and "| 30.5 [" in text
     assert (dest / "figures" / "robustness-evaluation-obs.png").exists()

@@ -203,11 +203,11 @@ def test_a_published_study_is_copied_whole_and_linked_from_the_frozen_tables(tmp
     build_sensitivity(records, study.results)
     (study.results / "figures/other-figure.png").write_bytes(b"not a study's")
     written = publish_study(study, "sensitivity", frozen)
-    dest = frozen.results / "studies/sensitivity"
+    dest = frozen.study_dir("sensitivity")
     assert {p.relative_to(dest).as_posix() for p in written if p.is_file()} >= {
         "sensitivity.md", "sensitivity.csv", "source.json", "figures/sensitivity-scatter.png"}
     assert not (dest / "figures/other-figure.png").exists()
-    assert committed_studies(frozen.results) == ["studies/sensitivity/sensitivity"]
+    assert committed_studies(frozen) == ["studies/sensitivity/sensitivity"]
     (dest / "stale.txt").write_text("from an earlier copy")
     publish_study(study, "sensitivity", frozen)
     assert not (dest / "stale.txt").exists()  # replaced whole

@@ -21,10 +21,10 @@ from sdmb.reports.sensitivity import robustness_across
 REPORTS = ("sensitivity", "robustness")  # what sdmb/reports/sensitivity.py writes beside a profile's tables.md
 
 
-def committed_studies(results: Path) -> list[str]:
-    """`studies/<profile>/<report>` for every published report under `results` (the link targets, without .md)."""
-    root = Path(results) / "studies"
-    return sorted(f"studies/{md.parent.name}/{md.stem}" for name in REPORTS for md in root.glob(f"*/{name}.md"))
+def committed_studies(tree: Paths) -> list[str]:
+    """`studies/<profile>/<report>` for every report published into `tree` (tables.md's link targets, without .md)."""
+    return sorted(md.relative_to(tree.results).with_suffix("").as_posix()
+                  for name in REPORTS for md in tree.studies.glob(f"*/{name}.md"))
 
 
 def _commit() -> str | None:
@@ -51,7 +51,7 @@ def publish_study(study: Paths, profile: str, frozen: Paths, merged: dict[str, P
     if not reports:
         raise UserError(f"{study.results} has no study report ({', '.join(f'{n}.md' for n in REPORTS)}); "
                         f"run the profile first: snakemake --cores 2 --config profile={profile}")
-    dest = frozen.results / "studies" / profile
+    dest = frozen.study_dir(profile)
     with atomic_path(dest) as tmp:
         (tmp / "figures").mkdir(parents=True)
         for name in reports:
