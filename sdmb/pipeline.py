@@ -7,6 +7,7 @@ previous one wrote, so any stage can be rerun, cached, pushed and pulled on its 
 from __future__ import annotations
 
 import time
+from dataclasses import replace
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -20,6 +21,7 @@ from sdmb.resources import evaluate_resources, train_resources
 from sdmb.schema import Energy
 from sdmb.tasks import get_task
 from sdmb.validation import validate
+from sdmb.variants import parse as parse_variant
 
 if TYPE_CHECKING:  # the reports import matplotlib: only the report stages load them
     from sdmb.reports import Plan, ReportSettings
@@ -329,11 +331,7 @@ def _report_plan(profile: Profile, paths: Paths) -> Plan:
 
 def _base_methods_only(full: Plan) -> Plan:
     """The plan the main tables and the appendix report: variants (sdmb@beta=0.1) have their own study report."""
-    from dataclasses import replace
-
-    from sdmb.variants import parse
-
-    keep = lambda runs: [r for r in runs if not parse(r.method).is_variant]  # noqa: E731
+    keep = lambda runs: [r for r in runs if not parse_variant(r.method).is_variant]  # noqa: E731
     return replace(full, runs=keep(full.runs), energy_runs=set(keep(full.energy_runs)))
 
 
