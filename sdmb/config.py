@@ -174,8 +174,9 @@ def training_settings(params: dict, profile: Profile, method: str) -> dict:
     """What a method's checkpoint depends on: its run settings less the final evaluation's, plus the
     evaluation settings that training's own evaluation points use.
 
-    Snakemake's train stamp holds these (sdmb/freshness.py) and a checkpoint records their digest
-    (sdmb/identity.py), so a checkpoint made under other settings is retrained, not evaluated.
+    The train stamp holds the params.yaml keys they come from (sdmb/jobs.py `training_keys`) and a
+    checkpoint records their digest (sdmb/identity.py), so a checkpoint made under other settings is
+    retrained, not evaluated.
     """
     settings = run_settings(params, profile, method)
     training = {k: v for k, v in settings.items() if k != "evaluation"}
