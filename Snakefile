@@ -4,18 +4,18 @@
 #   snakemake --cores 2 --config profile=smoke       # any other profile: its tables + appendix under out/<profile>/
 #   snakemake --cores 2 --config profile=quick root=reproductions/quick   # a profile into a tree of your choice
 #   snakemake --workflow-profile profiles/slurm --config profile=paper      # on a SLURM cluster (docs/CLUSTER.md)
-# Paths come from sdmb/layout.py; sdmb/freshness.py keeps Snakemake's view true to content (see its docstring).
+# Paths come from sdmb/core/layout.py; sdmb/pipeline/freshness.py keeps Snakemake's view true to content (see its docstring).
 import re
 
 import sys
 
-from sdmb.errors import UserError
-from sdmb.freshness import record, settle
-from sdmb.io import read_json
-from sdmb.jobs import Graph
-from sdmb.pipeline import plan, resolve
-from sdmb.resources import ProfileResources
-from sdmb.tasks import get_task
+from sdmb.core.errors import UserError
+from sdmb.core.io import read_json
+from sdmb.data.tasks import get_task
+from sdmb.pipeline.freshness import record, settle
+from sdmb.pipeline.jobs import Graph
+from sdmb.pipeline.resources import ProfileResources
+from sdmb.pipeline.stages import plan, resolve
 
 
 configfile: "params.yaml"
@@ -25,7 +25,7 @@ ROOT = config.pop("root", None)  # a command-line choice, not a setting of param
 try:
     PROFILE, PATHS = resolve(config, config.get("profile"), ROOT)  # refuses another profile's tree
     PLAN = plan(PROFILE, PATHS)
-    GRAPH = Graph(config, PROFILE, PATHS, PLAN)  # every job's inputs, outputs and settings (sdmb/jobs.py)
+    GRAPH = Graph(config, PROFILE, PATHS, PLAN)  # every job's inputs, outputs and settings (sdmb/pipeline/jobs.py)
 except UserError as error:  # one sentence, as from the sdmb command, not a traceback
     print(f"sdmb: error: {error}", file=sys.stderr)
     sys.exit(2)
@@ -166,7 +166,7 @@ rule dataset:
         "{SDMB} dataset {wildcards.task} 2> {log}"
 
 
-rule noisy_dataset:  # a clean dataset with Gaussian noise, derived deterministically (sdmb/noise.py)
+rule noisy_dataset:  # a clean dataset with Gaussian noise, derived deterministically (sdmb/data/noise.py)
     input:
         _inputs("noisy_dataset"),
     output:

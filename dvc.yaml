@@ -5,7 +5,7 @@ stages:
   behaviour-hopper:
     cmd: sdmb --profile quick behaviour hopper
     deps:
-    - sdmb/behaviour.py
+    - sdmb/data/behaviour.py
     params:
     - generation.defaults
     - profiles.quick.generation.domains.hopper
@@ -15,8 +15,8 @@ stages:
     cmd: sdmb --profile quick dataset hopper-medium
     deps:
     - data/behaviour/hopper
-    - sdmb/datasets.py
-    - sdmb/behaviour.py
+    - sdmb/data/datasets.py
+    - sdmb/data/behaviour.py
     params:
     - profiles.quick.dataset_sources
     - generation.defaults
@@ -27,8 +27,8 @@ stages:
     cmd: sdmb --profile quick dataset hopper-medium-replay
     deps:
     - data/behaviour/hopper
-    - sdmb/datasets.py
-    - sdmb/behaviour.py
+    - sdmb/data/datasets.py
+    - sdmb/data/behaviour.py
     params:
     - profiles.quick.dataset_sources
     - generation.defaults
@@ -39,11 +39,11 @@ stages:
     cmd: sdmb --profile quick train hopper-medium bc 0
     deps:
     - data/hopper-medium
-    - sdmb/training.py
-    - sdmb/trajectories.py
-    - sdmb/evaluation.py
-    - sdmb/methods.py
-    - sdmb/datasets.py
+    - sdmb/running/training.py
+    - sdmb/running/trajectories.py
+    - sdmb/running/evaluation.py
+    - sdmb/models/methods.py
+    - sdmb/data/datasets.py
     - baselines/bc.py
     params:
     - device
@@ -67,11 +67,11 @@ stages:
     cmd: sdmb --profile quick train hopper-medium bc 1
     deps:
     - data/hopper-medium
-    - sdmb/training.py
-    - sdmb/trajectories.py
-    - sdmb/evaluation.py
-    - sdmb/methods.py
-    - sdmb/datasets.py
+    - sdmb/running/training.py
+    - sdmb/running/trajectories.py
+    - sdmb/running/evaluation.py
+    - sdmb/models/methods.py
+    - sdmb/data/datasets.py
     - baselines/bc.py
     params:
     - device
@@ -95,11 +95,11 @@ stages:
     cmd: sdmb --profile quick train hopper-medium bc 2
     deps:
     - data/hopper-medium
-    - sdmb/training.py
-    - sdmb/trajectories.py
-    - sdmb/evaluation.py
-    - sdmb/methods.py
-    - sdmb/datasets.py
+    - sdmb/running/training.py
+    - sdmb/running/trajectories.py
+    - sdmb/running/evaluation.py
+    - sdmb/models/methods.py
+    - sdmb/data/datasets.py
     - baselines/bc.py
     params:
     - device
@@ -123,11 +123,11 @@ stages:
     cmd: sdmb --profile quick train hopper-medium dt 0
     deps:
     - data/hopper-medium
-    - sdmb/training.py
-    - sdmb/trajectories.py
-    - sdmb/evaluation.py
-    - sdmb/methods.py
-    - sdmb/datasets.py
+    - sdmb/running/training.py
+    - sdmb/running/trajectories.py
+    - sdmb/running/evaluation.py
+    - sdmb/models/methods.py
+    - sdmb/data/datasets.py
     - baselines/dt.py
     params:
     - device
@@ -153,7 +153,7 @@ stages:
     deps:
     - checkpoints/hopper-medium/dt/seed0/model.pt
     - results/runs/hopper-medium/dt/seed0/metrics.json
-    - sdmb/energy.py
+    - sdmb/running/energy.py
     params:
     - device
     - energy
@@ -164,11 +164,11 @@ stages:
     cmd: sdmb --profile quick train hopper-medium dt 1
     deps:
     - data/hopper-medium
-    - sdmb/training.py
-    - sdmb/trajectories.py
-    - sdmb/evaluation.py
-    - sdmb/methods.py
-    - sdmb/datasets.py
+    - sdmb/running/training.py
+    - sdmb/running/trajectories.py
+    - sdmb/running/evaluation.py
+    - sdmb/models/methods.py
+    - sdmb/data/datasets.py
     - baselines/dt.py
     params:
     - device
@@ -194,7 +194,7 @@ stages:
     deps:
     - checkpoints/hopper-medium/dt/seed1/model.pt
     - results/runs/hopper-medium/dt/seed1/metrics.json
-    - sdmb/energy.py
+    - sdmb/running/energy.py
     params:
     - device
     - energy
@@ -205,11 +205,11 @@ stages:
     cmd: sdmb --profile quick train hopper-medium dt 2
     deps:
     - data/hopper-medium
-    - sdmb/training.py
-    - sdmb/trajectories.py
-    - sdmb/evaluation.py
-    - sdmb/methods.py
-    - sdmb/datasets.py
+    - sdmb/running/training.py
+    - sdmb/running/trajectories.py
+    - sdmb/running/evaluation.py
+    - sdmb/models/methods.py
+    - sdmb/data/datasets.py
     - baselines/dt.py
     params:
     - device
@@ -235,7 +235,7 @@ stages:
     deps:
     - checkpoints/hopper-medium/dt/seed2/model.pt
     - results/runs/hopper-medium/dt/seed2/metrics.json
-    - sdmb/energy.py
+    - sdmb/running/energy.py
     params:
     - device
     - energy
@@ -246,13 +246,13 @@ stages:
     cmd: sdmb --profile quick train hopper-medium pssa 0
     deps:
     - data/hopper-medium
-    - sdmb/training.py
-    - sdmb/trajectories.py
-    - sdmb/evaluation.py
-    - sdmb/methods.py
-    - sdmb/datasets.py
+    - sdmb/running/training.py
+    - sdmb/running/trajectories.py
+    - sdmb/running/evaluation.py
+    - sdmb/models/methods.py
+    - sdmb/data/datasets.py
     - baselines/pssa.py
-    - sdmb/spiking.py
+    - sdmb/models/spiking.py
     params:
     - device
     - methods.pssa
@@ -277,7 +277,7 @@ stages:
     deps:
     - checkpoints/hopper-medium/pssa/seed0/model.pt
     - results/runs/hopper-medium/pssa/seed0/metrics.json
-    - sdmb/energy.py
+    - sdmb/running/energy.py
     params:
     - device
     - energy
@@ -288,13 +288,13 @@ stages:
     cmd: sdmb --profile quick train hopper-medium pssa 1
     deps:
     - data/hopper-medium
-    - sdmb/training.py
-    - sdmb/trajectories.py
-    - sdmb/evaluation.py
-    - sdmb/methods.py
-    - sdmb/datasets.py
+    - sdmb/running/training.py
+    - sdmb/running/trajectories.py
+    - sdmb/running/evaluation.py
+    - sdmb/models/methods.py
+    - sdmb/data/datasets.py
     - baselines/pssa.py
-    - sdmb/spiking.py
+    - sdmb/models/spiking.py
     params:
     - device
     - methods.pssa
@@ -319,7 +319,7 @@ stages:
     deps:
     - checkpoints/hopper-medium/pssa/seed1/model.pt
     - results/runs/hopper-medium/pssa/seed1/metrics.json
-    - sdmb/energy.py
+    - sdmb/running/energy.py
     params:
     - device
     - energy
@@ -330,13 +330,13 @@ stages:
     cmd: sdmb --profile quick train hopper-medium pssa 2
     deps:
     - data/hopper-medium
-    - sdmb/training.py
-    - sdmb/trajectories.py
-    - sdmb/evaluation.py
-    - sdmb/methods.py
-    - sdmb/datasets.py
+    - sdmb/running/training.py
+    - sdmb/running/trajectories.py
+    - sdmb/running/evaluation.py
+    - sdmb/models/methods.py
+    - sdmb/data/datasets.py
     - baselines/pssa.py
-    - sdmb/spiking.py
+    - sdmb/models/spiking.py
     params:
     - device
     - methods.pssa
@@ -361,7 +361,7 @@ stages:
     deps:
     - checkpoints/hopper-medium/pssa/seed2/model.pt
     - results/runs/hopper-medium/pssa/seed2/metrics.json
-    - sdmb/energy.py
+    - sdmb/running/energy.py
     params:
     - device
     - energy
@@ -372,15 +372,15 @@ stages:
     cmd: sdmb --profile quick train hopper-medium sdmb 0
     deps:
     - data/hopper-medium
-    - sdmb/training.py
-    - sdmb/trajectories.py
-    - sdmb/evaluation.py
-    - sdmb/methods.py
-    - sdmb/datasets.py
+    - sdmb/running/training.py
+    - sdmb/running/trajectories.py
+    - sdmb/running/evaluation.py
+    - sdmb/models/methods.py
+    - sdmb/data/datasets.py
     - baselines/pssa.py
-    - sdmb/spiking.py
-    - sdmb/bottleneck.py
-    - sdmb/information.py
+    - sdmb/models/spiking.py
+    - sdmb/method/bottleneck.py
+    - sdmb/method/information.py
     params:
     - device
     - methods.sdmb
@@ -405,7 +405,7 @@ stages:
     deps:
     - checkpoints/hopper-medium/sdmb/seed0/model.pt
     - results/runs/hopper-medium/sdmb/seed0/metrics.json
-    - sdmb/energy.py
+    - sdmb/running/energy.py
     params:
     - device
     - energy
@@ -416,15 +416,15 @@ stages:
     cmd: sdmb --profile quick train hopper-medium sdmb 1
     deps:
     - data/hopper-medium
-    - sdmb/training.py
-    - sdmb/trajectories.py
-    - sdmb/evaluation.py
-    - sdmb/methods.py
-    - sdmb/datasets.py
+    - sdmb/running/training.py
+    - sdmb/running/trajectories.py
+    - sdmb/running/evaluation.py
+    - sdmb/models/methods.py
+    - sdmb/data/datasets.py
     - baselines/pssa.py
-    - sdmb/spiking.py
-    - sdmb/bottleneck.py
-    - sdmb/information.py
+    - sdmb/models/spiking.py
+    - sdmb/method/bottleneck.py
+    - sdmb/method/information.py
     params:
     - device
     - methods.sdmb
@@ -449,7 +449,7 @@ stages:
     deps:
     - checkpoints/hopper-medium/sdmb/seed1/model.pt
     - results/runs/hopper-medium/sdmb/seed1/metrics.json
-    - sdmb/energy.py
+    - sdmb/running/energy.py
     params:
     - device
     - energy
@@ -460,15 +460,15 @@ stages:
     cmd: sdmb --profile quick train hopper-medium sdmb 2
     deps:
     - data/hopper-medium
-    - sdmb/training.py
-    - sdmb/trajectories.py
-    - sdmb/evaluation.py
-    - sdmb/methods.py
-    - sdmb/datasets.py
+    - sdmb/running/training.py
+    - sdmb/running/trajectories.py
+    - sdmb/running/evaluation.py
+    - sdmb/models/methods.py
+    - sdmb/data/datasets.py
     - baselines/pssa.py
-    - sdmb/spiking.py
-    - sdmb/bottleneck.py
-    - sdmb/information.py
+    - sdmb/models/spiking.py
+    - sdmb/method/bottleneck.py
+    - sdmb/method/information.py
     params:
     - device
     - methods.sdmb
@@ -493,7 +493,7 @@ stages:
     deps:
     - checkpoints/hopper-medium/sdmb/seed2/model.pt
     - results/runs/hopper-medium/sdmb/seed2/metrics.json
-    - sdmb/energy.py
+    - sdmb/running/energy.py
     params:
     - device
     - energy
@@ -504,15 +504,15 @@ stages:
     cmd: sdmb --profile quick train hopper-medium sdmb-noentropy 0
     deps:
     - data/hopper-medium
-    - sdmb/training.py
-    - sdmb/trajectories.py
-    - sdmb/evaluation.py
-    - sdmb/methods.py
-    - sdmb/datasets.py
+    - sdmb/running/training.py
+    - sdmb/running/trajectories.py
+    - sdmb/running/evaluation.py
+    - sdmb/models/methods.py
+    - sdmb/data/datasets.py
     - baselines/pssa.py
-    - sdmb/spiking.py
-    - sdmb/bottleneck.py
-    - sdmb/information.py
+    - sdmb/models/spiking.py
+    - sdmb/method/bottleneck.py
+    - sdmb/method/information.py
     params:
     - device
     - methods.sdmb-noentropy
@@ -537,7 +537,7 @@ stages:
     deps:
     - checkpoints/hopper-medium/sdmb-noentropy/seed0/model.pt
     - results/runs/hopper-medium/sdmb-noentropy/seed0/metrics.json
-    - sdmb/energy.py
+    - sdmb/running/energy.py
     params:
     - device
     - energy
@@ -548,15 +548,15 @@ stages:
     cmd: sdmb --profile quick train hopper-medium sdmb-noentropy 1
     deps:
     - data/hopper-medium
-    - sdmb/training.py
-    - sdmb/trajectories.py
-    - sdmb/evaluation.py
-    - sdmb/methods.py
-    - sdmb/datasets.py
+    - sdmb/running/training.py
+    - sdmb/running/trajectories.py
+    - sdmb/running/evaluation.py
+    - sdmb/models/methods.py
+    - sdmb/data/datasets.py
     - baselines/pssa.py
-    - sdmb/spiking.py
-    - sdmb/bottleneck.py
-    - sdmb/information.py
+    - sdmb/models/spiking.py
+    - sdmb/method/bottleneck.py
+    - sdmb/method/information.py
     params:
     - device
     - methods.sdmb-noentropy
@@ -581,7 +581,7 @@ stages:
     deps:
     - checkpoints/hopper-medium/sdmb-noentropy/seed1/model.pt
     - results/runs/hopper-medium/sdmb-noentropy/seed1/metrics.json
-    - sdmb/energy.py
+    - sdmb/running/energy.py
     params:
     - device
     - energy
@@ -592,15 +592,15 @@ stages:
     cmd: sdmb --profile quick train hopper-medium sdmb-noentropy 2
     deps:
     - data/hopper-medium
-    - sdmb/training.py
-    - sdmb/trajectories.py
-    - sdmb/evaluation.py
-    - sdmb/methods.py
-    - sdmb/datasets.py
+    - sdmb/running/training.py
+    - sdmb/running/trajectories.py
+    - sdmb/running/evaluation.py
+    - sdmb/models/methods.py
+    - sdmb/data/datasets.py
     - baselines/pssa.py
-    - sdmb/spiking.py
-    - sdmb/bottleneck.py
-    - sdmb/information.py
+    - sdmb/models/spiking.py
+    - sdmb/method/bottleneck.py
+    - sdmb/method/information.py
     params:
     - device
     - methods.sdmb-noentropy
@@ -625,7 +625,7 @@ stages:
     deps:
     - checkpoints/hopper-medium/sdmb-noentropy/seed2/model.pt
     - results/runs/hopper-medium/sdmb-noentropy/seed2/metrics.json
-    - sdmb/energy.py
+    - sdmb/running/energy.py
     params:
     - device
     - energy
@@ -636,11 +636,11 @@ stages:
     cmd: sdmb --profile quick train hopper-medium-replay bc 0
     deps:
     - data/hopper-medium-replay
-    - sdmb/training.py
-    - sdmb/trajectories.py
-    - sdmb/evaluation.py
-    - sdmb/methods.py
-    - sdmb/datasets.py
+    - sdmb/running/training.py
+    - sdmb/running/trajectories.py
+    - sdmb/running/evaluation.py
+    - sdmb/models/methods.py
+    - sdmb/data/datasets.py
     - baselines/bc.py
     params:
     - device
@@ -664,11 +664,11 @@ stages:
     cmd: sdmb --profile quick train hopper-medium-replay bc 1
     deps:
     - data/hopper-medium-replay
-    - sdmb/training.py
-    - sdmb/trajectories.py
-    - sdmb/evaluation.py
-    - sdmb/methods.py
-    - sdmb/datasets.py
+    - sdmb/running/training.py
+    - sdmb/running/trajectories.py
+    - sdmb/running/evaluation.py
+    - sdmb/models/methods.py
+    - sdmb/data/datasets.py
     - baselines/bc.py
     params:
     - device
@@ -692,11 +692,11 @@ stages:
     cmd: sdmb --profile quick train hopper-medium-replay bc 2
     deps:
     - data/hopper-medium-replay
-    - sdmb/training.py
-    - sdmb/trajectories.py
-    - sdmb/evaluation.py
-    - sdmb/methods.py
-    - sdmb/datasets.py
+    - sdmb/running/training.py
+    - sdmb/running/trajectories.py
+    - sdmb/running/evaluation.py
+    - sdmb/models/methods.py
+    - sdmb/data/datasets.py
     - baselines/bc.py
     params:
     - device
@@ -720,11 +720,11 @@ stages:
     cmd: sdmb --profile quick train hopper-medium-replay dt 0
     deps:
     - data/hopper-medium-replay
-    - sdmb/training.py
-    - sdmb/trajectories.py
-    - sdmb/evaluation.py
-    - sdmb/methods.py
-    - sdmb/datasets.py
+    - sdmb/running/training.py
+    - sdmb/running/trajectories.py
+    - sdmb/running/evaluation.py
+    - sdmb/models/methods.py
+    - sdmb/data/datasets.py
     - baselines/dt.py
     params:
     - device
@@ -750,7 +750,7 @@ stages:
     deps:
     - checkpoints/hopper-medium-replay/dt/seed0/model.pt
     - results/runs/hopper-medium-replay/dt/seed0/metrics.json
-    - sdmb/energy.py
+    - sdmb/running/energy.py
     params:
     - device
     - energy
@@ -761,11 +761,11 @@ stages:
     cmd: sdmb --profile quick train hopper-medium-replay dt 1
     deps:
     - data/hopper-medium-replay
-    - sdmb/training.py
-    - sdmb/trajectories.py
-    - sdmb/evaluation.py
-    - sdmb/methods.py
-    - sdmb/datasets.py
+    - sdmb/running/training.py
+    - sdmb/running/trajectories.py
+    - sdmb/running/evaluation.py
+    - sdmb/models/methods.py
+    - sdmb/data/datasets.py
     - baselines/dt.py
     params:
     - device
@@ -791,7 +791,7 @@ stages:
     deps:
     - checkpoints/hopper-medium-replay/dt/seed1/model.pt
     - results/runs/hopper-medium-replay/dt/seed1/metrics.json
-    - sdmb/energy.py
+    - sdmb/running/energy.py
     params:
     - device
     - energy
@@ -802,11 +802,11 @@ stages:
     cmd: sdmb --profile quick train hopper-medium-replay dt 2
     deps:
     - data/hopper-medium-replay
-    - sdmb/training.py
-    - sdmb/trajectories.py
-    - sdmb/evaluation.py
-    - sdmb/methods.py
-    - sdmb/datasets.py
+    - sdmb/running/training.py
+    - sdmb/running/trajectories.py
+    - sdmb/running/evaluation.py
+    - sdmb/models/methods.py
+    - sdmb/data/datasets.py
     - baselines/dt.py
     params:
     - device
@@ -832,7 +832,7 @@ stages:
     deps:
     - checkpoints/hopper-medium-replay/dt/seed2/model.pt
     - results/runs/hopper-medium-replay/dt/seed2/metrics.json
-    - sdmb/energy.py
+    - sdmb/running/energy.py
     params:
     - device
     - energy
@@ -843,13 +843,13 @@ stages:
     cmd: sdmb --profile quick train hopper-medium-replay pssa 0
     deps:
     - data/hopper-medium-replay
-    - sdmb/training.py
-    - sdmb/trajectories.py
-    - sdmb/evaluation.py
-    - sdmb/methods.py
-    - sdmb/datasets.py
+    - sdmb/running/training.py
+    - sdmb/running/trajectories.py
+    - sdmb/running/evaluation.py
+    - sdmb/models/methods.py
+    - sdmb/data/datasets.py
     - baselines/pssa.py
-    - sdmb/spiking.py
+    - sdmb/models/spiking.py
     params:
     - device
     - methods.pssa
@@ -874,7 +874,7 @@ stages:
     deps:
     - checkpoints/hopper-medium-replay/pssa/seed0/model.pt
     - results/runs/hopper-medium-replay/pssa/seed0/metrics.json
-    - sdmb/energy.py
+    - sdmb/running/energy.py
     params:
     - device
     - energy
@@ -885,13 +885,13 @@ stages:
     cmd: sdmb --profile quick train hopper-medium-replay pssa 1
     deps:
     - data/hopper-medium-replay
-    - sdmb/training.py
-    - sdmb/trajectories.py
-    - sdmb/evaluation.py
-    - sdmb/methods.py
-    - sdmb/datasets.py
+    - sdmb/running/training.py
+    - sdmb/running/trajectories.py
+    - sdmb/running/evaluation.py
+    - sdmb/models/methods.py
+    - sdmb/data/datasets.py
     - baselines/pssa.py
-    - sdmb/spiking.py
+    - sdmb/models/spiking.py
     params:
     - device
     - methods.pssa
@@ -916,7 +916,7 @@ stages:
     deps:
     - checkpoints/hopper-medium-replay/pssa/seed1/model.pt
     - results/runs/hopper-medium-replay/pssa/seed1/metrics.json
-    - sdmb/energy.py
+    - sdmb/running/energy.py
     params:
     - device
     - energy
@@ -927,13 +927,13 @@ stages:
     cmd: sdmb --profile quick train hopper-medium-replay pssa 2
     deps:
     - data/hopper-medium-replay
-    - sdmb/training.py
-    - sdmb/trajectories.py
-    - sdmb/evaluation.py
-    - sdmb/methods.py
-    - sdmb/datasets.py
+    - sdmb/running/training.py
+    - sdmb/running/trajectories.py
+    - sdmb/running/evaluation.py
+    - sdmb/models/methods.py
+    - sdmb/data/datasets.py
     - baselines/pssa.py
-    - sdmb/spiking.py
+    - sdmb/models/spiking.py
     params:
     - device
     - methods.pssa
@@ -958,7 +958,7 @@ stages:
     deps:
     - checkpoints/hopper-medium-replay/pssa/seed2/model.pt
     - results/runs/hopper-medium-replay/pssa/seed2/metrics.json
-    - sdmb/energy.py
+    - sdmb/running/energy.py
     params:
     - device
     - energy
@@ -969,15 +969,15 @@ stages:
     cmd: sdmb --profile quick train hopper-medium-replay sdmb 0
     deps:
     - data/hopper-medium-replay
-    - sdmb/training.py
-    - sdmb/trajectories.py
-    - sdmb/evaluation.py
-    - sdmb/methods.py
-    - sdmb/datasets.py
+    - sdmb/running/training.py
+    - sdmb/running/trajectories.py
+    - sdmb/running/evaluation.py
+    - sdmb/models/methods.py
+    - sdmb/data/datasets.py
     - baselines/pssa.py
-    - sdmb/spiking.py
-    - sdmb/bottleneck.py
-    - sdmb/information.py
+    - sdmb/models/spiking.py
+    - sdmb/method/bottleneck.py
+    - sdmb/method/information.py
     params:
     - device
     - methods.sdmb
@@ -1002,7 +1002,7 @@ stages:
     deps:
     - checkpoints/hopper-medium-replay/sdmb/seed0/model.pt
     - results/runs/hopper-medium-replay/sdmb/seed0/metrics.json
-    - sdmb/energy.py
+    - sdmb/running/energy.py
     params:
     - device
     - energy
@@ -1013,15 +1013,15 @@ stages:
     cmd: sdmb --profile quick train hopper-medium-replay sdmb 1
     deps:
     - data/hopper-medium-replay
-    - sdmb/training.py
-    - sdmb/trajectories.py
-    - sdmb/evaluation.py
-    - sdmb/methods.py
-    - sdmb/datasets.py
+    - sdmb/running/training.py
+    - sdmb/running/trajectories.py
+    - sdmb/running/evaluation.py
+    - sdmb/models/methods.py
+    - sdmb/data/datasets.py
     - baselines/pssa.py
-    - sdmb/spiking.py
-    - sdmb/bottleneck.py
-    - sdmb/information.py
+    - sdmb/models/spiking.py
+    - sdmb/method/bottleneck.py
+    - sdmb/method/information.py
     params:
     - device
     - methods.sdmb
@@ -1046,7 +1046,7 @@ stages:
     deps:
     - checkpoints/hopper-medium-replay/sdmb/seed1/model.pt
     - results/runs/hopper-medium-replay/sdmb/seed1/metrics.json
-    - sdmb/energy.py
+    - sdmb/running/energy.py
     params:
     - device
     - energy
@@ -1057,15 +1057,15 @@ stages:
     cmd: sdmb --profile quick train hopper-medium-replay sdmb 2
     deps:
     - data/hopper-medium-replay
-    - sdmb/training.py
-    - sdmb/trajectories.py
-    - sdmb/evaluation.py
-    - sdmb/methods.py
-    - sdmb/datasets.py
+    - sdmb/running/training.py
+    - sdmb/running/trajectories.py
+    - sdmb/running/evaluation.py
+    - sdmb/models/methods.py
+    - sdmb/data/datasets.py
     - baselines/pssa.py
-    - sdmb/spiking.py
-    - sdmb/bottleneck.py
-    - sdmb/information.py
+    - sdmb/models/spiking.py
+    - sdmb/method/bottleneck.py
+    - sdmb/method/information.py
     params:
     - device
     - methods.sdmb
@@ -1090,7 +1090,7 @@ stages:
     deps:
     - checkpoints/hopper-medium-replay/sdmb/seed2/model.pt
     - results/runs/hopper-medium-replay/sdmb/seed2/metrics.json
-    - sdmb/energy.py
+    - sdmb/running/energy.py
     params:
     - device
     - energy
@@ -1101,15 +1101,15 @@ stages:
     cmd: sdmb --profile quick train hopper-medium-replay sdmb-noentropy 0
     deps:
     - data/hopper-medium-replay
-    - sdmb/training.py
-    - sdmb/trajectories.py
-    - sdmb/evaluation.py
-    - sdmb/methods.py
-    - sdmb/datasets.py
+    - sdmb/running/training.py
+    - sdmb/running/trajectories.py
+    - sdmb/running/evaluation.py
+    - sdmb/models/methods.py
+    - sdmb/data/datasets.py
     - baselines/pssa.py
-    - sdmb/spiking.py
-    - sdmb/bottleneck.py
-    - sdmb/information.py
+    - sdmb/models/spiking.py
+    - sdmb/method/bottleneck.py
+    - sdmb/method/information.py
     params:
     - device
     - methods.sdmb-noentropy
@@ -1134,7 +1134,7 @@ stages:
     deps:
     - checkpoints/hopper-medium-replay/sdmb-noentropy/seed0/model.pt
     - results/runs/hopper-medium-replay/sdmb-noentropy/seed0/metrics.json
-    - sdmb/energy.py
+    - sdmb/running/energy.py
     params:
     - device
     - energy
@@ -1145,15 +1145,15 @@ stages:
     cmd: sdmb --profile quick train hopper-medium-replay sdmb-noentropy 1
     deps:
     - data/hopper-medium-replay
-    - sdmb/training.py
-    - sdmb/trajectories.py
-    - sdmb/evaluation.py
-    - sdmb/methods.py
-    - sdmb/datasets.py
+    - sdmb/running/training.py
+    - sdmb/running/trajectories.py
+    - sdmb/running/evaluation.py
+    - sdmb/models/methods.py
+    - sdmb/data/datasets.py
     - baselines/pssa.py
-    - sdmb/spiking.py
-    - sdmb/bottleneck.py
-    - sdmb/information.py
+    - sdmb/models/spiking.py
+    - sdmb/method/bottleneck.py
+    - sdmb/method/information.py
     params:
     - device
     - methods.sdmb-noentropy
@@ -1178,7 +1178,7 @@ stages:
     deps:
     - checkpoints/hopper-medium-replay/sdmb-noentropy/seed1/model.pt
     - results/runs/hopper-medium-replay/sdmb-noentropy/seed1/metrics.json
-    - sdmb/energy.py
+    - sdmb/running/energy.py
     params:
     - device
     - energy
@@ -1189,15 +1189,15 @@ stages:
     cmd: sdmb --profile quick train hopper-medium-replay sdmb-noentropy 2
     deps:
     - data/hopper-medium-replay
-    - sdmb/training.py
-    - sdmb/trajectories.py
-    - sdmb/evaluation.py
-    - sdmb/methods.py
-    - sdmb/datasets.py
+    - sdmb/running/training.py
+    - sdmb/running/trajectories.py
+    - sdmb/running/evaluation.py
+    - sdmb/models/methods.py
+    - sdmb/data/datasets.py
     - baselines/pssa.py
-    - sdmb/spiking.py
-    - sdmb/bottleneck.py
-    - sdmb/information.py
+    - sdmb/models/spiking.py
+    - sdmb/method/bottleneck.py
+    - sdmb/method/information.py
     params:
     - device
     - methods.sdmb-noentropy
@@ -1222,7 +1222,7 @@ stages:
     deps:
     - checkpoints/hopper-medium-replay/sdmb-noentropy/seed2/model.pt
     - results/runs/hopper-medium-replay/sdmb-noentropy/seed2/metrics.json
-    - sdmb/energy.py
+    - sdmb/running/energy.py
     params:
     - device
     - energy

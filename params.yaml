@@ -6,7 +6,7 @@
 profile: quick          # the default; `snakemake --config profile=smoke ...` or `sdmb --profile smoke ...`
 device: auto            # cuda when present, else cpu
 
-paths:            # sdmb/layout.py decides the tree; profiles never share one
+paths:            # sdmb/core/layout.py decides the tree; profiles never share one
   frozen_profile: quick   # its committed outputs live at the repository root: data/, checkpoints/, results/, paper/
   profiles_root: out      # every other profile writes the same tree under out/<profile>/
 
@@ -16,9 +16,9 @@ energy:           # paper eq. 14; docs/ENERGY.md
   episodes: 2     # evaluation rollouts whose context windows (and firing rates) the counts are measured on
   max_steps: 200  # policy calls sampled from those rollouts
 
-# Behaviour policies for locally generated datasets (D4RL protocol; sdmb/behaviour.py).
+# Behaviour policies for locally generated datasets (D4RL protocol; sdmb/data/behaviour.py).
 # The defaults follow D4RL (SAC, 1M steps, 1M-step datasets); GenerationConfig documents each knob.
-# Medium is calibrated to D4RL's medium dataset (its mean return, sdmb/tasks.py D4RL_DATASETS): the first
+# Medium is calibrated to D4RL's medium dataset (its mean return, sdmb/data/tasks.py D4RL_DATASETS): the first
 # checkpoint whose stochastic return, measured on calibration_episodes fresh episodes, reaches it (or the best
 # measured one below, if closer). CPU profiles use PPO instead: ~1.3k Hopper steps/s against SAC's ~75
 # here (measured).
@@ -107,7 +107,7 @@ profiles:
     tasks: [hopper-medium]
     seeds: [0, 1, 2]
     methods: [pssa, sdmb]
-    sweeps:       # each value expands into a variant `sdmb@key=value` (sdmb/variants.py); the default's value is `sdmb`
+    sweeps:       # each value expands into a variant `sdmb@key=value` (sdmb/models/variants.py); the default's value is `sdmb`
       sdmb:
         beta: [0, 0.001, 0.01, 0.1, 1]
         lam: [0, 0.001, 0.01, 0.1]
@@ -171,7 +171,7 @@ profiles:
   paper-mini:   # the paper profile in miniature (tests/test_paper_mini.py): its rules, methods and reference sizes, tiny everything else
     # Every MuJoCo task of table 1 on locally generated data, and one Adroit task per level (human,
     # cloned, expert) on locally made stand-ins in the published D4RL/<env>/<level>-v2 Minari
-    # format (sdmb/standins.py; labelled as such in dataset.json and the tables). Its scores
+    # format (sdmb/data/standins.py; labelled as such in dataset.json and the tables). Its scores
     # measure nothing: 2 training steps, evaluation episodes capped at 30 steps. It checks that the paper
     # profile's path runs end to end without a network, in minutes on 2 cores.
     tasks: [halfcheetah-medium, halfcheetah-medium-replay, halfcheetah-medium-expert,

@@ -10,8 +10,8 @@ from dataclasses import dataclass
 import torch
 from torch import nn
 
-from sdmb.methods import Batch, Dims, MethodSpec, PolicyModel, register
-from sdmb.schema import Count, NonNegative
+from sdmb.core.schema import Count, NonNegative
+from sdmb.models.methods import Batch, Dims, MethodSpec, PolicyModel, register
 
 
 @dataclass
@@ -57,7 +57,7 @@ register(
         order=1,
         paper_name="BC",
         energy=False,
-        # (work, seconds) per training step at the smoke, quick and reference sizes (sdmb/resources.py says how)
+        # (work, seconds) per training step at the smoke, quick and reference sizes (sdmb/pipeline/resources.py says how)
         step_seconds=((17_826_560, 0.0021), (17_826_560, 0.0025), (17_826_560, 0.0023)),
         sources=("baselines/bc.py",),
     )

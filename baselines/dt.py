@@ -18,9 +18,9 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from sdmb.methods import Batch, Dims, MethodSpec, PolicyModel, register
-from sdmb.model_helpers import eval_mode, masked_mse
-from sdmb.schema import Count, NonNegative, Number, Text
+from sdmb.core.schema import Count, NonNegative, Number, Text
+from sdmb.models.helpers import eval_mode, masked_mse
+from sdmb.models.methods import Batch, Dims, MethodSpec, PolicyModel, register
 
 
 @dataclass
@@ -184,7 +184,7 @@ register(
         order=2,
         paper_name="DT",
         energy=True,  # table 4's dense reference
-        # (work, seconds) per training step at the smoke, quick and reference sizes (sdmb/resources.py says how)
+        # (work, seconds) per training step at the smoke, quick and reference sizes (sdmb/pipeline/resources.py says how)
         step_seconds=((29_124_480, 0.0078), (105_965_440, 0.0317), (929_304_320, 0.393)),
         sources=("baselines/dt.py",),
     )

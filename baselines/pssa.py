@@ -3,7 +3,7 @@
 `gym/models/decision_spikeformer_pssa.py`, run by `gym/gym.sh` with `model_type=pssa`).
 
 One token per step, Linear([s_t, a_{t-1}, R_t]) + LayerNorm, repeated over T time steps; each
-block is x += Attn(x); x += MLP(x) on [T, B, K, D] with LIF neurons (sdmb.spiking.LIF) in front
+block is x += Attn(x); x += MLP(x) on [T, B, K, D] with LIF neurons (sdmb.models.spiking.LIF) in front
 of every weight layer, so every matmul inside the blocks reads spikes:
 
     Attn: s = LIF(x); Q, K, V = LIF(PTNorm(W_{q,k,v} s))
@@ -28,10 +28,10 @@ Where this departs from the reference (mathematics unchanged unless said):
 - The reference builds `embed_timestep` but never adds it; `timestep_embedding` (default off) adds it.
 - `train_neurons` (default off: DSFormer's released LIF has the constants decay 0.25, threshold 0.5)
   trains each LIF layer's decay and threshold with the weights, as the SDMB paper's Algorithm 1
-  does (sdmb.spiking.LIF); it starts from the constants, so step 0 is the same model.
+  does (sdmb.models.spiking.LIF); it starts from the constants, so step 0 is the same model.
 
 Speed (same function as the straightforward port, checked in tests/benchmarks): LIF is one
-autograd Function with fused kernels (sdmb/spiking.py); norms act on the last dim (no permute
+autograd Function with fused kernels (sdmb/models/spiking.py); norms act on the last dim (no permute
 copies) and skip the branch whose weight is 0; Linear layers see [T*B*K, D] in one matmul; the
 positional attention is one batched [K, K] @ [K, D] matmul. Under the trainer's bf16 autocast
 (`TrainConfig.bf16`; spikes are exact in bf16) the residual stream and the head stay float32.
@@ -46,10 +46,10 @@ from dataclasses import dataclass
 import torch
 from torch import nn
 
-from sdmb.methods import Batch, Dims, MethodSpec, PolicyModel, register
-from sdmb.model_helpers import eval_mode, masked_mse
-from sdmb.schema import Bool, Count, NonNegative, NonNegativeInt
-from sdmb.spiking import LIF, PTNorm, set_progress
+from sdmb.core.schema import Bool, Count, NonNegative, NonNegativeInt
+from sdmb.models.helpers import eval_mode, masked_mse
+from sdmb.models.methods import Batch, Dims, MethodSpec, PolicyModel, register
+from sdmb.models.spiking import LIF, PTNorm, set_progress
 
 
 @dataclass
@@ -168,7 +168,7 @@ class PSSA(PolicyModel):
     `predict_actions(batch)` -> [B, K, A] post-tanh actions in [-1, 1] (a_t from the token of step t,
     which saw s_<=t, a_<t, R_<=t). `encode(...)` -> [B, K, D] features before the head.
     `loss(batch, progress)` = masked MSE, after `set_progress(progress)` for PTNorm.
-    SDMB subclasses this and reads `default_bottleneck_layer` with `sdmb.spiking.capture_spikes`.
+    SDMB subclasses this and reads `default_bottleneck_layer` with `sdmb.models.spiking.capture_spikes`.
     """
 
     BOTTLENECK_LAYER = "blocks.{last}.mlp.lif2"  # the last block's MLP hidden LIF layer (4D wide)
@@ -264,8 +264,8 @@ register(
         display_name="PSSA",
         order=3,
         paper_name="PSSA",
-        # (work, seconds) per training step at the smoke, quick and reference sizes (sdmb/resources.py says how)
+        # (work, seconds) per training step at the smoke, quick and reference sizes (sdmb/pipeline/resources.py says how)
         step_seconds=((37_455_360, 0.0109), (271_019_520, 0.0527), (12_295_470_080, 0.927)),
-        sources=("baselines/pssa.py", "sdmb/spiking.py"),
+        sources=("baselines/pssa.py", "sdmb/models/spiking.py"),
     )
 )

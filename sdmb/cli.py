@@ -10,7 +10,7 @@ import json
 import sys
 from pathlib import Path
 
-from sdmb.errors import UserError
+from sdmb.core.errors import UserError
 
 
 class _Parser(argparse.ArgumentParser):
@@ -87,17 +87,17 @@ def _parser() -> argparse.ArgumentParser:
 
 def run(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
-    from sdmb import pipeline
-    from sdmb.config import load_params
+    from sdmb.pipeline import stages as pipeline
+    from sdmb.pipeline.config import load_params
 
     if args.command == "tasks":
-        from sdmb.tasks import TASKS
+        from sdmb.data.tasks import TASKS
 
         for task in TASKS.values():
             print(f"{task.name:28s} {task.env_id:24s} {task.suite}")
         return 0
     if args.command == "methods":
-        from sdmb.methods import available_methods, get_method, method_origin
+        from sdmb.models.methods import available_methods, get_method, method_origin
 
         specs = [get_method(name) for name in available_methods()]  # loads every plugin: a broken one stops here
         for spec in specs:
@@ -110,7 +110,7 @@ def run(argv: list[str] | None = None) -> int:
     if args.command == "plan":
         planned = {**pipeline.plan(profile, paths), "unavailable": pipeline.unavailable_tasks(profile, paths)}
         if args.output:
-            from sdmb.io import write_json
+            from sdmb.core.io import write_json
 
             write_json(args.output, planned)
         else:
@@ -120,7 +120,7 @@ def run(argv: list[str] | None = None) -> int:
     elif args.command == "dataset":
         pipeline.stage_dataset(params, profile, args.task, paths)
     elif args.command == "import-d4rl":
-        from sdmb.d4rl import import_into
+        from sdmb.data.d4rl import import_into
 
         info = import_into(Path(args.file), args.task, paths.data)
         print(f"imported {args.file} into {paths.data / info['task']}: {info['episodes']} episodes, {info['steps']} steps "
@@ -136,7 +136,7 @@ def run(argv: list[str] | None = None) -> int:
     elif args.command == "appendix":
         pipeline.stage_appendix(params, profile, paths)
     elif args.command == "publish-study":
-        from sdmb.layout import Paths
+        from sdmb.core.layout import Paths
         from sdmb.reports.published import publish_study
 
         frozen = Paths.for_profile(params, params["paths"]["frozen_profile"])
@@ -145,26 +145,26 @@ def run(argv: list[str] | None = None) -> int:
         print(f"wrote {len(written)} files to {frozen.study_dir(profile.name)}; rebuild the frozen tables "
               "to link them: snakemake --cores 1 --forcerun tables results/tables.md")
     elif args.command == "timings":
-        from sdmb.timings import timings_markdown
+        from sdmb.pipeline.timings import timings_markdown
 
         print(timings_markdown(paths))
     elif args.command == "reproduce":
-        from sdmb.reproduce import reproduce
+        from sdmb.pipeline.reproduce import reproduce
 
         print(reproduce(args.params, params, profile.name, paths, args.into, args.cores, args.compare_only)["verdict"])
     elif args.command == "dvc-yaml":
-        from sdmb.dvc_stages import write_dvc_yaml
+        from sdmb.pipeline.dvc_stages import write_dvc_yaml
 
         write_dvc_yaml(params, profile, paths, args.output)
     elif args.command == "artifacts" and args.action == "import":
-        from sdmb.artifacts import import_bundle
+        from sdmb.pipeline.artifacts import import_bundle
 
         summary = import_bundle(profile, paths, args.bundle)
         print(f"imported {args.bundle}: {summary['outputs']} outputs checked against dvc.lock and checked out"
               + (f" ({summary['moved']} new objects in the DVC cache)" if summary["remote"] is None
                  else f" (fetched through the DVC remote '{summary['remote']}', verify = true)"))
     elif args.command == "artifacts":
-        from sdmb.artifacts import export
+        from sdmb.pipeline.artifacts import export
 
         summary = export(params, profile, paths, args.dest, tar=args.tar)
         print(f"wrote {args.dest}: {summary['objects']} objects, {summary['bytes'] / 1e6:.1f} MB"

@@ -3,7 +3,7 @@
 Same seed, same data, the shared trainer: the backbone starts from the same weights, the batches
 are the same draws, and every step's gradient is PSSA's, so after training the weights and the
 logged action losses agree bit for bit. The reward head is training-only and draws from its own
-stream (sdmb/bottleneck.py), which is what makes this hold.
+stream (sdmb/method/bottleneck.py), which is what makes this hold.
 """
 
 import numpy as np
@@ -11,11 +11,11 @@ import pytest
 import torch
 
 from baselines.pssa import PSSA, PSSAConfig
-from sdmb.bottleneck import SDMB, SDMBConfig
-from sdmb.methods import Dims
-from sdmb.runtime import seed_everything
-from sdmb.training import TrainConfig, train
-from sdmb.trajectories import TrajectorySampler, compute_normalization
+from sdmb.method.bottleneck import SDMB, SDMBConfig
+from sdmb.models.methods import Dims
+from sdmb.running.runtime import seed_everything
+from sdmb.running.training import TrainConfig, train
+from sdmb.running.trajectories import TrajectorySampler, compute_normalization
 
 DIMS = Dims(state_dim=4, action_dim=1, max_episode_steps=200)  # the smoke task's (InvertedPendulum) sizes
 SMALL = dict(context_length=10, embed_dim=32, n_layer=1)
@@ -88,7 +88,7 @@ def test_the_anchor_holds_with_trained_neuron_parameters_in_both(tmp_path):
 
 
 def test_trained_neuron_parameters_move_in_training_and_are_recorded(tmp_path):
-    from sdmb.spiking import neuron_parameters
+    from sdmb.models.spiking import neuron_parameters
 
     model, _ = _trained(lambda: SDMB(SDMBConfig(**SMALL, **NEURONS), DIMS), 3, tmp_path, "sdmb")
     recorded = neuron_parameters(model)

@@ -9,8 +9,8 @@ from pathlib import Path
 
 import pytest
 
-from sdmb.config import get_profile, load_params
-from sdmb.layout import Paths
+from sdmb.core.layout import Paths
+from sdmb.pipeline.config import get_profile, load_params
 from sdmb.reports.appendix import compile_pdf
 from test_pipeline import smoke_clone  # noqa: F401  (one smoke run serves both files)
 

@@ -14,7 +14,7 @@ from pathlib import Path
 
 import pytest
 
-from sdmb.artifacts import Output, cached_outputs
+from sdmb.pipeline.artifacts import Output, cached_outputs
 from smoke_repo import export_bundle, make_origin, run, sdmb
 
 pytestmark = pytest.mark.slow
@@ -77,7 +77,7 @@ def test_a_fresh_clone_pulls_from_an_http_server(origin, bundle, tmp_path):
 
 
 def test_a_corrupted_cache_object_is_not_exported(origin, tmp_path):
-    from sdmb.artifacts import export_bundle
+    from sdmb.pipeline.artifacts import export_bundle
 
     model = next(o for o in cached_outputs(origin / "dvc.lock", origin / "dvc.yaml") if o.path.endswith("model.pt"))
     work = tmp_path / "repo"
@@ -99,9 +99,9 @@ def test_artifacts_older_than_their_hash_records_are_checked_against_dvc_lock(or
     """Runs made before history.json / training.json recorded hashes (the frozen quick results) fall back to dvc.lock."""
     import json
 
-    from sdmb.behaviour import verified_policy
-    from sdmb.checkpoints import load_run_checkpoint
-    from sdmb.integrity import CorruptArtifact, note_made
+    from sdmb.data.behaviour import verified_policy
+    from sdmb.running.checkpoints import load_run_checkpoint
+    from sdmb.core.integrity import CorruptArtifact, note_made
 
     work = tmp_path / "repo"
     shutil.copytree(origin, work, symlinks=True)

@@ -12,12 +12,12 @@ import minari
 import numpy as np
 import pytest
 
-from sdmb.behaviour import SMOKE, GenerationConfig, _Checkpoints, generated_id, train_behaviour
-from sdmb.datasets import load_dataset, minari_root, task_dir
-from sdmb.sources import prepare_dataset
-from sdmb.errors import UserError
-from sdmb.io import read_json
-from sdmb.tasks import get_task
+from sdmb.core.errors import UserError
+from sdmb.core.io import read_json
+from sdmb.data.behaviour import SMOKE, GenerationConfig, _Checkpoints, generated_id, train_behaviour
+from sdmb.data.datasets import load_dataset, minari_root, task_dir
+from sdmb.data.sources import prepare_dataset
+from sdmb.data.tasks import get_task
 
 TINY = dataclasses.replace(
     SMOKE,
@@ -120,8 +120,8 @@ def _train_in_own_process(home: Path, stop_at_medium: bool) -> dict:
     """The pipeline trains each domain in a fresh process (a second learner in one process draws differently).
     Pendulum is given D4RL-style fixed reference returns (0, TINY's expert 15), as Hopper has."""
     code = ("import dataclasses, sys; sys.path.insert(0, 'tests'); from test_behaviour import TINY; "
-            "from sdmb.tasks import D4RL_REFERENCE; D4RL_REFERENCE['pendulum'] = (0.0, 15.0); "
-            "from sdmb.behaviour import train_behaviour; "
+            "from sdmb.data.tasks import D4RL_REFERENCE; D4RL_REFERENCE['pendulum'] = (0.0, 15.0); "
+            "from sdmb.data.behaviour import train_behaviour; "
             f"train_behaviour('pendulum', {str(home)!r}, dataclasses.replace(TINY, stop_at_medium={stop_at_medium}))")
     subprocess.run([sys.executable, "-c", code], check=True, capture_output=True, cwd=Path(__file__).parents[1])
     return read_json(home / "pendulum" / "training.json")

@@ -1,4 +1,4 @@
-"""SDMB on the PSSA backbone (sdmb/bottleneck.py): the loss terms, the entropy term, the ablation."""
+"""SDMB on the PSSA backbone (sdmb/method/bottleneck.py): the loss terms, the entropy term, the ablation."""
 
 import dataclasses
 import math
@@ -7,9 +7,9 @@ import pytest
 import torch
 
 from baselines.pssa import PSSA, PSSAConfig
-from sdmb.bottleneck import SDMB, SDMBConfig, SDMBNoEntropyConfig, bottleneck_token_indices
-from sdmb.errors import UserError
-from sdmb.methods import Batch, Dims, build_config, get_method
+from sdmb.core.errors import UserError
+from sdmb.method.bottleneck import SDMB, SDMBConfig, SDMBNoEntropyConfig, bottleneck_token_indices
+from sdmb.models.methods import Batch, Dims, build_config, get_method
 
 B, K, S, A = 32, 10, 11, 3
 DIMS = Dims(state_dim=S, action_dim=A, max_episode_steps=1000)
@@ -76,7 +76,7 @@ def test_entropy_term_raises_the_entropy_of_the_bottleneck():
 
 def test_sdmb_noentropy_differs_from_sdmb_only_in_lam():
     sdmb, ablation = get_method("sdmb"), get_method("sdmb-noentropy")
-    assert sdmb.spiking and ablation.spiking and sdmb.build is ablation.build
+    assert sdmb.models.spiking and ablation.spiking and sdmb.build is ablation.build
     full, no_entropy = dataclasses.asdict(SDMBConfig()), dataclasses.asdict(SDMBNoEntropyConfig())
     assert {k for k in full if full[k] != no_entropy[k]} == {"lam"}
     assert full["lam"] > 0 and no_entropy["lam"] == 0.0

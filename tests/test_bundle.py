@@ -21,8 +21,8 @@ from pathlib import Path
 
 import pytest
 
-from sdmb.artifacts import cached_outputs, object_path
-from sdmb.integrity import file_hash
+from sdmb.core.integrity import file_hash
+from sdmb.pipeline.artifacts import cached_outputs, object_path
 from smoke_repo import ENV, ROOT, export_bundle, make_origin, run, sdmb
 from test_integrity import one_sentence_error
 

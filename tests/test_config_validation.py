@@ -10,8 +10,8 @@ from pathlib import Path
 import pytest
 import yaml
 
-from sdmb.config import get_profile, load_params, validate_params
-from sdmb.errors import UserError
+from sdmb.core.errors import UserError
+from sdmb.pipeline.config import get_profile, load_params, validate_params
 
 ROOT = Path(__file__).resolve().parents[1]
 PARAMS = load_params(ROOT / "params.yaml")
@@ -75,13 +75,13 @@ def test_a_bad_value_is_named_by_its_path(edit, message):
 
 def test_keys_come_from_the_dataclasses(monkeypatch):
     """A field another change adds to TrainConfig is a valid key at once, with its type checked."""
-    import sdmb.training
+    import sdmb.running.training
 
     @dataclasses.dataclass
-    class WithCompile(sdmb.training.TrainConfig):
+    class WithCompile(sdmb.running.training.TrainConfig):
         compile: bool = False
 
-    monkeypatch.setattr(sdmb.training, "TrainConfig", WithCompile)
+    monkeypatch.setattr(sdmb.running.training, "TrainConfig", WithCompile)
     params = copy.deepcopy(PARAMS)
     params["profiles"]["smoke"]["train"]["compile"] = True
     validate_params(params)
@@ -139,8 +139,8 @@ def test_the_cli_names_a_fault_by_its_path_in_one_sentence(tmp_path, edit, messa
 def test_cross_field_checks_live_in_the_models():
     from pydantic import ValidationError
 
-    from sdmb.schema import Params, ProfileSettings
-    from sdmb.validation import validate
+    from sdmb.core.schema import Params, ProfileSettings
+    from sdmb.core.validation import validate
 
     twice = {"tasks": ["pendulum-medium"], "seeds": [0, 0], "methods": ["bc"]}
     with pytest.raises(ValidationError):
@@ -153,7 +153,7 @@ def test_cross_field_checks_live_in_the_models():
 
 def test_the_stages_read_the_typed_settings_and_their_defaults():
     """Each default lives once, on its model: a profile that sets only some keys gets the rest from there."""
-    from sdmb.schema import Energy, Evaluation
+    from sdmb.core.schema import Energy, Evaluation
 
     assert get_profile(PARAMS, "smoke").settings.evaluation == Evaluation(episodes=5)
     assert Evaluation(episodes=5).seed == 10_000 and Evaluation().max_episode_steps is None
@@ -168,8 +168,8 @@ def test_resolved_settings_are_unchanged_for_every_profile_and_method():
     import hashlib
     import json
 
-    from sdmb.config import generation_settings, run_settings, training_settings
-    from sdmb.tasks import get_task
+    from sdmb.pipeline.config import generation_settings, run_settings, training_settings
+    from sdmb.data.tasks import get_task
 
     def ordered(settings) -> str:
         return hashlib.sha256(json.dumps(settings).encode()).hexdigest()[:16]

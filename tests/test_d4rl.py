@@ -1,4 +1,4 @@
-"""D4RL's own v2 HDF5 files, imported through the `sdmb` command line (sdmb/d4rl.py).
+"""D4RL's own v2 HDF5 files, imported through the `sdmb` command line (sdmb/data/d4rl.py).
 
 The files are written here in D4RL's exact layout (h5py: flat `observations`, `actions`,
 `rewards`, `terminals`, `timeouts`, `next_observations`, `infos/*`, `metadata/*`), a few hundred
@@ -21,7 +21,7 @@ import numpy as np
 import pytest
 import yaml
 
-from sdmb.datasets import load_dataset
+from sdmb.data.datasets import load_dataset
 from test_integrity import one_sentence_error  # tests/ is on sys.path (no __init__.py): one check of the CLI's contract
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -107,7 +107,7 @@ def test_episodes_end_at_terminals_and_timeouts_and_the_unfinished_tail_is_dropp
 def test_the_last_next_observation_of_an_episode_is_d4rls_not_the_next_reset(workspace):
     import minari
 
-    from sdmb.datasets import minari_root
+    from sdmb.data.datasets import minari_root
 
     arrays = write_d4rl_file(workspace / "expected.hdf5")
     ends = np.cumsum(LENGTHS) - 1
@@ -180,7 +180,7 @@ def write_minari_mujoco_copy(folder: Path) -> None:
     import minari
     from minari.data_collector import EpisodeBuffer
 
-    from sdmb.datasets import minari_root
+    from sdmb.data.datasets import minari_root
 
     rng, spec = np.random.default_rng(1), gym.spec("Hopper-v5")
     buffers = [EpisodeBuffer(id=k, observations=rng.standard_normal((21, 11)), actions=rng.uniform(-1, 1, (20, 3)).astype(np.float32),

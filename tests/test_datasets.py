@@ -9,11 +9,11 @@ import h5py
 import numpy as np
 import pytest
 
-from sdmb.behaviour import GenerationConfig
-from sdmb.datasets import dataset_hash, load_dataset, minari_root, record_dataset, task_dir
-from sdmb.sources import minari_reachable, prepare_dataset
-from sdmb.errors import UserError
-from sdmb.tasks import get_task
+from sdmb.core.errors import UserError
+from sdmb.data.behaviour import GenerationConfig
+from sdmb.data.datasets import dataset_hash, load_dataset, minari_root, record_dataset, task_dir
+from sdmb.data.sources import minari_reachable, prepare_dataset
+from sdmb.data.tasks import get_task
 
 PENDULUM = get_task("pendulum-medium")
 MEDIUM_ID, EXPERT_ID = "sdmb/pendulum/medium-v0", "sdmb/pendulum/expert-v0"

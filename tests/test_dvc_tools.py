@@ -17,10 +17,10 @@ import pytest
 
 from test_pipeline import ROOT, _run, _workspace
 
-from sdmb.config import load_params
-from sdmb.dvc_plots import PLOTS
-from sdmb.layout import Paths
-from sdmb.pipeline import _base_methods_only, _report_plan, _report_settings, resolve
+from sdmb.core.layout import Paths
+from sdmb.pipeline.config import load_params
+from sdmb.pipeline.dvc_plots import PLOTS
+from sdmb.pipeline.stages import _base_methods_only, _report_plan, _report_settings, resolve
 from sdmb.reports.plot_views import write_plot_views
 from sdmb.reports.report import assemble_report
 from sdmb.reports.summary import build_summary

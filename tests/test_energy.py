@@ -1,4 +1,4 @@
-"""MAC/SOP counting and energy (sdmb/energy.py): hand-computed counts, spikes, table 5, rollouts."""
+"""MAC/SOP counting and energy (sdmb/running/energy.py): hand-computed counts, spikes, table 5, rollouts."""
 
 import numpy as np
 import pytest
@@ -7,13 +7,13 @@ from torch import nn
 
 from baselines.dt import DecisionTransformer, DTConfig
 from baselines.pssa import PSSA, PSSAConfig
-from sdmb.checkpoints import load_checkpoint, save_checkpoint
-from sdmb.energy import E_AC_PJ, E_MAC_PJ, classify, collect_contexts, measure_energy
-from sdmb.evaluation import EvalSettings, rollout
-from sdmb.methods import Batch, Dims, PolicyModel
-from sdmb.spiking import LIF, PTNorm, capture_spikes, set_progress
-from sdmb.tasks import get_task
-from sdmb.trajectories import Normalization
+from sdmb.data.tasks import get_task
+from sdmb.models.methods import Batch, Dims, PolicyModel
+from sdmb.models.spiking import LIF, PTNorm, capture_spikes, set_progress
+from sdmb.running.checkpoints import load_checkpoint, save_checkpoint
+from sdmb.running.energy import E_AC_PJ, E_MAC_PJ, classify, collect_contexts, measure_energy
+from sdmb.running.evaluation import EvalSettings, rollout
+from sdmb.running.trajectories import Normalization
 
 
 # ---------------------------------------------------------------------------------------------- a tiny model
@@ -248,7 +248,7 @@ def test_contexts_are_the_evaluation_windows_and_rates_are_the_rollouts():
 
 def test_sdmb_costs_what_its_pssa_network_costs():
     """SDMB's inference network is PSSA's: the reward head is training-only and never counted."""
-    from sdmb.bottleneck import SDMB, SDMBConfig
+    from sdmb.method.bottleneck import SDMB, SDMBConfig
 
     torch.manual_seed(0)
     model = SDMB(SDMBConfig(context_length=K, embed_dim=16, n_layer=1), DIMS)

@@ -7,11 +7,11 @@ import torch
 from baselines.bc import BC, BCConfig
 from baselines.dt import DecisionTransformer, DTConfig
 from baselines.pssa import PSSA, PSSAConfig
-from sdmb.envs import make_env
-from sdmb.evaluation import EvalSettings, rollout
-from sdmb.methods import Dims, PolicyModel
-from sdmb.tasks import get_task
-from sdmb.trajectories import Normalization
+from sdmb.data.envs import make_env
+from sdmb.data.tasks import get_task
+from sdmb.models.methods import Dims, PolicyModel
+from sdmb.running.evaluation import EvalSettings, rollout
+from sdmb.running.trajectories import Normalization
 
 TASK = get_task("pendulum-medium")
 REFERENCE = (0.0, 200.0)

@@ -199,7 +199,7 @@ def read_only(tmp_path):
 
 
 def test_a_read_only_results_folder_is_named(ws, read_only):
-    results = ws / "out" / "smoke" / "results"  # the smoke profile's tree (sdmb/layout.py)
+    results = ws / "out" / "smoke" / "results"  # the smoke profile's tree (sdmb/core/layout.py)
     results.mkdir(parents=True, exist_ok=True)
     read_only(results)
     message = one_sentence_error(sdmb(ws, "evaluate", TASK, "bc", "0"))

@@ -4,9 +4,9 @@ import csv
 import shutil
 from pathlib import Path
 
-from sdmb.config import get_profile, load_params
-from sdmb.layout import Paths
-from sdmb.pipeline import plan, stage_appendix
+from sdmb.core.layout import Paths
+from sdmb.pipeline.config import get_profile, load_params
+from sdmb.pipeline.stages import plan, stage_appendix
 from sdmb.reports import Plan, ReportSettings, build_tables
 from sdmb.reports.published import committed_studies
 

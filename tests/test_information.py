@@ -1,19 +1,19 @@
-"""The matrix-based Renyi estimator against closed forms (sdmb/information.py)."""
+"""The matrix-based Renyi estimator against closed forms (sdmb/method/information.py)."""
 
 import math
 
 import pytest
 import torch
 
-from sdmb.information import (
-    eigenvalues,
-    gram_matrix,
-    joint_renyi_entropy,
-    mutual_information,
-    renyi_entropy,
-    scaled_width,
-    spectrum_entropy,
-)
+from sdmb.method.information import (
+                                     eigenvalues,
+                                     gram_matrix,
+                                     joint_renyi_entropy,
+                                     mutual_information,
+                                     renyi_entropy,
+                                     scaled_width,
+                                     spectrum_entropy,
+                                     )
 
 ALPHAS = [0.5, 1.0, 1.5, 2.0, 3.0]
 

@@ -22,9 +22,9 @@ import pytest
 import torch
 import yaml
 
-from sdmb.checkpoints import load_checkpoint, load_plain
-from sdmb.errors import UserError
-from sdmb.integrity import CorruptArtifact, file_hash
+from sdmb.core.errors import UserError
+from sdmb.core.integrity import CorruptArtifact, file_hash
+from sdmb.running.checkpoints import load_checkpoint, load_plain
 
 ROOT = Path(__file__).resolve().parents[1]
 TASK = "pendulum-medium"
@@ -198,7 +198,7 @@ def test_a_behaviour_policy_without_a_recorded_hash_is_not_unpickled(copy):
 
 # --------------------------------------------------------------------------------------- NaN loss
 def test_a_nan_loss_stops_training_with_the_step_and_the_terms(tmp_path):
-    from sdmb.training import TrainConfig, TrainingDiverged, train
+    from sdmb.running.training import TrainConfig, TrainingDiverged, train
 
     model = _tiny_bc()
     honest = model.loss
@@ -261,7 +261,7 @@ def test_a_run_killed_with_sigkill_resumes_and_ends_bit_identical(workspace, tmp
 
 
 def test_a_state_saved_under_other_settings_is_not_resumed(tmp_path):
-    from sdmb.training import TrainConfig, train
+    from sdmb.running.training import TrainConfig, train
 
     config = TrainConfig(steps=30, batch_size=8, eval_every=10, log_every=10, schedule="constant")
 
@@ -282,7 +282,7 @@ def test_a_state_saved_under_other_settings_is_not_resumed(tmp_path):
 
 def _tiny_bc():
     from baselines.bc import BC, BCConfig
-    from sdmb.methods import Dims
+    from sdmb.models.methods import Dims
 
     torch.manual_seed(0)
     return BC(BCConfig(hidden_dim=8), Dims(3, 1, 100))
@@ -291,7 +291,7 @@ def _tiny_bc():
 def _sampler():
     import numpy as np
 
-    from sdmb.trajectories import TrajectorySampler, compute_normalization
+    from sdmb.running.trajectories import TrajectorySampler, compute_normalization
 
     rng = np.random.default_rng(0)
     states = rng.normal(size=(100, 3)).astype(np.float32)
@@ -305,9 +305,9 @@ def test_weights_digest_tells_the_same_policy_in_files_that_differ_only_in_metad
     import numpy as np
 
     from baselines.bc import BC, BCConfig
-    from sdmb.checkpoints import save_checkpoint, weights_digest
-    from sdmb.methods import Dims
-    from sdmb.trajectories import Normalization
+    from sdmb.running.checkpoints import save_checkpoint, weights_digest
+    from sdmb.models.methods import Dims
+    from sdmb.running.trajectories import Normalization
 
     torch.manual_seed(0)
     dims, config = Dims(state_dim=3, action_dim=2, max_episode_steps=10), BCConfig(hidden_dim=8, n_hidden=1)
@@ -340,7 +340,7 @@ def test_a_run_with_trained_neurons_records_each_layers_decay_and_threshold(copy
 # ------------------------------------------------------------------ one result, whichever engine runs it
 def test_a_job_started_without_snakemakes_thread_setting_trains_the_same_weights(copy, tmp_path):
     """`dvc repro` and a plain `sdmb train` set no SDMB_THREADS: the job still runs on the threads it declares."""
-    from sdmb.checkpoints import weights_digest
+    from sdmb.running.checkpoints import weights_digest
 
     plain = tmp_path / "plain"
     shutil.copytree(copy, plain)
@@ -350,7 +350,7 @@ def test_a_job_started_without_snakemakes_thread_setting_trains_the_same_weights
                              cwd=plain, env=env, capture_output=True, text=True)
     assert started.returncode == 0, started.stderr[-3000:]
     history = json.loads(only(plain, f"**/{TASK}/bc/seed0/history.json").read_text())
-    assert history["threads"] == 1  # what the job declares (sdmb/resources.py), not torch's default of every core
+    assert history["threads"] == 1  # what the job declares (sdmb/pipeline/resources.py), not torch's default of every core
     assert sdmb(copy, "train", TASK, "bc", "0").returncode == 0  # as the Snakefile runs it: SDMB_THREADS=1
     digests = {weights_digest(only(w, f"**/{TASK}/bc/seed0/model.pt")) for w in (plain, copy)}
     assert len(digests) == 1

@@ -12,12 +12,12 @@ from pathlib import Path
 
 import pytest
 
-from sdmb.config import Profile, generation_settings, get_profile, load_params, resolve_profile, run_settings, training_settings
-from sdmb.dvc_stages import dvc_stages
-from sdmb.jobs import Graph
-from sdmb.layout import Paths
-from sdmb.pipeline import plan
-from sdmb.tasks import get_task
+from sdmb.core.layout import Paths
+from sdmb.data.tasks import get_task
+from sdmb.pipeline.config import Profile, generation_settings, get_profile, load_params, resolve_profile, run_settings, training_settings
+from sdmb.pipeline.dvc_stages import dvc_stages
+from sdmb.pipeline.jobs import Graph
+from sdmb.pipeline.stages import plan
 
 REPO = Path(__file__).resolve().parents[1]
 PARAMS = load_params(REPO / "params.yaml")
@@ -27,7 +27,7 @@ STRUCTURAL = ("tasks", "methods", "seeds", "sweeps", "base")  # change the graph
 
 
 def _reads(params: dict, profile, job) -> object:
-    """What the job's command computes from params.yaml (sdmb/pipeline.py's stages)."""
+    """What the job's command computes from params.yaml (sdmb/pipeline/stages.py's stages)."""
     values = dict(job.wildcards)
     if job.rule == "behaviour":
         return generation_settings(params, profile, values["domain"])
@@ -147,7 +147,7 @@ def test_the_evaluation_seed_is_read_by_training_and_energy_but_no_other_profile
 
 def test_a_profile_dvc_cannot_address_is_refused_in_one_sentence():
     """DVC splits param keys on '.': the settings of `noise-eval0.2` would be missing to it, never tracked."""
-    from sdmb.errors import UserError
+    from sdmb.core.errors import UserError
 
     profile = get_profile(PARAMS, "noise-eval0.2")
     with pytest.raises(UserError, match="DVC cannot address the settings of profile 'noise-eval0.2'"):

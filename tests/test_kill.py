@@ -21,7 +21,7 @@ from pathlib import Path
 import pytest
 import yaml
 
-from sdmb.checkpoints import weights_digest
+from sdmb.running.checkpoints import weights_digest
 from test_pipeline import _planned, _run, _workspace
 
 TASK = "pendulum-medium"

@@ -19,7 +19,7 @@ from pathlib import Path
 import pytest
 import yaml
 
-from sdmb.methods import ENTRY_POINT_GROUP
+from sdmb.models.methods import ENTRY_POINT_GROUP
 
 ROOT = Path(__file__).resolve().parents[1]
 TASK = "pendulum-medium"
@@ -28,7 +28,7 @@ DISPLAY = "PSSA first"
 WORKFLOW_FILES = ("Snakefile", "params.yaml", "paper/reported.csv")
 PLUGIN = f'''
 from baselines.pssa import PSSA, PSSAConfig
-from sdmb.methods import MethodSpec
+from sdmb.models.methods import MethodSpec
 
 SPEC = MethodSpec(name="{METHOD}", config_cls=PSSAConfig, build=PSSA, spiking=True, description="PSSA, shown first",
                   display_name="{DISPLAY}", order=0, step_seconds=((1.0, 100.0),))
@@ -106,10 +106,10 @@ def test_the_spec_alone_sets_column_order_display_name_energy_and_resources(work
 
 
 def test_a_builtin_methods_sources_are_its_specs_and_its_dvc_training_stage_declares_them():
-    from sdmb.config import get_profile, load_params
-    from sdmb.dvc_stages import dvc_stages
-    from sdmb.layout import Paths
-    from sdmb.methods import builtin_methods, method_sources
+    from sdmb.pipeline.config import get_profile, load_params
+    from sdmb.pipeline.dvc_stages import dvc_stages
+    from sdmb.core.layout import Paths
+    from sdmb.models.methods import builtin_methods, method_sources
 
     params = load_params(ROOT / "params.yaml")
     quick = get_profile(params, "quick")

@@ -5,8 +5,8 @@ import torch
 
 from baselines.dt import DecisionTransformer, DTConfig
 from baselines.pssa import PSSA, PSSAConfig
-from sdmb.methods import Batch, Dims, build_config, get_method
-from sdmb.spiking import LIF, FiringRateRecorder, capture_spikes
+from sdmb.models.methods import Batch, Dims, build_config, get_method
+from sdmb.models.spiking import LIF, FiringRateRecorder, capture_spikes
 
 DIMS = Dims(state_dim=5, action_dim=2, max_episode_steps=100)
 K = 8

@@ -1,4 +1,4 @@
-"""The noise axis (sdmb/noise.py): noisy task names, deterministic derivation, evaluation noise, and
+"""The noise axis (sdmb/data/noise.py): noisy task names, deterministic derivation, evaluation noise, and
 one noisy level end to end through the real pipeline (the `smoke-noise` profile)."""
 
 import subprocess
@@ -12,17 +12,17 @@ import torch
 from minari.data_collector import EpisodeBuffer
 
 from baselines.bc import BC, BCConfig
-from sdmb.behaviour import generated_id
-from sdmb.datasets import load_dataset, minari_root, record_dataset
-from sdmb.errors import UserError
-from sdmb.evaluation import EvalSettings, rollout
-from sdmb.io import read_json
-from sdmb.layout import Paths
-from sdmb.methods import Dims
-from sdmb.noise import add_noise, derive_dataset
-from sdmb.tasks import NoiseSpec, split_task_name
-from sdmb.tasks import get_task
-from sdmb.trajectories import compute_normalization
+from sdmb.core.errors import UserError
+from sdmb.core.io import read_json
+from sdmb.core.layout import Paths
+from sdmb.data.behaviour import generated_id
+from sdmb.data.datasets import load_dataset, minari_root, record_dataset
+from sdmb.data.noise import add_noise, derive_dataset
+from sdmb.data.tasks import NoiseSpec, split_task_name
+from sdmb.data.tasks import get_task
+from sdmb.models.methods import Dims
+from sdmb.running.evaluation import EvalSettings, rollout
+from sdmb.running.trajectories import compute_normalization
 
 REPO = Path(__file__).resolve().parents[1]
 PARENT = "pendulum-medium"
@@ -157,10 +157,10 @@ def test_one_noisy_level_runs_end_to_end_through_snakemake(parent_root, tmp_path
 
 
 def test_evaluation_noise_is_in_the_training_stamp_as_the_evaluation_points_see_it():
-    from sdmb.config import get_profile, load_params
-    from sdmb.jobs import Graph
-    from sdmb.layout import Paths
-    from sdmb.pipeline import plan
+    from sdmb.pipeline.config import get_profile, load_params
+    from sdmb.pipeline.jobs import Graph
+    from sdmb.core.layout import Paths
+    from sdmb.pipeline.stages import plan
 
     params = load_params(REPO / "params.yaml")
 
@@ -176,10 +176,10 @@ def test_evaluation_noise_is_in_the_training_stamp_as_the_evaluation_points_see_
 
 
 def test_the_noise_profile_plans_the_parent_once_and_each_noisy_dataset_from_it():
-    from sdmb.config import get_profile, load_params
-    from sdmb.dvc_stages import dvc_stages
-    from sdmb.layout import Paths
-    from sdmb.pipeline import plan
+    from sdmb.pipeline.config import get_profile, load_params
+    from sdmb.pipeline.dvc_stages import dvc_stages
+    from sdmb.core.layout import Paths
+    from sdmb.pipeline.stages import plan
 
     params = load_params(REPO / "params.yaml")
     profile = get_profile(params, "noise")
@@ -243,8 +243,8 @@ def test_the_robustness_findings_say_which_method_falls_and_whether_sdmb_falls_l
 def test_a_published_noise_study_merges_the_evaluation_noise_profiles_into_one_report(tmp_path):
     import json
 
-    from sdmb.errors import UserError
-    from sdmb.layout import Paths
+    from sdmb.core.errors import UserError
+    from sdmb.core.layout import Paths
     from sdmb.reports.published import publish_study
     from sdmb.reports.sensitivity import robustness_across
 

@@ -18,13 +18,13 @@ import minari
 import pandas as pd
 import pytest
 
-from sdmb.behaviour import GenerationConfig
-from sdmb.datasets import load_dataset, minari_root
-from sdmb.sources import prepare_dataset
-from sdmb.errors import UserError
-from sdmb.io import read_json
-from sdmb.standins import PUBLISHED_MAX_EPISODE_STEPS, check_published_format
-from sdmb.tasks import D4RL_REFERENCE, STANDIN_SOURCE, get_task
+from sdmb.core.errors import UserError
+from sdmb.core.io import read_json
+from sdmb.data.behaviour import GenerationConfig
+from sdmb.data.datasets import load_dataset, minari_root
+from sdmb.data.sources import prepare_dataset
+from sdmb.data.standins import PUBLISHED_MAX_EPISODE_STEPS, check_published_format
+from sdmb.data.tasks import D4RL_REFERENCE, STANDIN_SOURCE, get_task
 
 ROOT = Path(__file__).resolve().parents[1]
 WORKFLOW = ("Snakefile", "params.yaml", "paper/reported.csv")

@@ -139,8 +139,8 @@ def test_reproduce_reruns_the_smoke_profile_from_nothing_bit_identically(smoke_c
 
 def test_a_frozen_tree_without_its_files_compares_by_its_manifests_hashes(smoke_clone, tmp_path):
     """A fresh clone before `dvc pull`: the frozen results and manifest, no datasets or checkpoints."""
-    from sdmb.layout import Paths
-    from sdmb.reproduce import compare
+    from sdmb.core.layout import Paths
+    from sdmb.pipeline.reproduce import compare
 
     rerun = Paths(smoke_clone / "reproductions/smoke")
     if not (rerun.results / "tables.csv").exists():
@@ -173,7 +173,7 @@ def test_dvc_repro_smoke_then_up_to_date(dvc_smoke):
 
 def test_snakemake_and_dvc_repro_make_the_same_weights_and_scores(smoke_clone, dvc_smoke):
     """One pipeline, one result: each job runs on the threads it declares, whichever engine starts it."""
-    from sdmb.checkpoints import weights_digest
+    from sdmb.running.checkpoints import weights_digest
 
     runs = sorted((smoke_clone / "out/smoke/results/runs").glob("*/*/seed*/metrics.json"))
     assert len(runs) == 5
@@ -186,7 +186,7 @@ def test_snakemake_and_dvc_repro_make_the_same_weights_and_scores(smoke_clone, d
         assert [(m["last"], m["best"]) for m in made][0] == [(m["last"], m["best"]) for m in made][1], run
 
 
-# An edit of params.yaml -> the jobs it makes out of date, the same under both engines (sdmb/jobs.py).
+# An edit of params.yaml -> the jobs it makes out of date, the same under both engines (sdmb/pipeline/jobs.py).
 EDITS = {
     "evaluation-seed": ("    evaluation: {episodes: 5}\n", "    evaluation: {episodes: 5, seed: 7}\n",
                         {"train": 5, "evaluate": 5, "energy": 4, "tables": 1, "appendix": 1}),
@@ -197,10 +197,10 @@ EDITS = {
 
 @pytest.mark.parametrize("edit", EDITS)
 def test_an_edited_setting_plans_the_same_jobs_under_snakemake_and_dvc(smoke_clone, dvc_smoke, edit):
-    from sdmb.config import get_profile, load_params
-    from sdmb.jobs import Graph
-    from sdmb.layout import Paths
-    from sdmb.pipeline import plan
+    from sdmb.pipeline.config import get_profile, load_params
+    from sdmb.pipeline.jobs import Graph
+    from sdmb.core.layout import Paths
+    from sdmb.pipeline.stages import plan
 
     old, new, expected = EDITS[edit]
     planned, direct = {}, set()

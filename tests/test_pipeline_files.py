@@ -7,11 +7,11 @@ from pathlib import Path
 import pytest
 import yaml
 
-from sdmb.config import get_profile, load_params, run_settings
-from sdmb.dvc_plots import PLOTS, render_template, templates
-from sdmb.dvc_stages import render
-from sdmb.layout import Paths
-from sdmb.pipeline import plan
+from sdmb.core.layout import Paths
+from sdmb.pipeline.config import get_profile, load_params, run_settings
+from sdmb.pipeline.dvc_plots import PLOTS, render_template, templates
+from sdmb.pipeline.dvc_stages import render
+from sdmb.pipeline.stages import plan
 from sdmb.reports.plot_views import VIEWS
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -85,10 +85,10 @@ def test_the_smoke_profile_runs_every_method_on_one_tiny_task():
 
 
 def test_paper_profile_plans_every_task_offline_and_reports_adroit_human_and_cloned_as_unavailable(monkeypatch, tmp_path):
-    import sdmb.sources
-    from sdmb.pipeline import unavailable_tasks
+    import sdmb.data.sources
+    from sdmb.pipeline.stages import unavailable_tasks
 
-    monkeypatch.setattr(sdmb.sources, "minari_reachable", lambda *a, **k: False)
+    monkeypatch.setattr(sdmb.data.sources, "minari_reachable", lambda *a, **k: False)
     params = _params()
     paths = Paths(tmp_path)
     profile = get_profile(params, "paper")

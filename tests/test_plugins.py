@@ -23,7 +23,7 @@ import pytest
 import torch
 import yaml
 
-from sdmb.methods import ENTRY_POINT_GROUP
+from sdmb.models.methods import ENTRY_POINT_GROUP
 
 try:
     import tomllib
@@ -121,8 +121,8 @@ def test_an_entry_point_must_name_its_methodspec(tmp_path):
 def test_example_model_is_measured_as_a_spiking_model(monkeypatch):
     """Its LIF layers are found by the recorder; its Linear layers after a LIF cost SOPs, in table 4's components."""
     monkeypatch.syspath_prepend(str(EXAMPLE))
-    from sdmb.energy import COMPONENTS, measure_energy
-    from sdmb.methods import Batch, Dims, build_config
+    from sdmb.running.energy import COMPONENTS, measure_energy
+    from sdmb.models.methods import Batch, Dims, build_config
     from sdmb_plugin_example import SPIKING_MLP
 
     torch.manual_seed(0)
@@ -206,4 +206,4 @@ def test_smoke_profile_with_the_plugin_method(tmp_path):
     assert _sdmb("--profile", "smoke", "dvc-yaml", "--output", "dvc.yaml", env=env, cwd=workdir).returncode == 0
     stages = yaml.safe_load((workdir / "dvc.yaml").read_text())["stages"]
     deps = stages[f"train-pendulum-medium-{METHOD}-seed0"]["deps"]
-    assert str((EXAMPLE / "sdmb_plugin_example").resolve()) in deps and "sdmb/spiking.py" in deps
+    assert str((EXAMPLE / "sdmb_plugin_example").resolve()) in deps and "sdmb/models/spiking.py" in deps

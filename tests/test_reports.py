@@ -11,19 +11,19 @@ import pandas as pd
 import pytest
 from rliable import metrics as rly
 
-from sdmb.io import read_json, sha256_of, write_json
-from sdmb.layout import Paths
+from sdmb.core.io import read_json, sha256_of, write_json
+from sdmb.core.layout import Paths
 from sdmb.reports import Plan, PlannedRun, ReportSettings, build_appendix, build_tables
 from sdmb.reports.appendix import compile_pdf, escape
 from sdmb.reports.collect import collect_runs, mean_of_last
 from sdmb.reports.grids import Section, hyperparameter_grid
 from sdmb.reports.statistics import (
-    AGGREGATES,
-    compute_aggregates,
-    improvement_batch,
-    interval_estimates,
-    probability_of_improvement,
-)
+                                     AGGREGATES,
+                                     compute_aggregates,
+                                     improvement_batch,
+                                     interval_estimates,
+                                     probability_of_improvement,
+                                     )
 
 REPORTED = Path(__file__).resolve().parents[1] / "paper" / "reported.csv"
 REPS = 200  # bootstrap replicates in tests: enough for the known bounds below, fast
@@ -175,7 +175,7 @@ def _metrics(task: str, method: str, seed: int, last: float) -> dict:
 @pytest.fixture(scope="module")
 def workspace(tmp_path_factory) -> dict:
     root = tmp_path_factory.mktemp("reports")
-    runs, data, ckpt = root / "results" / "runs", root / "data", root / "checkpoints"  # the layout of sdmb.layout
+    runs, data, ckpt = root / "results" / "runs", root / "data", root / "checkpoints"  # the layout of sdmb.core.layout
     for task in (TASK_MR, TASK_DOOR, TASK_SMOKE):
         info = {"task": task, "source": "generated", "ids": [f"local/{task}"], "sha256": f"sha-{task}" + "0" * 50,
                 "episodes": 10, "steps": 1000, "reference": [-20.272305, 3234.3], "reference_source": "d4rl"}

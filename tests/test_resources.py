@@ -6,11 +6,11 @@ from pathlib import Path
 
 import pytest
 
-from sdmb import resources
-from sdmb.config import get_profile, load_params, run_settings
-from sdmb.pipeline import plan
-from sdmb.layout import Paths
-from sdmb.methods import builtin_methods, get_method
+from sdmb.core.layout import Paths
+from sdmb.models.methods import builtin_methods, get_method
+from sdmb.pipeline import resources
+from sdmb.pipeline.config import get_profile, load_params, run_settings
+from sdmb.pipeline.stages import plan
 
 ROOT = Path(__file__).resolve().parents[1]
 

@@ -1,11 +1,11 @@
-"""The LIF neuron, spike capture, the firing-rate recorder and PTNorm (sdmb/spiking.py)."""
+"""The LIF neuron, spike capture, the firing-rate recorder and PTNorm (sdmb/models/spiking.py)."""
 
 import pytest
 import torch
 import torch.nn.functional as F
 from torch import nn
 
-from sdmb.spiking import LIF, FiringRateRecorder, PTNorm, capture_spikes, lif_forward, ptnorm_lambda, set_progress
+from sdmb.models.spiking import LIF, FiringRateRecorder, PTNorm, capture_spikes, lif_forward, ptnorm_lambda, set_progress
 
 
 def naive_lif(x: torch.Tensor, decay=0.25, threshold=0.5, width=0.5) -> torch.Tensor:

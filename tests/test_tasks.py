@@ -2,9 +2,9 @@
 
 import pytest
 
-from sdmb.envs import make_env
-from sdmb.errors import UserError
-from sdmb.tasks import PAPER_TASKS, TASKS, get_task
+from sdmb.core.errors import UserError
+from sdmb.data.envs import make_env
+from sdmb.data.tasks import PAPER_TASKS, TASKS, get_task
 
 
 def test_the_papers_21_tasks_are_registered():

@@ -2,8 +2,8 @@
 
 from pathlib import Path
 
-from sdmb.layout import Paths
-from sdmb.timings import CPU_NOTE, stage_times, timings_markdown
+from sdmb.core.layout import Paths
+from sdmb.pipeline.timings import CPU_NOTE, stage_times, timings_markdown
 
 HEADER = "s\th:m:s\tmax_rss\tmax_vms\tmax_uss\tmax_pss\tio_in\tio_out\tmean_load\tcpu_time\n"
 

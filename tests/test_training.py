@@ -5,9 +5,9 @@ import pytest
 import torch
 
 from baselines.bc import BC, BCConfig
-from sdmb.methods import Dims
-from sdmb.training import TrainConfig, lr_lambda, make_optimizer, train
-from sdmb.trajectories import TrajectorySampler, compute_normalization
+from sdmb.models.methods import Dims
+from sdmb.running.training import TrainConfig, lr_lambda, make_optimizer, train
+from sdmb.running.trajectories import TrajectorySampler, compute_normalization
 
 
 def _sampler():
@@ -74,7 +74,7 @@ def test_a_stopped_run_resumes_where_it_stopped(tmp_path):
 
 def test_weight_decay_reaches_every_parameter_as_in_the_references():
     import baselines.dt  # noqa: F401  registers DT, whose token embeddings once escaped decay by name
-    from sdmb.methods import get_method
+    from sdmb.models.methods import get_method
 
     spec = get_method("dt")
     model = spec.build(spec.config_cls(embed_dim=16, n_layer=1, context_length=4), Dims(3, 1, 100))

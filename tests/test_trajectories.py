@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 import torch
 
-from sdmb.trajectories import Normalization, TrajectorySampler, compute_normalization, returns_to_go
+from sdmb.running.trajectories import Normalization, TrajectorySampler, compute_normalization, returns_to_go
 
 
 def _trajectories():

@@ -24,7 +24,7 @@ import pytest
 import torch
 import yaml
 
-from sdmb.integrity import file_hash
+from sdmb.core.integrity import file_hash
 from tests.test_integrity import ROOT, TASK, copy, flip_middle, one_sentence_error, only, sdmb  # noqa: F401 (copy: a fixture)
 
 pytestmark = pytest.mark.slow
@@ -124,8 +124,8 @@ def test_a_policy_zip_whose_tensor_file_would_run_code_is_refused(copy, tmp_path
 
 
 def test_the_safe_loader_rolls_out_the_dataset_plain_sb3_load_rolls_out(workspace, tmp_path, monkeypatch):
-    from sdmb import behaviour
-    from sdmb.datasets import dataset_hash
+    from sdmb.data import behaviour
+    from sdmb.data.datasets import dataset_hash
 
     monkeypatch.chdir(tmp_path)
     home = only(workspace, "**/behaviour/pendulum/training.json").parent
@@ -161,7 +161,7 @@ def lock_dataset(workdir: Path) -> Path:
 
 def tamper_dataset(folder: Path) -> None:
     """Flip bytes of the HDF5 and rewrite dataset.json to match, as whoever controls a remote can."""
-    from sdmb.io import hashes_of
+    from sdmb.core.io import hashes_of
 
     hdf5 = only(folder, "**/main_data.hdf5")
     flip_middle(hdf5)
@@ -236,7 +236,7 @@ def test_tables_in_a_fresh_clone_keep_every_record_and_leave_the_frozen_tree_byt
 
 def test_dvc_lock_is_read_from_where_the_process_is_now(tmp_path, monkeypatch):
     """A process that changes directory (a test run, a reproduction) reads the dvc.lock there, not one it read before."""
-    from sdmb.integrity import locked_md5
+    from sdmb.core.integrity import locked_md5
 
     for name, md5 in (("a", "0" * 32), ("b", "1" * 32)):
         (tmp_path / name).mkdir()

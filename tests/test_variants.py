@@ -1,4 +1,4 @@
-"""Method variants (sdmb/variants.py): parsing, settings, sweeps, stamps, DVC stage names, the Snakemake plan."""
+"""Method variants (sdmb/models/variants.py): parsing, settings, sweeps, stamps, DVC stage names, the Snakemake plan."""
 
 import re
 import subprocess
@@ -6,14 +6,14 @@ from pathlib import Path
 
 import pytest
 
-from sdmb.config import get_profile, load_params, run_settings
-from sdmb.dvc_stages import dvc_stages
-from sdmb.errors import UserError
-from sdmb.jobs import Graph
-from sdmb.layout import Paths
-from sdmb.methods import get_method
-from sdmb.pipeline import plan
-from sdmb.variants import format_value, make_name, parse
+from sdmb.core.errors import UserError
+from sdmb.core.layout import Paths
+from sdmb.models.methods import get_method
+from sdmb.models.variants import format_value, make_name, parse
+from sdmb.pipeline.config import get_profile, load_params, run_settings
+from sdmb.pipeline.dvc_stages import dvc_stages
+from sdmb.pipeline.jobs import Graph
+from sdmb.pipeline.stages import plan
 
 REPO = Path(__file__).resolve().parents[1]
 PARAMS = load_params(REPO / "params.yaml")
@@ -90,7 +90,7 @@ def test_a_method_listed_and_swept_is_refused():
 
 
 def test_each_variant_has_its_own_settings_stamp():
-    """Its name holds what it changes (sdmb/variants.py): its stamp holds the keys its base method reads."""
+    """Its name holds what it changes (sdmb/models/variants.py): its stamp holds the keys its base method reads."""
     paths = Paths.for_profile(PARAMS, SENSITIVITY.name)
     stamps = Graph(PARAMS, SENSITIVITY, paths, plan(SENSITIVITY, paths)).stamps()
     assert {f"train-{m}" for m in SENSITIVITY.methods} <= set(stamps)
@@ -109,7 +109,7 @@ def test_dvc_stage_names_keep_to_dvcs_characters():
     assert all(re.fullmatch(r"[A-Za-z0-9_-]+", name) for name in stages)  # '@' is DVC's foreach separator
     train = stages["train-hopper-medium-sdmb_beta_0_1-seed0"]  # "@", "=", "." become "_"
     assert train["cmd"].endswith("train hopper-medium sdmb@beta=0.1 0")
-    assert "methods.sdmb" in train["params"] and "sdmb/variants.py" in train["deps"]
+    assert "methods.sdmb" in train["params"] and "sdmb/models/variants.py" in train["deps"]
     assert sum(name.startswith("train-") for name in stages) == 14 * 3
 
 
@@ -161,7 +161,7 @@ def test_the_sensitivity_report_puts_each_value_of_a_setting_in_order_beside_the
 
 
 def test_every_method_of_the_sensitivity_profile_builds_its_model():
-    from sdmb.methods import Dims, build_config
+    from sdmb.models.methods import Dims, build_config
 
     dims = Dims(11, 3, 1000)  # hopper's
     layers = set()
@@ -191,8 +191,8 @@ def test_the_findings_name_a_setting_that_meets_the_papers_claim(tmp_path):
 
 
 def test_a_published_study_is_copied_whole_and_linked_from_the_frozen_tables(tmp_path):
-    from sdmb.errors import UserError
-    from sdmb.layout import Paths
+    from sdmb.core.errors import UserError
+    from sdmb.core.layout import Paths
     from sdmb.reports.published import committed_studies, publish_study
     from sdmb.reports.sensitivity import build_sensitivity
 
@@ -216,7 +216,7 @@ def test_a_published_study_is_copied_whole_and_linked_from_the_frozen_tables(tmp
 
 
 def test_a_report_without_a_plan_reads_a_variants_energy_as_its_base_methods():
-    from sdmb.layout import Paths
+    from sdmb.core.layout import Paths
     from sdmb.reports.collect import Plan, PlannedRun
 
     plan = Plan.discover(Paths(Path("nowhere")))

@@ -4,7 +4,7 @@
 #   snakemake --workflow-profile profiles/slurm --config profile=paper
 #
 # Edit the lines marked EDIT for your cluster; everything else can stay. Each rule's threads,
-# mem_mb, runtime (minutes) and gpu come from sdmb/resources.py (measured step times), so
+# mem_mb, runtime (minutes) and gpu come from sdmb/pipeline/resources.py (measured step times), so
 # only override them below if your nodes are much slower or faster.
 executor: slurm
 jobs: 200                    # Slurm jobs queued or running at once

@@ -18,27 +18,27 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from sdmb.errors import UserError
-from sdmb.io import atomic_path
+from sdmb.core.errors import UserError
+from sdmb.core.io import atomic_path
+from sdmb.core.schema import Energy
+from sdmb.core.validation import validate
 from sdmb.reports.collect import PROTOCOL_LABELS, PROTOCOLS
 from sdmb.reports.figures import Figure
 from sdmb.reports.grids import (
-    OVERRIDE,
-    PARTIAL,
-    PROTOCOL_TEXT,
-    Cell,
-    Grid,
-    Section,
-    aggregate_grid,
-    dataset_grid,
-    energy_grid,
-    hyperparameter_grid,
-    score_grids,
-)
+                                OVERRIDE,
+                                PARTIAL,
+                                PROTOCOL_TEXT,
+                                Cell,
+                                Grid,
+                                Section,
+                                aggregate_grid,
+                                dataset_grid,
+                                energy_grid,
+                                hyperparameter_grid,
+                                score_grids,
+                                )
 from sdmb.reports.markdown import improvement_text, interval_text
 from sdmb.reports.report import Report
-from sdmb.schema import Energy
-from sdmb.validation import validate
 
 _SPECIAL = {
     "\\": r"\textbackslash{}", "&": r"\&", "%": r"\%", "$": r"\$", "#": r"\#", "_": r"\_", "{": r"\{",

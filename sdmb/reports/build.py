@@ -5,7 +5,7 @@
     build_appendix -> <paper>/appendix.tex, and appendix.pdf beside it when asked and pdflatex
                       is installed
 
-Both take the tree (sdmb.layout.Paths, the one authority on where each file lives), the plan and
+Both take the tree (sdmb.core.layout.Paths, the one authority on where each file lives), the plan and
 the report's settings.
 """
 
@@ -16,8 +16,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from sdmb.io import atomic_path, write_text
-from sdmb.layout import Paths
+from sdmb.core.io import atomic_path, write_text
+from sdmb.core.layout import Paths
 from sdmb.reports.appendix import compile_pdf, render_appendix
 from sdmb.reports.collect import Plan, runs_frame
 from sdmb.reports.figures import figure_plan, write_figures

@@ -16,11 +16,11 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from sdmb.errors import UserError
-from sdmb.io import read_json
-from sdmb.layout import Paths
-from sdmb.methods import registered
-from sdmb.variants import parse
+from sdmb.core.errors import UserError
+from sdmb.core.io import read_json
+from sdmb.core.layout import Paths
+from sdmb.models.methods import registered
+from sdmb.models.variants import parse
 
 # How a run's learning curve becomes one score (every table, statistic and CSV row names its protocol):
 #   last   the final evaluation at the primary (first) target
@@ -51,7 +51,7 @@ class Plan:
 
     @classmethod
     def from_pipeline(cls, plan: Mapping[str, Any], unavailable: Mapping[str, str]) -> "Plan":
-        """The report's plan from `sdmb.pipeline.plan`'s ({"runs", "energy_runs"}) and the tasks that cannot be had."""
+        """The report's plan from `sdmb.pipeline.stages.plan`'s ({"runs", "energy_runs"}) and the tasks that cannot be had."""
         planned = lambda runs: [PlannedRun(str(r["task"]), str(r["method"]), int(r["seed"])) for r in runs]  # noqa: E731
         return cls(planned(plan["runs"]), dict(unavailable), set(planned(plan["energy_runs"])))
 

@@ -19,8 +19,8 @@ import numpy as np  # noqa: E402
 from matplotlib.figure import Figure as MplFigure  # noqa: E402
 from rliable import plot_utils  # noqa: E402
 
-from sdmb.io import atomic_path  # noqa: E402
-from sdmb.methods import builtin_methods  # noqa: E402
+from sdmb.core.io import atomic_path  # noqa: E402
+from sdmb.models.methods import builtin_methods  # noqa: E402
 from sdmb.reports.collect import LAST_K, PROTOCOL_LABELS, learning_curve, order_methods  # noqa: E402
 from sdmb.reports.paper import ENERGY_COMPONENTS, ENERGY_TASK, display_name  # noqa: E402
 

@@ -12,7 +12,7 @@ from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
-from sdmb.d4rl import versions_note
+from sdmb.data.d4rl import versions_note
 from sdmb.reports.collect import LAST_K, PROTOCOL_LABELS
 from sdmb.reports.paper import ENERGY_COMPONENTS, ENERGY_TASK, PAPER_ENERGY_REDUCTION_PCT, display_name
 from sdmb.reports.tables import MEAN_ROW, EnergyTable, ScoreRow, ScoreTable

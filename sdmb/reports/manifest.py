@@ -4,7 +4,7 @@ Enough to tell, later, whether two tables.md came from the same datasets, checkp
 code: the sha256 of every input file, the package versions, the git commit and whether the
 working tree had uncommitted changes.
 
-The frozen tree's manifest is part of the trust root (sdmb.integrity), so it never erases itself:
+The frozen tree's manifest is part of the trust root (sdmb.core.integrity), so it never erases itself:
 a record of a file this command cannot see (a fresh clone before `dvc pull`) is kept as it was,
 and only a file this machine made (a receipt) may change its record; a file that differs from its
 record without one keeps the record, with a warning. A manifest whose records did not change is
@@ -22,10 +22,10 @@ from collections.abc import Iterable
 from importlib import metadata
 from pathlib import Path
 
-from sdmb.checkpoints import weights_digest
-from sdmb.integrity import CorruptArtifact, made_here
-from sdmb.io import read_json, sha256_of, write_json
-from sdmb.layout import Paths
+from sdmb.core.integrity import CorruptArtifact, made_here
+from sdmb.core.io import read_json, sha256_of, write_json
+from sdmb.core.layout import Paths
+from sdmb.running.checkpoints import weights_digest
 
 log = logging.getLogger(__name__)
 BOOKKEEPING = ("created", "git")  # about the command that wrote the manifest, not about what it records
@@ -80,7 +80,7 @@ def _file_entry(path: Path) -> dict[str, str] | None:
 
 
 def _checkpoint_entry(path: Path) -> dict[str, str | None] | None:
-    """The file's sha256 and its weights' (sdmb.checkpoints.weights_digest; None where it cannot be read)."""
+    """The file's sha256 and its weights' (sdmb.running.checkpoints.weights_digest; None where it cannot be read)."""
     entry = _file_entry(path)
     if entry is None:
         return None

@@ -6,18 +6,18 @@ from __future__ import annotations
 from sdmb.reports.collect import PROTOCOL_LABELS, PROTOCOLS
 from sdmb.reports.figures import Figure
 from sdmb.reports.grids import (
-    PROTOCOL_TEXT,
-    Cell,
-    Grid,
-    Section,
-    energy_grid,
-    env_versions_note,
-    fmt,
-    fmt_energy,
-    fmt_paper,
-    fmt_summary,
-    score_grids,
-)
+                                PROTOCOL_TEXT,
+                                Cell,
+                                Grid,
+                                Section,
+                                energy_grid,
+                                env_versions_note,
+                                fmt,
+                                fmt_energy,
+                                fmt_paper,
+                                fmt_summary,
+                                score_grids,
+                                )
 from sdmb.reports.paper import ENERGY_COMPONENTS, ENERGY_TASK, PAPER_ENERGY_REDUCTION_PCT, PAPER_ONLY_METHODS, display_name
 from sdmb.reports.report import Report
 from sdmb.reports.statistics import GAMMA

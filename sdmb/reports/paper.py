@@ -1,7 +1,7 @@
 """The paper's reported numbers (paper/reported.csv) and the method names that link them to runs.
 
 Runs name methods as the registry does (`sdmb-noentropy`); the paper's tables as the paper does
-(`SDMB-noentropy`, shown as "SDMB w/o entropy"). Each method's spec (sdmb/methods.py) declares both
+(`SDMB-noentropy`, shown as "SDMB w/o entropy"). Each method's spec (sdmb/models/methods.py) declares both
 names; this module reads them.
 """
 
@@ -13,8 +13,8 @@ from dataclasses import dataclass
 
 import pandas as pd
 
-from sdmb.errors import UserError
-from sdmb.methods import builtin_methods, registered
+from sdmb.core.errors import UserError
+from sdmb.models.methods import builtin_methods, registered
 
 # Baselines the paper reports but this harness does not reproduce.
 PAPER_ONLY_METHODS = ("CQL", "FCNet", "SpikeGPT", "SpikeBert")

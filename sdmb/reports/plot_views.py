@@ -1,6 +1,6 @@
 """<results>/plots/*.csv: long-form tables of what the runs logged, for `dvc plots show` and `dvc plots diff`.
 
-One row per observation, the columns VIEWS names; dvc.yaml's top-level `plots:` (sdmb/dvc_plots.py)
+One row per observation, the columns VIEWS names; dvc.yaml's top-level `plots:` (sdmb/pipeline/dvc_plots.py)
 draws them with templates that colour by method and facet by task, so a view never needs
 reshaping for a new method or task.
 
@@ -17,7 +17,7 @@ from pathlib import Path
 
 import pandas as pd
 
-from sdmb.io import atomic_path
+from sdmb.core.io import atomic_path
 from sdmb.reports.collect import RunRecord
 from sdmb.reports.summary import energy_uj, mean_firing_rate
 

@@ -13,9 +13,9 @@ import shutil
 import subprocess
 from pathlib import Path
 
-from sdmb.errors import UserError
-from sdmb.io import atomic_path, write_json
-from sdmb.layout import Paths
+from sdmb.core.errors import UserError
+from sdmb.core.io import atomic_path, write_json
+from sdmb.core.layout import Paths
 from sdmb.reports.sensitivity import robustness_across
 
 REPORTS = ("sensitivity", "robustness")  # what sdmb/reports/sensitivity.py writes beside a profile's tables.md

@@ -13,7 +13,7 @@ from typing import Any
 
 import pandas as pd
 
-from sdmb.layout import Paths
+from sdmb.core.layout import Paths
 from sdmb.reports.collect import PROTOCOLS, Plan, RunRecord, collect_runs, load_datasets, order_methods, scores_frame
 from sdmb.reports.grids import flatten, format_value
 from sdmb.reports.paper import Reported
@@ -43,7 +43,7 @@ class DatasetInfo:
 
     @property
     def source_label(self) -> str:
-        """The source, saying so where the data are not D4RL's (Minari's mujoco/ re-collection, sdmb/d4rl.py)."""
+        """The source, saying so where the data are not D4RL's (Minari's mujoco/ re-collection, sdmb/data/d4rl.py)."""
         return (self.source or "") + (" (not D4RL's data)" if self.d4rl_data is False else "")
 
 

@@ -23,13 +23,13 @@ import numpy as np  # noqa: E402
 import pandas as pd  # noqa: E402
 from matplotlib.figure import Figure as MplFigure  # noqa: E402
 
-from sdmb.io import atomic_path, write_text  # noqa: E402
-from sdmb.layout import Paths  # noqa: E402
-from sdmb.reports.findings import findings, robustness_findings  # noqa: E402
-from sdmb.tasks import split_task_name  # noqa: E402
+from sdmb.core.io import atomic_path, write_text  # noqa: E402
+from sdmb.core.layout import Paths  # noqa: E402
+from sdmb.data.tasks import split_task_name  # noqa: E402
+from sdmb.models.variants import format_value, parse  # noqa: E402
 from sdmb.reports.collect import Plan, RunRecord, collect_runs  # noqa: E402
+from sdmb.reports.findings import findings, robustness_findings  # noqa: E402
 from sdmb.reports.statistics import t_interval as interval  # noqa: E402
-from sdmb.variants import format_value, parse  # noqa: E402
 
 TERMS = ("action_loss", "mi_input", "reward_nll", "entropy_z")  # what SDMB's train.log records per log step
 END_ENTRIES = 5  # "the end of training": the mean of the last 5 log entries (500 steps at log_every 100)
@@ -263,7 +263,7 @@ def build_robustness(records: list[RunRecord], out_dir: Path) -> list[Path]:
         frame.to_csv(tmp, index=False, float_format="%.6g")
     lines = ["# Robustness to noise", "", scale_sentence(records), "",
              "Gaussian noise on the dataset's observations (obs) or actions (act) at a fraction of each dimension's "
-             "std in the clean dataset (sdmb/noise.py); level 0 is the clean task. Evaluation-time observation noise: "
+             "std in the clean dataset (sdmb/data/noise.py); level 0 is the clean task. Evaluation-time observation noise: "
              "`eval_obs_noise`. Normalised score, last protocol, mean [95% t-interval] over seeds. "
              "Per-seed rows: [robustness.csv](robustness.csv).", ""]
     if frame.empty:

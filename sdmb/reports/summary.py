@@ -24,7 +24,7 @@ from collections.abc import Iterable
 
 import numpy as np
 
-from sdmb.io import write_json
+from sdmb.core.io import write_json
 from sdmb.reports.collect import RunRecord, order_methods
 
 SIGNIFICANT_DIGITS = 4

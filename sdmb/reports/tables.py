@@ -11,19 +11,19 @@ from dataclasses import dataclass, field
 import numpy as np
 import pandas as pd
 
+from sdmb.data.tasks import STANDIN_SOURCE, TASKS
 from sdmb.reports.collect import PROTOCOLS, Plan, PlannedRun, RunRecord, order_methods
 from sdmb.reports.paper import (
-    ENERGY_COMPONENTS,
-    ENERGY_TASK,
-    PAPER_ENERGY_REDUCTION_PCT,
-    PAPER_ONLY_METHODS,
-    SUITE_MEAN_TASK,
-    PaperValue,
-    Reported,
-    paper_methods,
-)
+                                ENERGY_COMPONENTS,
+                                ENERGY_TASK,
+                                PAPER_ENERGY_REDUCTION_PCT,
+                                PAPER_ONLY_METHODS,
+                                SUITE_MEAN_TASK,
+                                PaperValue,
+                                Reported,
+                                paper_methods,
+                                )
 from sdmb.reports.statistics import Aggregates, Summary, summarize
-from sdmb.tasks import STANDIN_SOURCE, TASKS
 
 MEAN_ROW = "mean"
 ABLATION_METHODS = ("sdmb", "sdmb-noentropy", "pssa")
@@ -217,7 +217,7 @@ def _data_caveats(records: list[RunRecord], tasks: list[str]) -> list[str]:
     standins = sorted({r.task for r in mine if (r.metrics.get("dataset") or {}).get("source") == STANDIN_SOURCE})
     if standins:
         notes.append(f"{', '.join(standins)}: trained on a {STANDIN_SOURCE} (random-policy rollouts in the published "
-                     "Minari format, sdmb/standins.py), not on the published data; not comparable with the paper.")
+                     "Minari format, sdmb/data/standins.py), not on the published data; not comparable with the paper.")
     caps = sorted({r.metrics["protocol"]["max_episode_steps"] for r in mine if "max_episode_steps" in r.metrics.get("protocol", {})})
     if caps:
         notes.append(f"Evaluation episodes capped at {', '.join(map(str, caps))} steps (the profile's evaluation.max_episode_steps): "

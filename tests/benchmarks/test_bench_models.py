@@ -15,7 +15,7 @@ from torch import nn
 
 from baselines.dt import DecisionTransformer, DTConfig
 from baselines.pssa import PSSA, PSSAConfig
-from sdmb.methods import Batch, Dims
+from sdmb.models.methods import Batch, Dims
 
 DIMS = Dims(state_dim=11, action_dim=3, max_episode_steps=1000)
 

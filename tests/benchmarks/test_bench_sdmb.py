@@ -9,8 +9,8 @@ import pytest
 import torch
 
 from baselines.pssa import PSSA, PSSAConfig
-from sdmb.bottleneck import SDMB, SDMBConfig
-from sdmb.methods import Batch, Dims
+from sdmb.method.bottleneck import SDMB, SDMBConfig
+from sdmb.models.methods import Batch, Dims
 
 BATCH, K, WIDTH, T = 64, 20, 256, 4
 DIMS = Dims(state_dim=17, action_dim=6, max_episode_steps=1000)  # walker2d / halfcheetah sizes

@@ -23,14 +23,14 @@ import numpy as np
 import pytest
 import torch
 
-from sdmb.config import get_profile, load_params, run_settings
-from sdmb.datasets import load_dataset, minari_root, record_dataset, task_dir
-from sdmb.evaluation import EvalSettings, rollout
-from sdmb.methods import Dims, build_config, get_method
-from sdmb.runtime import bf16_supported
-from sdmb.tasks import get_task
-from sdmb.training import TrainConfig, make_optimizer
-from sdmb.trajectories import Normalization, TrajectorySampler
+from sdmb.data.datasets import load_dataset, minari_root, record_dataset, task_dir
+from sdmb.data.tasks import get_task
+from sdmb.models.methods import Dims, build_config, get_method
+from sdmb.pipeline.config import get_profile, load_params, run_settings
+from sdmb.running.evaluation import EvalSettings, rollout
+from sdmb.running.runtime import bf16_supported
+from sdmb.running.training import TrainConfig, make_optimizer
+from sdmb.running.trajectories import Normalization, TrajectorySampler
 
 ROOT = Path(__file__).resolve().parents[2]
 DIMS = Dims(state_dim=11, action_dim=3, max_episode_steps=1000)
@@ -78,7 +78,7 @@ def sampler_for(context_length: int, n_steps: int = 20_000) -> TrajectorySampler
 @pytest.mark.parametrize("size", ["quick", "reference"])
 @pytest.mark.parametrize("method", METHODS)
 def test_bench_training_step(benchmark, method, size):
-    """sample + loss + backward + clip + AdamW, as `sdmb.training.train` does, past PTNorm's warm-up (fp32)."""
+    """sample + loss + backward + clip + AdamW, as `sdmb.running.training.train` does, past PTNorm's warm-up (fp32)."""
     _bench_training_step(benchmark, method, size, bf16=False)
 
 

@@ -4,7 +4,7 @@ sdmb finds `SPIKING_MLP` through the entry point in pyproject.toml (group `sdmb.
 nothing in the harness names this package. docs/ADDING_A_METHOD.md walks through it.
 """
 
-from sdmb.methods import MethodSpec
+from sdmb.models.methods import MethodSpec
 from sdmb_plugin_example.model import SpikingMLPConfig, SpikingMLPPolicy
 
 SPIKING_MLP = MethodSpec(

@@ -9,7 +9,7 @@ then n_hidden layers of LIF -> Linear -> LayerNorm, a last LIF, and the head on 
     x = LN(fc_i(LIF_i(x)))   for each hidden layer [T, N, D]   fc_i reads spikes: SOPs
     a = tanh(mean_T head(LIF_out(x)))              [N, A]      head reads spikes: SOPs
 
-Every LIF is an `sdmb.spiking.LIF` registered as a submodule, so the shared firing-rate recorder
+Every LIF is an `sdmb.models.spiking.LIF` registered as a submodule, so the shared firing-rate recorder
 and the energy counter find it; each Linear after a LIF sees only 0/1 inputs, so the counter
 charges it accumulates (SOPs), not multiply-accumulates. LayerNorm is not counted (as in the
 paper); PSSA uses PTNorm instead, whose BatchNorm at evaluation is a per-feature affine map.
@@ -22,21 +22,21 @@ from dataclasses import dataclass
 import torch
 from torch import nn
 
-from sdmb.methods import Batch, Dims, PolicyModel
-from sdmb.schema import Bool, Count, NonNegative
-from sdmb.spiking import LIF
+from sdmb.core.schema import Bool, Count, NonNegative
+from sdmb.models.methods import Batch, Dims, PolicyModel
+from sdmb.models.spiking import LIF
 
 
 @dataclass
 class SpikingMLPConfig:
     """params.yaml `methods.spiking-mlp.model`; an unknown key there is refused by name, and a value
-    outside the range its type declares (sdmb.schema: Count >= 1, NonNegative >= 0) by its path."""
+    outside the range its type declares (sdmb.core.schema: Count >= 1, NonNegative >= 0) by its path."""
 
     hidden_dim: Count = 256  # D
     n_hidden: Count = 2  # LIF -> Linear -> LayerNorm layers
     time_steps: Count = 4  # T: the embedded input is repeated T times
     condition_on_returns: Bool = True  # input [s_t, R_t] and evaluation at every target return
-    lif_decay: NonNegative = 0.25  # sdmb.spiking.LIF defaults (DSFormer's)
+    lif_decay: NonNegative = 0.25  # sdmb.models.spiking.LIF defaults (DSFormer's)
     lif_threshold: NonNegative = 0.5
     surrogate_width: NonNegative = 0.5
 
@@ -58,7 +58,7 @@ class SpikingMLPPolicy(PolicyModel):
     """A PolicyModel on the last step of its window (K = 1, like BC: every window is one real step)."""
 
     context_length = 1
-    # Table 4's components by module path (sdmb.energy.classify); without this, the counter's naming
+    # Table 4's components by module path (sdmb.running.energy.classify); without this, the counter's naming
     # convention would put `hidden.*` under "other" (counted in the total, in no component).
     energy_components = {"embed": "embedding", "hidden": "mlp", "head": "prediction-head"}
 
@@ -83,7 +83,7 @@ class SpikingMLPPolicy(PolicyModel):
 
     def loss(self, batch: Batch, progress: float) -> tuple[torch.Tensor, dict[str, float]]:
         # K = 1: the window's only step is real (the sampler's windows end on a real transition),
-        # so no mask is needed; with K > 1, weight the loss by batch.mask (sdmb.model_helpers.masked_mse).
+        # so no mask is needed; with K > 1, weight the loss by batch.mask (sdmb.models.helpers.masked_mse).
         predicted = self(batch.states[:, -1], batch.returns_to_go[:, -1])  # [B, A]
         loss = ((predicted - batch.actions[:, -1]) ** 2).mean()
         return loss, {"action_loss": loss.item()}

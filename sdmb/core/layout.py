@@ -1,0 +1,174 @@
+"""Where every artifact of a profile lives: the one place that decides the layout.
+
+The frozen profile (params.yaml `paths.frozen_profile`, the default `quick`) owns the
+repository root, because its outputs are committed and DVC-tracked:
+
+    data/<task>/                                    Minari datasets + dataset.json
+    data/behaviour/<domain>/                        behaviour policies of generated datasets
+    checkpoints/<task>/<method>/seed<k>/            model.pt, history.json
+    results/runs/<task>/<method>/seed<k>/           metrics.json, energy.json
+    results/                                        tables, figures, manifest, stamps, logs
+    paper/appendix.tex
+
+Every other profile gets the same tree under `out/<profile>/` (params.yaml
+`paths.profiles_root`), and a reproduction or any other run can be pointed at its own root,
+so no command of one profile can touch another's files.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+from sdmb.core.errors import UserError
+
+
+@dataclass(frozen=True)
+class Paths:
+    root: Path
+
+    @classmethod
+    def for_profile(cls, params: dict, profile_name: str, root: str | Path | None = None) -> "Paths":
+        """The tree of `profile_name`: `root` when given, the repository root for the frozen profile, else out/<profile>."""
+        if root not in (None, ""):
+            return cls(Path(root))
+        layout = params.get("paths") or {}
+        for key in ("frozen_profile", "profiles_root"):
+            if not isinstance(layout.get(key), str) or not layout[key]:
+                raise UserError(f"params.yaml paths.{key} must be a non-empty string: restore it from the repository's params.yaml.")
+        if profile_name == layout["frozen_profile"]:
+            return cls(Path("."))
+        return cls(Path(layout["profiles_root"]) / profile_name)
+
+    @property
+    def data(self) -> Path:
+        return self.root / "data"
+
+    @property
+    def behaviour(self) -> Path:
+        return self.root / "data" / "behaviour"
+
+    @property
+    def checkpoints(self) -> Path:
+        return self.root / "checkpoints"
+
+    @property
+    def results(self) -> Path:
+        return self.root / "results"
+
+    @property
+    def paper(self) -> Path:
+        return self.root / "paper"
+
+    @property
+    def logs(self) -> Path:
+        return self.results / "logs"
+
+    @property
+    def stamps(self) -> Path:
+        """Settings stamps: rewritten only when a job's settings change, so their mtime drives reruns."""
+        return self.results / "stamps"
+
+    @property
+    def runs(self) -> Path:
+        return self.results / "runs"
+
+    @property
+    def figures(self) -> Path:
+        return self.results / "figures"
+
+    @property
+    def studies(self) -> Path:
+        """Study profiles' reports published into this tree (sdmb/reports/published.py)."""
+        return self.results / "studies"
+
+    def study_dir(self, profile: str) -> Path:
+        return self.studies / profile
+
+    def behaviour_dir(self, domain: str) -> Path:
+        return self.behaviour / domain
+
+    def dataset_dir(self, task: str) -> Path:
+        return self.data / task
+
+    def run_dir(self, task: str, method: str, seed: int | str) -> Path:
+        return self.runs / task / method / f"seed{seed}"
+
+    def checkpoint_dir(self, task: str, method: str, seed: int | str) -> Path:
+        return self.checkpoints / task / method / f"seed{seed}"
+
+    # The files Snakemake tracks, one function each, so the Snakefile and sdmb.pipeline.freshness agree.
+    def behaviour_info(self, domain: str) -> Path:
+        return self.behaviour_dir(domain) / "training.json"
+
+    def dataset_info(self, task: str) -> Path:
+        return self.dataset_dir(task) / "dataset.json"
+
+    def model(self, task: str, method: str, seed: int | str) -> Path:
+        return self.checkpoint_dir(task, method, seed) / "model.pt"
+
+    def history(self, task: str, method: str, seed: int | str) -> Path:
+        return self.checkpoint_dir(task, method, seed) / "history.json"
+
+    def metrics(self, task: str, method: str, seed: int | str) -> Path:
+        return self.run_dir(task, method, seed) / "metrics.json"
+
+    def energy(self, task: str, method: str, seed: int | str) -> Path:
+        return self.run_dir(task, method, seed) / "energy.json"
+
+    @property
+    def tables_md(self) -> Path:
+        return self.results / "tables.md"
+
+    @property
+    def tables_csv(self) -> Path:
+        return self.results / "tables.csv"
+
+    @property
+    def runs_csv(self) -> Path:
+        return self.results / "runs.csv"
+
+    @property
+    def manifest(self) -> Path:
+        return self.results / "manifest.json"
+
+    @property
+    def summary(self) -> Path:
+        """The tables' headline numbers, which DVC's metrics read."""
+        return self.results / "summary.json"
+
+    @property
+    def views(self) -> Path:
+        """The tables' plot views, which DVC's plots read (sdmb/pipeline/dvc_plots.py)."""
+        return self.results / "plots"
+
+    def tables_outputs(self) -> list[Path]:
+        """The files of `sdmb tables` that Snakemake tracks."""
+        return [self.tables_md, self.tables_csv, self.runs_csv, self.manifest]
+
+    def tables_written(self) -> list[Path]:
+        """Everything `sdmb tables` writes, folders included: what DVC tracks."""
+        return [self.tables_md, self.tables_csv, self.runs_csv, self.figures, self.manifest, self.views]
+
+    def datasets_on_disk(self) -> list[str]:
+        """The tasks with a dataset.json in this tree."""
+        return sorted(info.parent.name for info in self.data.glob("*/dataset.json"))
+
+    def finished_runs(self) -> list[tuple[str, str, int]]:
+        """(task, method, seed) of every run with a metrics.json in this tree, for a report without a plan."""
+        found = []
+        for path in sorted(self.runs.glob("*/*/seed*/metrics.json")):
+            seed_dir = path.parent
+            seed = seed_dir.name.removeprefix("seed")
+            if seed.isdigit():
+                found.append((seed_dir.parent.parent.name, seed_dir.parent.name, int(seed)))
+        return found
+
+    @property
+    def availability(self) -> Path:
+        """Which tasks' data could be had when the tables were last built (the `availability` job)."""
+        return self.results / "availability.json"
+
+    @property
+    def appendix(self) -> Path:
+        return self.paper / "appendix.tex"
