@@ -31,7 +31,7 @@ except UserError as error:  # one sentence, as from the sdmb command, not a trac
     sys.exit(2)
 SDMB = f"sdmb --params {workflow.configfiles[0]} --profile {PROFILE.name}" + (f" --root {ROOT}" if ROOT else "")
 RUN = ("{task}", "{method}", "{seed}")
-RES = ProfileResources(config, PROFILE, PLAN["generated_tasks"])  # threads, mem_mb, runtime, gpu of every job
+RES = ProfileResources(config, PROFILE, PLAN.generated_tasks)  # threads, mem_mb, runtime, gpu of every job
 
 LOST = []  # outputs missing from their folders (a kill, a deletion): `all` asks for them, or Snakemake would skip them
 if workflow.is_main_process:  # jobs on a cluster re-read this file: only the scheduler settles
@@ -47,7 +47,7 @@ localrules: all, availability, download  # on the submit host: it has the networ
 
 wildcard_constraints:  # names hold regex characters (sdmb@beta=0.1, hopper-medium+obs0.1): escaped
     seed=r"\d+",
-    task="|".join(map(re.escape, PLAN["dataset_tasks"])),
+    task="|".join(map(re.escape, PLAN.dataset_tasks)),
     method="|".join(map(re.escape, PROFILE.methods)),
 
 
@@ -72,7 +72,7 @@ checkpoint availability:  # which tasks' data can be had now (network included):
     output:
         PATHS.availability,
     params:  # a dataset fetched by hand makes the check run again
-        present=[t for t in PLAN["download_tasks"] if PATHS.dataset_info(t).exists()],
+        present=[t for t in PLAN.download_tasks if PATHS.dataset_info(t).exists()],
     log:
         PATHS.logs / "availability.log",
     threads: 1

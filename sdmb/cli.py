@@ -108,7 +108,7 @@ def run(argv: list[str] | None = None) -> int:
     params = load_params(args.params)
     profile, paths = pipeline.resolve(params, getattr(args, "artifacts_profile", None) or args.profile, args.root)
     if args.command == "plan":
-        planned = {**pipeline.plan(profile, paths), "unavailable": pipeline.unavailable_tasks(profile, paths)}
+        planned = pipeline.plan(profile, paths).with_unavailable(pipeline.unavailable_tasks(profile, paths)).as_json()
         if args.output:
             from sdmb.core.io import write_json
 

@@ -1,8 +1,10 @@
 """A scratch git repository holding a smaller smoke pipeline (one method) run with `dvc repro` and committed,
-and the bundle `sdmb artifacts export` makes of it: each artifact test file builds one (module fixtures)."""
+and the bundle `sdmb artifacts export` makes of it: built once per test run and shared by every worker
+(`shared_origin`; conftest.py's `smoke_origin` and `smoke_bundle` fixtures)."""
 
 from __future__ import annotations
 
+import fcntl
 import os
 import shutil
 import subprocess
@@ -56,3 +58,19 @@ def export_bundle(origin: Path, dest: Path) -> Path:
     printed = run(sdmb("artifacts", "export", "--tar", str(dest)), origin).stdout
     assert "objects" in printed and "README.md" in printed
     return dest
+
+
+def shared_origin(base: Path) -> tuple[Path, Path]:
+    """The frozen-smoke origin and its bundle under `base`, made by the first worker to ask; the others
+    wait on a lock and reuse them. Tests copy or clone the origin before changing anything in it."""
+    origin, bundle, done = base / "smoke-origin", base / "smoke-published" / "sdmb-smoke", base / "smoke-origin.done"
+    with open(base / "smoke-origin.lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)  # released when the file closes, also if this worker dies
+        if not done.exists():
+            for stale in (origin, bundle.parent):
+                shutil.rmtree(stale, ignore_errors=True)
+            origin.mkdir()
+            bundle.parent.mkdir()
+            export_bundle(make_origin(origin, frozen=True), bundle)
+            done.touch()
+    return origin, bundle

@@ -15,20 +15,19 @@ from pathlib import Path
 import pytest
 
 from sdmb.pipeline.artifacts import Output, cached_outputs
-from smoke_repo import export_bundle, make_origin, run, sdmb
+from smoke_repo import run, sdmb
 
 pytestmark = pytest.mark.slow
 
 
 @pytest.fixture(scope="module")
-def origin(tmp_path_factory) -> Path:
-    """A git repository holding a smaller smoke pipeline (one method), run with `dvc repro` and committed."""
-    return make_origin(tmp_path_factory.mktemp("origin"))
+def origin(smoke_origin) -> Path:
+    return smoke_origin
 
 
 @pytest.fixture(scope="module")
-def bundle(origin, tmp_path_factory) -> Path:
-    return export_bundle(origin, tmp_path_factory.mktemp("published") / "sdmb-smoke")
+def bundle(smoke_bundle) -> Path:
+    return smoke_bundle
 
 
 def test_the_bundle_holds_every_cached_output_with_checksums(origin, bundle):

@@ -23,7 +23,7 @@ import pytest
 
 from sdmb.core.integrity import file_hash
 from sdmb.pipeline.artifacts import cached_outputs, object_path
-from smoke_repo import ENV, ROOT, export_bundle, make_origin, run, sdmb
+from smoke_repo import ENV, ROOT, run, sdmb
 from test_integrity import one_sentence_error
 
 pytestmark = pytest.mark.slow
@@ -79,14 +79,13 @@ def test_a_tree_whose_records_name_another_profile_is_refused(frozen_tree, tmp_p
 
 # ------------------------------------------------------------------------- a bundle, imported
 @pytest.fixture(scope="module")
-def origin(tmp_path_factory) -> Path:
-    """A smoke pipeline as the frozen profile of a scratch repository, run with `dvc repro` and committed."""
-    return make_origin(tmp_path_factory.mktemp("origin"), frozen=True)
+def origin(smoke_origin) -> Path:
+    return smoke_origin
 
 
 @pytest.fixture(scope="module")
-def bundle(origin, tmp_path_factory) -> Path:
-    return export_bundle(origin, tmp_path_factory.mktemp("published") / "sdmb-smoke")
+def bundle(smoke_bundle) -> Path:
+    return smoke_bundle
 
 
 @pytest.fixture

@@ -7,7 +7,7 @@ from pathlib import Path
 from sdmb.core.layout import Paths
 from sdmb.pipeline.config import get_profile, load_params
 from sdmb.pipeline.stages import plan, stage_appendix
-from sdmb.reports import Plan, ReportSettings, build_tables
+from sdmb.reports import ReportSettings, build_tables
 from sdmb.reports.published import committed_studies
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -22,7 +22,7 @@ def test_committed_tables_regenerate_from_the_committed_runs(tmp_path):
     scratch.runs.symlink_to(frozen.runs)
     settings = ReportSettings(profile.name, profile.raw, ROOT / "paper/reported.csv",
                               bootstrap_reps=int(profile.raw["bootstrap_reps"]))
-    build_tables(scratch, Plan.from_pipeline(plan(profile, frozen), {}), settings, committed_studies(frozen))
+    build_tables(scratch, plan(profile, frozen), settings, committed_studies(frozen))
     assert scratch.tables_md.read_text() == frozen.tables_md.read_text()
     assert scratch.tables_csv.read_text() == frozen.tables_csv.read_text()
 

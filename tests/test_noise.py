@@ -185,8 +185,8 @@ def test_the_noise_profile_plans_the_parent_once_and_each_noisy_dataset_from_it(
     profile = get_profile(params, "noise")
     paths = Paths.for_profile(params, profile.name)
     planned = plan(profile, paths)
-    assert planned["dataset_tasks"][0] == "hopper-medium" and len(planned["noisy_tasks"]) == 4
-    assert planned["generated_tasks"] == ["hopper-medium"] and len(planned["runs"]) == 5 * 5 * 3
+    assert planned.dataset_tasks[0] == "hopper-medium" and len(planned.noisy_tasks) == 4
+    assert planned.generated_tasks == ["hopper-medium"] and len(planned.runs) == 5 * 5 * 3
     stages = dvc_stages(params, profile, paths)["stages"]
     noisy = stages["dataset-hopper-medium_obs0_2"]
     assert noisy["cmd"].endswith("dataset hopper-medium+obs0.2")

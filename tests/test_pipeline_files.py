@@ -60,10 +60,10 @@ def test_dvc_stages_cover_every_run_of_the_default_profile():
     profile = get_profile(params)
     p = plan(profile, Paths.for_profile(params, profile.name))
     stages = yaml.safe_load((ROOT / "dvc.yaml").read_text())["stages"]
-    for run in p["runs"]:
-        key = f"{run['task']}-{run['method']}-seed{run['seed']}"
+    for run in p.runs:
+        key = f"{run.task}-{run.method}-seed{run.seed}"
         assert f"train-{key}" in stages and f"evaluate-{key}" in stages
-    assert sum(name.startswith("energy-") for name in stages) == len(p["energy_runs"])
+    assert sum(name.startswith("energy-") for name in stages) == len(p.energy_runs)
     assert {"tables", "appendix"} <= set(stages)
 
 
@@ -93,11 +93,11 @@ def test_paper_profile_plans_every_task_offline_and_reports_adroit_human_and_clo
     paths = Paths(tmp_path)
     profile = get_profile(params, "paper")
     p = plan(profile, paths)
-    assert len(p["tasks"]) == 21 and len(p["runs"]) == 525  # the DAG does not depend on the network
+    assert len(p.tasks) == 21 and len(p.runs) == 525  # the DAG does not depend on the network
     unavailable = unavailable_tasks(profile, paths)
     assert set(unavailable) == {f"{d}-{q}" for d in ("pen", "door", "hammer", "relocate") for q in ("human", "cloned")}
     assert "minari download D4RL/pen/human-v2" in unavailable["pen-human"]
-    assert set(unavailable) <= set(p["download_tasks"])
+    assert set(unavailable) <= set(p.download_tasks)
 
 
 def test_dvc_lock_records_the_committed_package_sources():

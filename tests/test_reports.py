@@ -15,7 +15,7 @@ from sdmb.core.io import read_json, sha256_of, write_json
 from sdmb.core.layout import Paths
 from sdmb.reports import Plan, PlannedRun, ReportSettings, build_appendix, build_tables
 from sdmb.reports.appendix import compile_pdf, escape
-from sdmb.reports.collect import collect_runs, mean_of_last
+from sdmb.reports.collect import collect_runs, expects_energy, mean_of_last
 from sdmb.reports.grids import Section, hyperparameter_grid
 from sdmb.reports.statistics import (
                                      AGGREGATES,
@@ -196,8 +196,8 @@ def workspace(tmp_path_factory) -> dict:
             write_json(folder / "energy.json", {"task": run.task, "method": run.method, "seed": run.seed,
                                                 "components": {**parts, "total": total}, "counts": {},
                                                 "firing_rates_source": "metrics.json"})
-    plan = Plan(planned, {TASK_PEN: PEN_REASON},
-                {r for r in planned if r.task == TASK_MR and r.method in ("dt", "pssa", "sdmb", "sdmb-noentropy")})
+    plan = Plan(planned, frozenset(r for r in planned if r.task == TASK_MR and r.method in ("dt", "pssa", "sdmb", "sdmb-noentropy")),
+                {TASK_PEN: PEN_REASON})
     paths = Paths(root)
     out = build_tables(paths, plan, SETTINGS)
     tex = build_appendix(paths, plan, SETTINGS)
@@ -448,11 +448,10 @@ def test_appendix_compiles_with_pdflatex_without_overfull_boxes(workspace, tmp_p
     assert [p for p in compiled.overfull if p > 1.0] == [], compiled.overfull
 
 
-def test_the_pipelines_plan_and_discovery(workspace):
-    pipeline = {"runs": [{"task": "a", "method": "dt", "seed": 0}], "energy_runs": []}
-    plan = Plan.from_pipeline(pipeline, {"b": "no data"})
+def test_the_plan_with_unavailable_tasks_and_discovery(workspace):
+    plan = Plan([PlannedRun("a", "dt", 0)], frozenset()).with_unavailable({"b": "no data"})
     assert plan.runs == [PlannedRun("a", "dt", 0)] and plan.unavailable == {"b": "no data"} and plan.tasks == ["a", "b"]
-    assert not plan.expects_energy(PlannedRun("a", "dt", 0))
+    assert not expects_energy(plan, PlannedRun("a", "dt", 0))
     found = Plan.discover(workspace["paths"])
     assert PlannedRun(TASK_MR, "sdmb", 0) in found.runs and PlannedRun(TASK_MR, "dt", 2) not in found.runs
     records = collect_runs(workspace["paths"], workspace["plan"])

@@ -42,7 +42,7 @@ def test_step_time_interpolates_between_and_through_the_measured_points(params):
 def test_paper_profile_asks_for_gpus_only_where_training_is_long(params):
     profile = get_profile(params, "paper")
     planned = plan(profile, Paths(ROOT / "out" / "paper"))
-    jobs = resources.ProfileResources(params, profile, planned["generated_tasks"])
+    jobs = resources.ProfileResources(params, profile, planned.generated_tasks)
     for method in ("dt", "pssa", "sdmb", "sdmb-noentropy"):
         request = jobs.train("hopper-medium", method)
         assert request.gpu == 1 and request.threads == 2
@@ -55,7 +55,7 @@ def test_paper_profile_asks_for_gpus_only_where_training_is_long(params):
 def test_smoke_jobs_fit_the_local_test_node(params):
     profile = get_profile(params, "smoke")
     planned = plan(profile, Paths(ROOT / "out" / "smoke"))
-    jobs = resources.ProfileResources(params, profile, planned["generated_tasks"])
+    jobs = resources.ProfileResources(params, profile, planned.generated_tasks)
     for method in profile.methods:
         request = jobs.train("pendulum-medium", method)
         assert request.gpu == 0 and request.threads == 1 and request.mem_mb <= 4096 and request.runtime_min <= 30

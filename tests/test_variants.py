@@ -217,8 +217,9 @@ def test_a_published_study_is_copied_whole_and_linked_from_the_frozen_tables(tmp
 
 def test_a_report_without_a_plan_reads_a_variants_energy_as_its_base_methods():
     from sdmb.core.layout import Paths
-    from sdmb.reports.collect import Plan, PlannedRun
+    from sdmb.core.plan import Plan, PlannedRun
+    from sdmb.reports.collect import expects_energy
 
     plan = Plan.discover(Paths(Path("nowhere")))
-    assert plan.expects_energy(PlannedRun("hopper-medium", "sdmb@beta=0", 0))
-    assert not plan.expects_energy(PlannedRun("hopper-medium", "bc", 0))
+    assert expects_energy(plan, PlannedRun("hopper-medium", "sdmb@beta=0", 0))
+    assert not expects_energy(plan, PlannedRun("hopper-medium", "bc", 0))

@@ -20,6 +20,7 @@ from pathlib import Path
 from typing import Any
 
 from sdmb.core.layout import Paths
+from sdmb.core.plan import Plan
 from sdmb.data.tasks import get_task
 from sdmb.models.methods import method_sources
 from sdmb.models.variants import parse as parse_variant
@@ -75,7 +76,7 @@ class Job:
 class Graph:
     """A profile's jobs in topological order, looked up by rule and wildcards (the Snakefile's input functions)."""
 
-    def __init__(self, params: dict, profile: Profile, paths: Paths, plan: dict):
+    def __init__(self, params: dict, profile: Profile, paths: Paths, plan: Plan):
         self.params, self.profile, self.paths, self.plan = params, profile, paths, plan
         self.jobs = _jobs(params, profile, paths, plan)
         self._by_wildcards = {(j.rule, j.wildcards): j for j in self.jobs}
@@ -173,30 +174,29 @@ def _variants(method: str) -> tuple[str, ...]:
 
 
 # ------------------------------------------------------------------------------------------ jobs
-def _jobs(params: dict, profile: Profile, paths: Paths, plan: dict) -> list[Job]:
+def _jobs(params: dict, profile: Profile, paths: Paths, plan: Plan) -> list[Job]:
     prof = f"profiles.{profile.name}"
     jobs: list[Job] = []
-    for domain in plan["behaviour_domains"]:
+    for domain in plan.behaviour_domains:
         info = paths.behaviour_info(domain)
         jobs.append(Job("behaviour", (("domain", domain),), f"behaviour {domain}", (), (info,), (info.parent,),
                         generation_keys(params, profile, domain), ("sdmb/data/behaviour.py",)))
-    for task in plan["dataset_tasks"]:
+    for task in plan.dataset_tasks:
         info, parent = paths.dataset_info(task), get_task(task).parent
         if parent is not None:  # derived from its parent's data alone (sdmb/data/noise.py)
             jobs.append(Job("noisy_dataset", (("task", task),), f"dataset {task}", (paths.dataset_info(parent),),
                             (info,), (info.parent,), (), ("sdmb/data/datasets.py", "sdmb/data/noise.py")))
             continue
         domain = get_task(task).domain
-        generated = task in plan["generated_tasks"]
+        generated = task in plan.generated_tasks
         jobs.append(Job(
-            "download" if task in plan["download_tasks"] else "dataset", (("task", task),), f"dataset {task}",
+            "download" if task in plan.download_tasks else "dataset", (("task", task),), f"dataset {task}",
             (paths.behaviour_info(domain),) if generated else (), (info,), (info.parent,),
             present(params, f"{prof}.dataset_sources") + generation_keys(params, profile, domain),
             ("sdmb/data/datasets.py", *(("sdmb/data/behaviour.py",) if generated else ()))))
     device, evaluation = present(params, "device"), present(params, f"{prof}.evaluation")
-    energy_runs = {(r["task"], r["method"], r["seed"]) for r in plan["energy_runs"]}
-    for run in plan["runs"]:
-        task, method, seed = key = (run["task"], run["method"], run["seed"])
+    for run in plan.runs:
+        task, method, seed = key = (run.task, run.method, run.seed)
         wildcards = (("task", task), ("method", method), ("seed", str(seed)))
         model, history, metrics = paths.model(*key), paths.history(*key), paths.metrics(*key)
         jobs.append(Job("train", wildcards, f"train {task} {method} {seed}", (paths.dataset_info(task),),
@@ -204,7 +204,7 @@ def _jobs(params: dict, profile: Profile, paths: Paths, plan: dict) -> list[Job]
                         (*TRAINING_SOURCES, *method_sources(method), *_variants(method))))
         jobs.append(Job("evaluate", wildcards, f"evaluate {task} {method} {seed}", (model, history),
                         (metrics,), (metrics,), device + evaluation, (), cached=False))
-        if key in energy_runs:  # its rollouts start from the evaluation's seeds and keep its episode cap
+        if run in plan.energy_runs:  # its rollouts start from the evaluation's seeds and keep its episode cap
             energy = paths.energy(*key)
             jobs.append(Job("energy", wildcards, f"energy {task} {method} {seed}", (model, metrics), (energy,),
                             (energy,), device + present(params, "energy", *(f"{prof}.evaluation.{k}" for k in

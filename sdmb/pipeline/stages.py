@@ -13,6 +13,7 @@ from typing import TYPE_CHECKING
 
 from sdmb.core.io import read_json, write_json
 from sdmb.core.layout import Paths
+from sdmb.core.plan import Plan, PlannedRun
 from sdmb.core.schema import Energy
 from sdmb.core.validation import validate
 from sdmb.data.tasks import get_task
@@ -24,7 +25,7 @@ from sdmb.pipeline.ownership import check_owner
 from sdmb.pipeline.resources import evaluate_resources, train_resources
 
 if TYPE_CHECKING:  # the reports import matplotlib: only the report stages load them
-    from sdmb.reports import Plan, ReportSettings
+    from sdmb.reports import ReportSettings
 
 
 # --------------------------------------------------------------------------------------- dataset
@@ -233,7 +234,7 @@ def unavailable_tasks(profile: Profile, paths: Paths) -> dict[str, str]:
     return {t: r for t in profile.tasks if (r := dataset_unavailable_reason(t, profile, paths))}
 
 
-def plan(profile: Profile, paths: Paths) -> dict:
+def plan(profile: Profile, paths: Paths) -> Plan:
     """What a profile runs: every task, run and behaviour domain, decided from the profile alone.
 
     Neither the network nor the disk changes the DAG: a task whose data only a download can
@@ -245,23 +246,11 @@ def plan(profile: Profile, paths: Paths) -> dict:
     parents = [get_task(t).parent for t in noisy]
     dataset_tasks = list(dict.fromkeys([*(t for t in profile.tasks if t not in noisy), *parents, *noisy]))
     generated = [t for t in dataset_tasks if _will_generate(t, profile, paths)]
-    runs = [{"task": t, "method": m, "seed": s} for t in profile.tasks for m in profile.methods for s in profile.seeds]
-    return {
-        "profile": profile.name,
-        "tasks": list(profile.tasks),
-        "dataset_tasks": dataset_tasks,  # the tasks, the clean parents of noisy ones, then the noisy ones
-        "noisy_tasks": noisy,
-        "behaviour_domains": sorted({get_task(t).domain for t in generated}),
-        "generated_tasks": generated,
-        "download_tasks": [t for t in dataset_tasks if t not in generated and _downloads(t, profile)],
-        "runs": runs,
-        "energy_runs": [r for r in runs if r["method"] in profile.energy_methods],
-    }
-
-
-def available_runs(runs: list[dict], unavailable: dict[str, str]) -> list[dict]:
-    """The runs whose task's data could be had: what the tables wait for."""
-    return [r for r in runs if r["task"] not in unavailable]
+    runs = [PlannedRun(t, m, s) for t in profile.tasks for m in profile.methods for s in profile.seeds]
+    return Plan(runs, frozenset(r for r in runs if r.method in profile.energy_methods), profile=profile.name,
+                dataset_tasks=dataset_tasks, noisy_tasks=noisy,
+                behaviour_domains=sorted({get_task(t).domain for t in generated}), generated_tasks=generated,
+                download_tasks=[t for t in dataset_tasks if t not in generated and _downloads(t, profile)])
 
 
 def _downloads(task_name: str, profile: Profile) -> bool:
@@ -324,15 +313,13 @@ REPORTED_CSV = Path("paper/reported.csv")
 
 def _report_plan(profile: Profile, paths: Paths) -> Plan:
     """The plan every report takes: the pipeline's, with the tasks whose data cannot be had right now."""
-    from sdmb.reports import Plan
-
-    return Plan.from_pipeline(plan(profile, paths), unavailable_tasks(profile, paths))
+    return plan(profile, paths).with_unavailable(unavailable_tasks(profile, paths))
 
 
 def _base_methods_only(full: Plan) -> Plan:
     """The plan the main tables and the appendix report: variants (sdmb@beta=0.1) have their own study report."""
     keep = lambda runs: [r for r in runs if not parse_variant(r.method).is_variant]  # noqa: E731
-    return replace(full, runs=keep(full.runs), energy_runs=set(keep(full.energy_runs)))
+    return replace(full, runs=keep(full.runs), energy_runs=frozenset(keep(full.energy_runs)))
 
 
 def _report_settings(profile: Profile) -> ReportSettings:

@@ -13,8 +13,8 @@
     build       the entry points
 """
 
+from sdmb.core.plan import Plan, PlannedRun
 from sdmb.reports.build import TablesOutput, build_appendix, build_tables
-from sdmb.reports.collect import Plan, PlannedRun
 from sdmb.reports.report import ReportSettings
 
 __all__ = ["Plan", "PlannedRun", "ReportSettings", "TablesOutput", "build_appendix", "build_tables"]

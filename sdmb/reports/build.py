@@ -18,8 +18,9 @@ from typing import Any
 
 from sdmb.core.io import atomic_path, write_text
 from sdmb.core.layout import Paths
+from sdmb.core.plan import Plan
 from sdmb.reports.appendix import compile_pdf, render_appendix
-from sdmb.reports.collect import Plan, runs_frame
+from sdmb.reports.collect import runs_frame
 from sdmb.reports.figures import figure_plan, write_figures
 from sdmb.reports.manifest import update_manifest
 from sdmb.reports.markdown import render_markdown

@@ -9,9 +9,8 @@ from __future__ import annotations
 import json
 import math
 from collections.abc import Iterable, Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 import pandas as pd
@@ -19,6 +18,7 @@ import pandas as pd
 from sdmb.core.errors import UserError
 from sdmb.core.io import read_json
 from sdmb.core.layout import Paths
+from sdmb.core.plan import Plan, PlannedRun
 from sdmb.models.methods import registered
 from sdmb.models.variants import parse
 
@@ -34,52 +34,12 @@ STORED_PROTOCOLS = ("last", "best")
 _METRICS_KEYS = ("task", "method", "seed", "evaluations", "last", "best")
 
 
-@dataclass(frozen=True)
-class PlannedRun:
-    task: str
-    method: str
-    seed: int
-
-
-@dataclass
-class Plan:
-    """What the profile asked for, and why some of its tasks could not run."""
-
-    runs: list[PlannedRun]
-    unavailable: dict[str, str] = field(default_factory=dict)  # task -> reason
-    energy_runs: set[PlannedRun] | None = None  # None: every run of a method whose spec measures energy
-
-    @classmethod
-    def from_pipeline(cls, plan: Mapping[str, Any], unavailable: Mapping[str, str]) -> "Plan":
-        """The report's plan from `sdmb.pipeline.stages.plan`'s ({"runs", "energy_runs"}) and the tasks that cannot be had."""
-        planned = lambda runs: [PlannedRun(str(r["task"]), str(r["method"]), int(r["seed"])) for r in runs]  # noqa: E731
-        return cls(planned(plan["runs"]), dict(unavailable), set(planned(plan["energy_runs"])))
-
-    @classmethod
-    def discover(cls, paths: Paths) -> "Plan":
-        """Every run found in the tree, for a report without a plan."""
-        return cls([PlannedRun(*run) for run in paths.finished_runs()])
-
-    def expects_energy(self, run: PlannedRun) -> bool:
-        if self.energy_runs is not None:
-            return run in self.energy_runs
-        spec = registered(parse(run.method).base)  # a variant is measured as its base method is
-        return spec is not None and spec.measures_energy
-
-    @property
-    def seeds(self) -> list[int]:
-        return sorted({r.seed for r in self.runs})
-
-    @property
-    def methods(self) -> list[str]:
-        return order_methods({r.method for r in self.runs})
-
-    @property
-    def tasks(self) -> list[str]:
-        """Planned tasks in plan order, then the unavailable ones."""
-        seen = dict.fromkeys(r.task for r in self.runs)
-        seen.update(dict.fromkeys(self.unavailable))
-        return list(seen)
+def expects_energy(plan: Plan, run: PlannedRun) -> bool:
+    """Whether the run has an energy.json coming: the plan says, else its (base) method's spec does."""
+    if plan.energy_runs is not None:
+        return run in plan.energy_runs
+    spec = registered(parse(run.method).base)  # a variant is measured as its base method is
+    return spec is not None and spec.measures_energy
 
 
 def order_methods(methods: Iterable[str]) -> list[str]:
@@ -130,7 +90,7 @@ def collect_runs(paths: Paths, plan: Plan) -> list[RunRecord]:
             record.note, record.unavailable = f"dataset unavailable: {reason}", True
         else:
             record.note = f"missing run: {record.metrics_path} not found"
-        if plan.expects_energy(run):
+        if expects_energy(plan, run):
             if record.energy_path.exists():
                 record.energy = _read_checked(record.energy_path, record, ("components",))
             else:

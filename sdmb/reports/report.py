@@ -14,7 +14,8 @@ from typing import Any
 import pandas as pd
 
 from sdmb.core.layout import Paths
-from sdmb.reports.collect import PROTOCOLS, Plan, RunRecord, collect_runs, load_datasets, order_methods, scores_frame
+from sdmb.core.plan import Plan
+from sdmb.reports.collect import PROTOCOLS, RunRecord, collect_runs, load_datasets, order_methods, scores_frame
 from sdmb.reports.grids import flatten, format_value
 from sdmb.reports.paper import Reported
 from sdmb.reports.statistics import DEFAULT_REPS, DEFAULT_SEED, Aggregates, compute_aggregates

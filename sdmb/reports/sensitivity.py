@@ -25,9 +25,10 @@ from matplotlib.figure import Figure as MplFigure  # noqa: E402
 
 from sdmb.core.io import atomic_path, write_text  # noqa: E402
 from sdmb.core.layout import Paths  # noqa: E402
+from sdmb.core.plan import Plan  # noqa: E402
 from sdmb.data.tasks import split_task_name  # noqa: E402
 from sdmb.models.variants import format_value, parse  # noqa: E402
-from sdmb.reports.collect import Plan, RunRecord, collect_runs  # noqa: E402
+from sdmb.reports.collect import RunRecord, collect_runs  # noqa: E402
 from sdmb.reports.findings import findings, robustness_findings  # noqa: E402
 from sdmb.reports.statistics import t_interval as interval  # noqa: E402
 

@@ -11,8 +11,9 @@ from dataclasses import dataclass, field
 import numpy as np
 import pandas as pd
 
+from sdmb.core.plan import Plan, PlannedRun
 from sdmb.data.tasks import STANDIN_SOURCE, TASKS
-from sdmb.reports.collect import PROTOCOLS, Plan, PlannedRun, RunRecord, order_methods
+from sdmb.reports.collect import PROTOCOLS, RunRecord, expects_energy, order_methods
 from sdmb.reports.paper import (
                                 ENERGY_COMPONENTS,
                                 ENERGY_TASK,
@@ -157,7 +158,7 @@ def score_tables(records: list[RunRecord], plan: Plan, reported: Reported, profi
     """
     by_run = _group(records)
     planned_tasks = plan.tasks
-    methods = plan.methods
+    methods = order_methods(r.method for r in plan.runs)
     tables = []
     for number, title, caption in (
         (1, "Table 1: MuJoCo", "Normalised scores on MuJoCo (D4RL), beside the paper's table 1."),
@@ -345,7 +346,7 @@ def _paper_mean(reported: Reported, table: int | None, tasks: list[str], method:
 # ------------------------------------------------------------------------------ energy table
 def energy_tables(records: list[RunRecord], plan: Plan, reported: Reported) -> list[EnergyTable]:
     """Table 4 per task that has energy runs; the paper's numbers are hopper-medium-replay's."""
-    expected = [r for r in records if plan.expects_energy(PlannedRun(r.task, r.method, r.seed))]
+    expected = [r for r in records if expects_energy(plan, PlannedRun(r.task, r.method, r.seed))]
     tasks = list(dict.fromkeys(r.task for r in expected))
     paper_methods = [m for m in ("dt", "pssa", "sdmb") if reported.energy("total", m) is not None]
     paper_pssa, paper_sdmb = reported.energy("total", "pssa"), reported.energy("total", "sdmb")
