@@ -9,7 +9,7 @@ pyproject.toml: a file's module fixtures are built once). Benchmarks time one pr
 import pytest
 import torch
 
-from smoke_repo import shared_origin
+from smoke_repo import build_dvc_smoke, build_origin, build_smoke_clone, built_once
 
 
 @pytest.hookimpl(tryfirst=True)
@@ -28,18 +28,30 @@ def _one_torch_thread():
 
 
 @pytest.fixture(scope="session")
-def _smoke_origin_and_bundle(tmp_path_factory):
-    # every xdist worker's base temp lies in one folder (xdist's documented way to share a fixture)
-    return shared_origin(tmp_path_factory.getbasetemp().parent)
+def shared_trees(tmp_path_factory):
+    """Where the shared smoke trees live: every xdist worker's base temp lies in this one folder."""
+    return tmp_path_factory.getbasetemp().parent
 
 
 @pytest.fixture(scope="session")
-def smoke_origin(_smoke_origin_and_bundle):
+def smoke_made_by_snakemake(shared_trees):
+    """A committed copy of the workflow and the frozen results, in which the README's smoke command has run."""
+    return built_once(shared_trees, "smoke-snakemake", build_smoke_clone)
+
+
+@pytest.fixture(scope="session")
+def smoke_made_by_dvc(shared_trees):
+    """The workflow in which `sdmb --profile smoke dvc-yaml` and `dvc repro` have run, as a user runs them."""
+    return built_once(shared_trees, "smoke-dvc", build_dvc_smoke)
+
+
+@pytest.fixture(scope="session")
+def smoke_origin(shared_trees):
     """A committed git + DVC repository whose frozen profile is a smaller smoke (one method), run with `dvc repro`."""
-    return _smoke_origin_and_bundle[0]
+    return built_once(shared_trees, "smoke-origin", build_origin) / "repo"
 
 
 @pytest.fixture(scope="session")
-def smoke_bundle(_smoke_origin_and_bundle):
+def smoke_bundle(smoke_origin):
     """`sdmb artifacts export --tar` of `smoke_origin`: the folder, and its .tar.gz beside it."""
-    return _smoke_origin_and_bundle[1]
+    return smoke_origin.parent / "published" / "sdmb-smoke"

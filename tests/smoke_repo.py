@@ -1,6 +1,12 @@
-"""A scratch git repository holding a smaller smoke pipeline (one method) run with `dvc repro` and committed,
-and the bundle `sdmb artifacts export` makes of it: built once per test run and shared by every worker
-(`shared_origin`; conftest.py's `smoke_origin` and `smoke_bundle` fixtures)."""
+"""The smoke trees the suite shares: each is built once per test run, by the first xdist worker that
+asks for it, and reused by every other (`built_once`; the session fixtures in conftest.py). A test
+that changes a tree works in its own copy (`copied`).
+
+- the README's smoke command run in a committed copy of the workflow (`build_smoke_clone`);
+- the smoke profile made by `dvc repro`, as a user runs it (`build_dvc_smoke`);
+- a smaller smoke pipeline (one method) as a scratch repository's frozen profile, run with `dvc repro`
+  and committed, and the bundle `sdmb artifacts export` makes of it (`build_origin`).
+"""
 
 from __future__ import annotations
 
@@ -9,6 +15,7 @@ import os
 import shutil
 import subprocess
 import sys
+from collections.abc import Callable
 from pathlib import Path
 
 import yaml
@@ -16,7 +23,10 @@ import yaml
 ROOT = Path(__file__).resolve().parents[1]
 WORKFLOW_FILES = ("Snakefile", "params.yaml", "paper/reported.csv", ".dvcignore")
 PACKAGES = ("sdmb", "baselines")  # DVC stages depend on the sources
-ENV = {**os.environ, "PYTHONPATH": str(ROOT), "SDMB_THREADS": "1"}
+ENV = {**os.environ, "PYTHONPATH": str(ROOT)}
+WORKSPACE_FILES = ("Snakefile", "params.yaml", ".gitignore", "paper/reported.csv")
+WORKSPACE_TREES = ("sdmb", "baselines", "results")  # the sources DVC stages depend on; the frozen results to keep intact
+SMOKE = ["snakemake", "--cores", "2", "--config", "profile=smoke"]  # the README's smoke command
 
 
 def run(cmd: list[str], cwd: Path) -> subprocess.CompletedProcess:
@@ -60,17 +70,58 @@ def export_bundle(origin: Path, dest: Path) -> Path:
     return dest
 
 
-def shared_origin(base: Path) -> tuple[Path, Path]:
-    """The frozen-smoke origin and its bundle under `base`, made by the first worker to ask; the others
-    wait on a lock and reuse them. Tests copy or clone the origin before changing anything in it."""
-    origin, bundle, done = base / "smoke-origin", base / "smoke-published" / "sdmb-smoke", base / "smoke-origin.done"
-    with open(base / "smoke-origin.lock", "w") as lock:
+def workspace(folder: Path) -> Path:
+    """A copy of the workflow as a clone has it: its files, the package sources and the frozen results."""
+    for name in WORKSPACE_FILES:
+        (folder / name).parent.mkdir(parents=True, exist_ok=True)
+        shutil.copy(ROOT / name, folder / name)
+    for name in WORKSPACE_TREES:
+        shutil.copytree(ROOT / name, folder / name, ignore=shutil.ignore_patterns("__pycache__", "logs", "*.log"))
+    return folder
+
+
+def run_in(cmd, cwd, **kwargs) -> subprocess.CompletedProcess:
+    """`cmd` in `cwd` with the environment a user has; its output in the failure message."""
+    result = subprocess.run(cmd, cwd=cwd, capture_output=True, text=True, **kwargs)
+    assert result.returncode == 0, f"{' '.join(map(str, cmd))} failed:\n{result.stdout[-3000:]}\n{result.stderr[-3000:]}"
+    return result
+
+
+def build_smoke_clone(folder: Path) -> None:
+    """The workflow committed in git, then the README's smoke command run in it."""
+    workspace(folder)
+    for cmd in (["git", "init", "-q"], ["git", "add", "-A"],
+                ["git", "-c", "user.name=ci", "-c", "user.email=ci@localhost", "commit", "-qm", "clone"], SMOKE):
+        run_in(cmd, folder)
+
+
+def build_dvc_smoke(folder: Path) -> None:
+    """The workflow under git and DVC, then `sdmb --profile smoke dvc-yaml` and `dvc repro` (no thread setting of ours)."""
+    workspace(folder)
+    for cmd in (["git", "init", "-q"], ["dvc", "init", "-q"], ["dvc", "config", "core.analytics", "false"],
+                ["sdmb", "--profile", "smoke", "dvc-yaml"], ["dvc", "repro"]):
+        run_in(cmd, folder)
+
+
+def build_origin(folder: Path) -> None:
+    export_bundle(make_origin(folder / "repo", frozen=True), folder / "published" / "sdmb-smoke")
+
+
+def built_once(base: Path, name: str, build: Callable[[Path], object]) -> Path:
+    """`base/name`, made by `build` in the first worker to ask; the others wait on a lock and reuse it.
+    Trees are shared read-only: a test that changes one works in a copy of it."""
+    folder, done = base / name, base / f"{name}.done"
+    with open(base / f"{name}.lock", "w") as lock:
         fcntl.flock(lock, fcntl.LOCK_EX)  # released when the file closes, also if this worker dies
         if not done.exists():
-            for stale in (origin, bundle.parent):
-                shutil.rmtree(stale, ignore_errors=True)
-            origin.mkdir()
-            bundle.parent.mkdir()
-            export_bundle(make_origin(origin, frozen=True), bundle)
+            shutil.rmtree(folder, ignore_errors=True)
+            folder.mkdir()
+            build(folder)
             done.touch()
-    return origin, bundle
+    return folder
+
+
+def copied(tree: Path, dest: Path) -> Path:
+    """A copy of a shared tree, modification times kept, to change freely."""
+    shutil.copytree(tree, dest, symlinks=True)
+    return dest

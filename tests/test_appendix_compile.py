@@ -12,7 +12,6 @@ import pytest
 from sdmb.core.layout import Paths
 from sdmb.pipeline.config import get_profile, load_params
 from sdmb.reports.appendix import compile_pdf
-from test_pipeline import smoke_clone  # noqa: F401  (one smoke run serves both files)
 
 ROOT = Path(__file__).resolve().parents[1]
 OVERFULL_TOLERANCE_PT = 1.0  # overshoots this small are invisible; anything above fails
@@ -38,7 +37,7 @@ def test_frozen_default_profile_appendix_compiles_in_six_pages(tmp_path):
 
 
 @pytest.mark.slow
-def test_smoke_profile_appendix_compiles(smoke_clone, tmp_path):  # noqa: F811
-    params = load_params(smoke_clone / "params.yaml")
-    paths = Paths(smoke_clone / Paths.for_profile(params, "smoke").root)
+def test_smoke_profile_appendix_compiles(smoke_made_by_snakemake, tmp_path):
+    params = load_params(smoke_made_by_snakemake / "params.yaml")
+    paths = Paths(smoke_made_by_snakemake / Paths.for_profile(params, "smoke").root)
     _check(compile_pdf(paths.paper / "appendix.tex", tmp_path / "appendix.pdf"))

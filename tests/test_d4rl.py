@@ -59,7 +59,7 @@ def write_d4rl_file(path: Path, domain: str = "pendulum", drop: tuple[str, ...] 
 
 
 def sdmb(workdir: Path, *args: str, env: dict | None = None):
-    environ = {**os.environ, "PYTHONPATH": str(ROOT), "SDMB_THREADS": "1", **(env or {})}
+    environ = {**os.environ, "PYTHONPATH": str(ROOT), **(env or {})}
     return subprocess.run([sys.executable, "-m", "sdmb.cli", "--profile", "smoke", *args], cwd=workdir, env=environ,
                           capture_output=True, text=True)
 

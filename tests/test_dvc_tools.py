@@ -15,7 +15,7 @@ from pathlib import Path
 
 import pytest
 
-from test_pipeline import ROOT, _run, _workspace
+from smoke_repo import ROOT, copied, run_in
 
 from sdmb.core.layout import Paths
 from sdmb.pipeline.config import load_params
@@ -81,42 +81,35 @@ def test_summary_matches_the_aggregate_rows_of_tables_csv(frozen):
 
 # ------------------------------------------------------------------------------ smoke, for real
 @pytest.fixture(scope="module")
-def repo(tmp_path_factory):
-    """The smoke pipeline reproduced once with `dvc repro`, committed as the experiments' baseline."""
-    workdir = _workspace(tmp_path_factory.mktemp("dvc-tools"))
-    with pytest.MonkeyPatch.context() as env:
-        env.setenv("SDMB_THREADS", "1")  # one torch thread per stage, as the Snakefile gives each job
-        _run(["git", "init", "-q"], workdir)
-        _run(["git", "config", "user.email", "ci@example.org"], workdir)
-        _run(["git", "config", "user.name", "CI"], workdir)
-        (workdir / ".gitignore").write_text("__pycache__/\n")  # out/<profile>/ committed, as results/ is
-        _run(["dvc", "init", "-q"], workdir)
-        _run(["dvc", "config", "core.analytics", "false"], workdir)
-        _run(["sdmb", "--profile", SMOKE, "dvc-yaml"], workdir)
-        _run(["dvc", "repro"], workdir)
-        _run(["git", "add", "-A"], workdir)
-        _run(["git", "commit", "-q", "-m", "smoke baseline"], workdir)
-        yield workdir
+def repo(smoke_made_by_dvc, tmp_path_factory):
+    """The shared smoke tree made by `dvc repro`, committed as the experiments' baseline in a copy of its own."""
+    workdir = copied(smoke_made_by_dvc, tmp_path_factory.mktemp("dvc-tools") / "workflow")
+    run_in(["git", "config", "user.email", "ci@example.org"], workdir)
+    run_in(["git", "config", "user.name", "CI"], workdir)
+    (workdir / ".gitignore").write_text("__pycache__/\n")  # out/<profile>/ committed, as results/ is
+    run_in(["git", "add", "-A"], workdir)
+    run_in(["git", "commit", "-q", "-m", "smoke baseline"], workdir)
+    return workdir
 
 
 @pytest.mark.slow
 def test_dvc_metrics_show_lists_every_methods_iqm(repo):
     _, profile, paths = _resolve(repo, SMOKE)
-    (workspace,) = json.loads(_run(["dvc", "metrics", "show", "--json"], repo).stdout).values()
+    (workspace,) = json.loads(run_in(["dvc", "metrics", "show", "--json"], repo).stdout).values()
     summary = workspace["data"][str(paths.results / "summary.json")]["data"]
     for protocol in ("last", "best"):
         for method in profile.methods:
             numbers = summary["aggregate"][protocol][method]
             assert all(isinstance(numbers[k], float) for k in ("iqm", "iqm_low", "iqm_high", "mean")), numbers
             assert numbers["iqm_low"] <= numbers["iqm"] <= numbers["iqm_high"]
-    table = _run(["dvc", "metrics", "show"], repo).stdout
+    table = run_in(["dvc", "metrics", "show"], repo).stdout
     assert all(f"aggregate.last.{m}.iqm" in table for m in profile.methods)
 
 
 @pytest.mark.slow
 def test_dvc_plots_show_writes_html_with_every_plot(repo, tmp_path):
     _, profile, _ = _resolve(repo, SMOKE)
-    _run(["dvc", "plots", "show", "-o", str(tmp_path / "html")], repo)
+    run_in(["dvc", "plots", "show", "-o", str(tmp_path / "html")], repo)
     html = (tmp_path / "html" / "index.html").read_text()
     specs = [json.loads(s) for s in re.findall(r"var spec = (\{.*?\});\n", html, re.S)]
     assert [s["title"] for s in specs] == [p.title for p in PLOTS]
@@ -134,12 +127,12 @@ def test_dvc_plots_show_writes_html_with_every_plot(repo, tmp_path):
 @pytest.mark.slow
 def test_dvc_exp_run_reruns_only_the_changed_methods_stages(repo):
     key, value, method = EXPERIMENT
-    result = _run(["dvc", "exp", "run", "-n", "dt-narrow", "-S", f"{key}={value}"], repo)
+    result = run_in(["dvc", "exp", "run", "-n", "dt-narrow", "-S", f"{key}={value}"], repo)
     ran = set(re.findall(r"Running stage '([^']+)'", result.stdout + result.stderr))
     _, profile, _ = _resolve(repo, SMOKE)
     runs = [f"{t}-{method}-seed{s}" for t in profile.tasks for s in profile.seeds]
     assert ran == {f"{stage}-{r}" for r in runs for stage in ("train", "evaluate", "energy")} | {"tables", "appendix"}
-    shown = list(csv.DictReader(io.StringIO(_run(["dvc", "exp", "show", "--csv"], repo).stdout)))
+    shown = list(csv.DictReader(io.StringIO(run_in(["dvc", "exp", "show", "--csv"], repo).stdout)))
     baseline = next(row for row in shown if row["typ"] == "baseline" and row["rev"] != "workspace")
     experiment = next(row for row in shown if row["Experiment"] == "dt-narrow")
     assert (baseline[key], experiment[key]) == (str(SMOKE_VALUE), str(value))

@@ -33,7 +33,7 @@ pytestmark = pytest.mark.slow
 
 
 def sdmb(workdir: Path, *args: str, **kwargs):
-    env = {**os.environ, "PYTHONPATH": str(ROOT), "SDMB_THREADS": "1"}
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
     return subprocess.run([sys.executable, "-m", "sdmb.cli", "--profile", "smoke", *args], cwd=workdir, env=env,
                           capture_output=True, text=True, **kwargs)
 
@@ -230,7 +230,7 @@ def test_a_run_killed_with_sigkill_resumes_and_ends_bit_identical(workspace, tmp
     shutil.copytree(workspace, killed)
     assert sdmb(whole, "train", TASK, "dt", "0").returncode == 0
 
-    env = {**os.environ, "PYTHONPATH": str(ROOT), "SDMB_THREADS": "1"}
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
     process = subprocess.Popen([sys.executable, "-m", "sdmb.cli", "--profile", "smoke", "train", TASK, "dt", "0"],
                                cwd=killed, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     deadline = time.monotonic() + 300

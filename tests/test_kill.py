@@ -22,7 +22,8 @@ import pytest
 import yaml
 
 from sdmb.running.checkpoints import weights_digest
-from test_pipeline import _planned, _run, _workspace
+from smoke_repo import run_in, workspace
+from test_pipeline import _planned
 
 TASK = "pendulum-medium"
 SMOKE = ("--config", "profile=smoke")
@@ -35,7 +36,7 @@ pytestmark = pytest.mark.slow
 @pytest.fixture(scope="module")
 def reference(tmp_path_factory) -> Path:
     """A committed workspace with a smaller smoke profile (BC and PSSA, 200 steps), run once without a kill."""
-    workdir = _workspace(tmp_path_factory.mktemp("reference"))
+    workdir = workspace(tmp_path_factory.mktemp("reference"))
     params = yaml.safe_load((workdir / "params.yaml").read_text())
     smoke = params["profiles"]["smoke"]
     smoke["methods"] = ["bc", "pssa"]  # PSSA: a spiking method, so an energy job too
@@ -45,10 +46,10 @@ def reference(tmp_path_factory) -> Path:
     smoke["evaluation"] = {"episodes": 2}
     params["energy"] = {**params["energy"], "episodes": 1, "max_steps": 50}
     (workdir / "params.yaml").write_text(yaml.safe_dump(params, sort_keys=False))
-    _run(["git", "init", "-q"], workdir)
-    _run(["git", "add", "-A"], workdir)
-    _run(["git", "-c", "user.name=ci", "-c", "user.email=ci@localhost", "commit", "-qm", "reference"], workdir)
-    _run(["snakemake", "--cores", "2", *SMOKE], workdir)
+    run_in(["git", "init", "-q"], workdir)
+    run_in(["git", "add", "-A"], workdir)
+    run_in(["git", "-c", "user.name=ci", "-c", "user.email=ci@localhost", "commit", "-qm", "reference"], workdir)
+    run_in(["snakemake", "--cores", "2", *SMOKE], workdir)
     return workdir
 
 
@@ -79,12 +80,12 @@ def kill_during(workdir: Path, started: Path) -> bool:
     except ProcessLookupError:  # it had finished: nothing left to kill
         pass
     process.wait()
-    _run(["snakemake", "--unlock", *SMOKE], workdir)
+    run_in(["snakemake", "--unlock", *SMOKE], workdir)
     return running
 
 
 def planned_methods(workdir: Path) -> set[str]:
-    out = _run(["snakemake", "-n", *SMOKE], workdir)
+    out = run_in(["snakemake", "-n", *SMOKE], workdir)
     return set(re.findall(r"method=([\w-]+)", out.stdout + out.stderr))
 
 
@@ -129,7 +130,7 @@ def killed_at_every_stage(reference, tmp_path_factory) -> dict:
     for stage, (started, _) in STAGES.items():
         running = kill_during(workdir, started(workdir))
         plans[stage] = _planned(workdir, *SMOKE) if running else f"never ran: {started(workdir)} did not appear"
-    _run(["snakemake", "--cores", "2", *SMOKE], workdir)
+    run_in(["snakemake", "--cores", "2", *SMOKE], workdir)
     return {"plans": plans, "workdir": workdir}
 
 
@@ -162,5 +163,5 @@ def test_a_changed_hyperparameter_killed_in_training_still_plans_that_methods_jo
 
     params_path.write_text(original)  # back to the reference's settings: bc's checkpoint is still lost
     assert _planned(workdir, *SMOKE) == bc_jobs
-    _run(["snakemake", "--cores", "2", *SMOKE], workdir)
+    run_in(["snakemake", "--cores", "2", *SMOKE], workdir)
     assert outcome(workdir) == outcome(reference)

@@ -31,12 +31,12 @@ from baselines.pssa import PSSA, PSSAConfig
 from sdmb.models.methods import MethodSpec
 
 SPEC = MethodSpec(name="{METHOD}", config_cls=PSSAConfig, build=PSSA, spiking=True, description="PSSA, shown first",
-                  display_name="{DISPLAY}", order=0, step_seconds=((1.0, 100.0),))
+                  display_name="{DISPLAY}", order=0, step_seconds=((1.0, 1000.0),))
 '''
 
 
 def _env(site: Path) -> dict:
-    return {**os.environ, "PYTHONPATH": os.pathsep.join([str(site), str(ROOT)]), "SDMB_THREADS": "1"}
+    return {**os.environ, "PYTHONPATH": os.pathsep.join([str(site), str(ROOT)])}
 
 
 @pytest.fixture(scope="module")
@@ -62,7 +62,7 @@ def workspace(tmp_path_factory) -> tuple[Path, dict]:
     smoke["overrides"] = {METHOD: smoke["overrides"]["pssa"]}
     smoke["generation"] = {"domains": {"pendulum": {"total_timesteps": 2048, "eval_every": 1024, "eval_episodes": 2,
                                                     "dataset_steps": 1000, "random_episodes": 2}}}
-    smoke["train"] = {"steps": 200, "eval_every": 100, "eval_episodes": 1, "log_every": 50, "lr": 1.0e-3}
+    smoke["train"] = {"steps": 20, "eval_every": 10, "eval_episodes": 1, "log_every": 10, "lr": 1.0e-3}  # the reports, not the scores
     (workdir / "params.yaml").write_text(yaml.safe_dump(params, sort_keys=False))
     return workdir, _env(site)
 
@@ -86,7 +86,7 @@ def _train_job_resources(dry_run: str, method: str) -> str:
 def test_the_spec_alone_sets_column_order_display_name_energy_and_resources(workspace):
     workdir, env = workspace
 
-    # Resources: its declared 100 s per step make a GPU job; BC's own measured seconds do not.
+    # Resources: its declared 1000 s per step make a GPU job; BC's own measured seconds do not.
     dry_run = _snakemake(workdir, env, "-n")
     assert "gpu=1" in _train_job_resources(dry_run, METHOD)
     assert "gpu=0" in _train_job_resources(dry_run, "bc")

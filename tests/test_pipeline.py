@@ -18,33 +18,17 @@ from pathlib import Path
 
 import pytest
 
+from smoke_repo import SMOKE, copied, run_in, workspace
+
 ROOT = Path(__file__).resolve().parents[1]
-WORKFLOW_FILES = ("Snakefile", "params.yaml", ".gitignore", "paper/reported.csv")
-TREES = ("sdmb", "baselines", "results")  # the sources DVC stages depend on; the frozen results to keep intact
-SMOKE = ["snakemake", "--cores", "2", "--config", "profile=smoke"]  # the README's smoke command
 SMOKE_TABLES = Path("out/smoke/results/tables.md")
 
 pytestmark = pytest.mark.slow
 
 
-def _workspace(tmp_path: Path) -> Path:
-    for name in WORKFLOW_FILES:
-        (tmp_path / name).parent.mkdir(parents=True, exist_ok=True)
-        shutil.copy(ROOT / name, tmp_path / name)
-    for name in TREES:
-        shutil.copytree(ROOT / name, tmp_path / name, ignore=shutil.ignore_patterns("__pycache__", "logs", "*.log"))
-    return tmp_path
-
-
-def _run(cmd, cwd, **kwargs):
-    result = subprocess.run(cmd, cwd=cwd, capture_output=True, text=True, **kwargs)
-    assert result.returncode == 0, f"{' '.join(map(str, cmd))} failed:\n{result.stdout[-3000:]}\n{result.stderr[-3000:]}"
-    return result
-
-
 def _planned(cwd, *args) -> dict[str, int]:
     """Rule name -> job count of a dry run (empty when there is nothing to do)."""
-    out = _run(["snakemake", "-n", *args], cwd)
+    out = run_in(["snakemake", "-n", *args], cwd)
     text = out.stdout + out.stderr
     if "Nothing to be done" in text:
         return {}
@@ -60,15 +44,10 @@ def _check_tables(tables: Path):
     assert (tables.parent / "runs/pendulum-medium/bc/seed0/metrics.json").exists()
 
 
-@pytest.fixture(scope="session")  # session: tests/test_appendix_compile.py compiles its appendix
-def smoke_clone(tmp_path_factory):
-    """A committed copy of the workflow and the frozen results, in which the README's smoke command has run."""
-    workdir = _workspace(tmp_path_factory.mktemp("clone"))
-    _run(["git", "init", "-q"], workdir)
-    _run(["git", "add", "-A"], workdir)
-    _run(["git", "-c", "user.name=ci", "-c", "user.email=ci@localhost", "commit", "-qm", "clone"], workdir)
-    _run(SMOKE, workdir)
-    return workdir
+@pytest.fixture(scope="module")
+def smoke_clone(smoke_made_by_snakemake, tmp_path_factory):
+    """This file's copy of the shared smoke tree made by the README's smoke command (its tests change it)."""
+    return copied(smoke_made_by_snakemake, tmp_path_factory.mktemp("clone") / "workflow")
 
 
 def test_smoke_command_builds_the_smoke_tables_in_its_own_tree(smoke_clone):
@@ -77,7 +56,7 @@ def test_smoke_command_builds_the_smoke_tables_in_its_own_tree(smoke_clone):
 
 
 def test_timings_sum_every_expensive_job_per_stage(smoke_clone):
-    out = _run([sys.executable, "-m", "sdmb.cli", "--profile", "smoke", "timings"], smoke_clone).stdout
+    out = run_in([sys.executable, "-m", "sdmb.cli", "--profile", "smoke", "timings"], smoke_clone).stdout
     rows = {line.split("|")[1].strip(): int(line.split("|")[2]) for line in out.splitlines()[2:] if line.startswith("|")}
     methods = ("bc", "dt", "pssa", "sdmb", "sdmb-noentropy")
     assert rows == {"behaviour": 1, "dataset": 1, **{f"train ({m})": 1 for m in methods}, "evaluate": 5, "energy": 4,
@@ -86,7 +65,7 @@ def test_timings_sum_every_expensive_job_per_stage(smoke_clone):
 
 
 def test_smoke_command_leaves_every_committed_file_untouched(smoke_clone):
-    assert _run(["git", "status", "--porcelain"], smoke_clone).stdout == ""
+    assert run_in(["git", "status", "--porcelain"], smoke_clone).stdout == ""
 
 
 def test_second_invocation_does_nothing(smoke_clone):
@@ -113,7 +92,7 @@ def test_one_changed_hyperparameter_reruns_exactly_that_methods_jobs(smoke_clone
     try:
         params.write_text(edited)
         planned = _planned(smoke_clone, "--config", "profile=smoke")
-        out = _run(["snakemake", "-n", "--config", "profile=smoke"], smoke_clone)
+        out = run_in(["snakemake", "-n", "--config", "profile=smoke"], smoke_clone)
     finally:
         params.write_text(original)
     assert planned == {"train": 1, "evaluate": 1, "energy": 1, "tables": 1, "appendix": 1, "all": 1}
@@ -129,12 +108,12 @@ def test_frozen_main_job_dry_run_plans_no_training(smoke_clone):
 
 
 def test_reproduce_reruns_the_smoke_profile_from_nothing_bit_identically(smoke_clone):
-    out = _run(["sdmb", "--profile", "smoke", "reproduce", "--into", "reproductions/smoke"], smoke_clone)
+    out = run_in(["sdmb", "--profile", "smoke", "reproduce", "--into", "reproductions/smoke"], smoke_clone)
     verdict = out.stdout.strip().splitlines()[-1]
     assert verdict.startswith("bit-identical"), verdict
     comparison = (smoke_clone / "reproductions/smoke/comparison.md").read_text()
     assert "pendulum-medium/pssa/seed0" in comparison and "frozen 95% interval" in comparison
-    assert _run(["git", "status", "--porcelain"], smoke_clone).stdout == ""
+    assert run_in(["git", "status", "--porcelain"], smoke_clone).stdout == ""
 
 
 def test_a_frozen_tree_without_its_files_compares_by_its_manifests_hashes(smoke_clone, tmp_path):
@@ -144,7 +123,7 @@ def test_a_frozen_tree_without_its_files_compares_by_its_manifests_hashes(smoke_
 
     rerun = Paths(smoke_clone / "reproductions/smoke")
     if not (rerun.results / "tables.csv").exists():
-        _run(["sdmb", "--profile", "smoke", "reproduce", "--into", "reproductions/smoke"], smoke_clone)
+        run_in(["sdmb", "--profile", "smoke", "reproduce", "--into", "reproductions/smoke"], smoke_clone)
     frozen = Paths(tmp_path / "frozen")
     shutil.copytree(smoke_clone / "out/smoke/results", frozen.results)
     result = compare(frozen, rerun)
@@ -154,20 +133,14 @@ def test_a_frozen_tree_without_its_files_compares_by_its_manifests_hashes(smoke_
 
 
 @pytest.fixture(scope="module")
-def dvc_smoke(tmp_path_factory):
-    """The smoke profile made by `dvc repro`, as a user runs it (no thread setting of their own)."""
-    workdir = _workspace(tmp_path_factory.mktemp("dvc"))
-    _run(["git", "init", "-q"], workdir)
-    _run(["dvc", "init", "-q"], workdir)
-    _run(["dvc", "config", "core.analytics", "false"], workdir)
-    _run(["sdmb", "--profile", "smoke", "dvc-yaml"], workdir)
-    _run(["dvc", "repro"], workdir)
-    return workdir
+def dvc_smoke(smoke_made_by_dvc, tmp_path_factory):
+    """This file's copy of the shared smoke tree made by `dvc repro`, as a user runs it (no thread setting of their own)."""
+    return copied(smoke_made_by_dvc, tmp_path_factory.mktemp("dvc") / "workflow")
 
 
 def test_dvc_repro_smoke_then_up_to_date(dvc_smoke):
     _check_tables(dvc_smoke / SMOKE_TABLES)
-    status = _run(["dvc", "status"], dvc_smoke)
+    status = run_in(["dvc", "status"], dvc_smoke)
     assert "up to date" in status.stdout.lower()
 
 
@@ -213,8 +186,8 @@ def test_an_edited_setting_plans_the_same_jobs_under_snakemake_and_dvc(smoke_clo
             if workdir == smoke_clone:
                 planned = _planned(workdir, "--config", "profile=smoke")
             else:  # as the README says: after editing params.yaml, `sdmb dvc-yaml` (a key added is a param added)
-                _run(["sdmb", "--profile", "smoke", "dvc-yaml"], workdir)
-                status = json.loads(_run(["dvc", "status", "--json"], workdir).stdout or "{}")
+                run_in(["sdmb", "--profile", "smoke", "dvc-yaml"], workdir)
+                status = json.loads(run_in(["dvc", "status", "--json"], workdir).stdout or "{}")
                 direct = {name for name, changes in status.items()  # a changed param is a changed dep, params.yaml
                           if any("params.yaml" in c.get("changed deps", {}) for c in changes if isinstance(c, dict))}
         finally:

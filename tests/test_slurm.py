@@ -15,7 +15,7 @@ from pathlib import Path
 
 import pytest
 
-from test_pipeline import _workspace
+from smoke_repo import workspace
 
 ROOT = Path(__file__).resolve().parents[1]
 PROFILE = "profiles/slurm-local"
@@ -47,7 +47,7 @@ def local_slurm():
 
 
 def test_smoke_profile_runs_through_slurm(local_slurm, tmp_path):
-    workdir = _workspace(tmp_path)
+    workdir = workspace(tmp_path)
     shutil.copytree(ROOT / PROFILE, workdir / PROFILE)
     prefix = f"sdmb{uuid.uuid4().hex[:8]}"  # names this test's jobs in sacct
     started = time.perf_counter()

@@ -222,7 +222,7 @@ def test_tables_in_a_fresh_clone_keep_every_record_and_leave_the_frozen_tree_byt
     shutil.copy(ROOT / "params.yaml", clone)
     shutil.copy(ROOT / "paper" / "reported.csv", clone / "paper")
     frozen = yaml.safe_load((ROOT / "params.yaml").read_text())["paths"]["frozen_profile"]
-    env = {**os.environ, "PYTHONPATH": str(ROOT), "SDMB_THREADS": "1"}
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
     done = subprocess.run([sys.executable, "-m", "sdmb.cli", "--profile", frozen, "tables"], cwd=clone, env=env,
                           capture_output=True, text=True)
     assert done.returncode == 0, done.stderr[-3000:]
