@@ -75,13 +75,13 @@ def test_a_bad_value_is_named_by_its_path(edit, message):
 
 def test_keys_come_from_the_dataclasses(monkeypatch):
     """A field another change adds to TrainConfig is a valid key at once, with its type checked."""
-    import sdmb.running.training
+    import sdmb.pipeline.config
 
     @dataclasses.dataclass
-    class WithCompile(sdmb.running.training.TrainConfig):
+    class WithCompile(sdmb.pipeline.config.TrainConfig):
         compile: bool = False
 
-    monkeypatch.setattr(sdmb.running.training, "TrainConfig", WithCompile)
+    monkeypatch.setattr(sdmb.pipeline.config, "TrainConfig", WithCompile)
     params = copy.deepcopy(PARAMS)
     params["profiles"]["smoke"]["train"]["compile"] = True
     validate_params(params)

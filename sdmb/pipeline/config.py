@@ -30,8 +30,10 @@ from sdmb.core.errors import UserError, unknown
 from sdmb.core.schema import Evaluation, Generation, MethodEntry, Params, ProfileSettings
 from sdmb.core.validation import validate, validate_fields
 from sdmb.data.tasks import TASKS, get_task
+from sdmb.models.methods import get_method
 from sdmb.models.variants import apply, expand_sweeps
 from sdmb.models.variants import parse as parse_variant
+from sdmb.running.training import TrainConfig
 
 DEFAULT_PARAMS = Path("params.yaml")
 RECORDED_EVALUATION = Evaluation().model_dump(include={"episodes", "seed"})  # every run's settings state these two
@@ -77,8 +79,6 @@ class Profile:
 
     @property
     def energy_methods(self) -> tuple[str, ...]:
-        from sdmb.models.methods import get_method
-
         return tuple(m for m in self.methods if get_method(m).measures_energy)
 
 
@@ -155,8 +155,6 @@ def run_settings(params: dict, profile: Profile, method: str) -> dict:
     method's settings under the profile, then the profile's overrides of the variant itself,
     then the changes its name makes.
     """
-    from sdmb.models.methods import get_method
-    from sdmb.running.training import TrainConfig
 
     variant = parse_variant(method)
     settings = deep_merge({"model": {}, "train": {}}, params["methods"][variant.base])
@@ -210,8 +208,7 @@ def validate_params(params: dict) -> Params:
     the config dataclasses check the hyperparameters, each value alone where it is written and
     then, with their own cross-field checks, the settings each profile's runs merge.
     """
-    from sdmb.data.behaviour import GenerationConfig
-    from sdmb.running.training import TrainConfig
+    from sdmb.data.behaviour import GenerationConfig  # defers Stable-Baselines3 and Minari to the commands that check params
 
     valid = validate(Params, params)
     _check_generation(valid.generation, "generation", GenerationConfig)
@@ -223,7 +220,6 @@ def validate_params(params: dict) -> Params:
 
 
 def _check_profile(params: dict, name: str, raw: Any, train_config: type, generation_config: type) -> None:
-    from sdmb.models.methods import get_method
 
     where = f"profiles.{name}"
     settings = validate(ProfileSettings, raw, where)
@@ -251,7 +247,6 @@ def _check_method_entry(method: str, entry: MethodEntry, where: str, train_confi
     """A method's settings; not `whole` (a profile's overrides): each value alone, as the dataclasses'
     own checks of combinations (embed_dim and n_head) would read the other fields' defaults, not
     the values they merge with; `_check_profile` runs them on the merged settings."""
-    from sdmb.models.methods import get_method
 
     spec = _named(get_method, method, where)
     check = validate if whole else validate_fields
