@@ -15,7 +15,7 @@ from typing import Any
 from sdmb.data.d4rl import versions_note
 from sdmb.reports.collect import LAST_K, PROTOCOL_LABELS
 from sdmb.reports.paper import ENERGY_COMPONENTS, ENERGY_TASK, PAPER_ENERGY_REDUCTION_PCT, display_name
-from sdmb.reports.tables import MEAN_ROW, EnergyTable, ScoreRow, ScoreTable
+from sdmb.reports.tables import MEAN_ROW, MISSING_ENERGY, MISSING_RUN, EnergyTable, ScoreRow, ScoreTable
 
 PARTIAL = "†"  # marks a cell averaged over fewer seeds than planned
 OVERRIDE = "*"  # marks a hyperparameter the profile sets
@@ -222,10 +222,7 @@ def _data_cells(table: ScoreTable, task: str, tasks: list[str], label: str, empt
 def _why_no_score(row: ScoreRow | None, task: str) -> str:
     if row is None:
         return "not run"
-    note = row.note
-    if note.startswith("missing run"):
-        return "missing run (see tables.csv)"
-    return note or "no result"
+    return MISSING_RUN if row.runs_missing else row.note or "no result"
 
 
 def _best(values) -> float | None:
@@ -330,10 +327,7 @@ def energy_grid(tables: list[EnergyTable]) -> Grid:
 
 
 def _energy_reason(table: EnergyTable, method: str) -> str:
-    note = table.notes.get(method, "")
-    if note.startswith("missing energy") or "missing" in note:
-        return "missing energy.json (see tables.csv)"
-    return note or "no energy measured"
+    return MISSING_ENERGY if method in table.files_missing else table.notes.get(method) or "no energy measured"
 
 
 # ----------------------------------------------------------------------------------- settings

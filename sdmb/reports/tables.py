@@ -32,6 +32,11 @@ ABLATION_TASKS = ("door-expert", "door-human", "door-cloned")  # table 3 of the 
 NOT_IN_PAPER = "not in the paper"
 
 
+# What a rendered table says where files are missing; tables.csv holds the whole sentence, with the paths.
+MISSING_RUN = "missing run (see tables.csv)"
+MISSING_ENERGY = "missing energy.json (see tables.csv)"
+
+
 @dataclass
 class ScoreRow:
     """One task (or the mean over tasks) and one method, under every protocol."""
@@ -42,7 +47,8 @@ class ScoreRow:
     per_seed: dict[str, dict[int, float]]  # protocol -> seed -> normalised score
     paper: PaperValue | None
     paper_note: str = ""  # said instead of a paper value
-    note: str = ""  # why some or all seeds have no result
+    note: str = ""  # why some or all seeds have no result (tables.csv's sentence, with the paths)
+    runs_missing: bool = False  # every seed's metrics.json is missing: a table says MISSING_RUN, tables.csv the note
     is_mean: bool = False
     summaries: dict[str, Summary | None] = field(default_factory=dict)  # protocol -> over seeds
     paper_source: str = ""  # a mean row's: where the paper's mean comes from (its note says it too, for tables.csv)
@@ -139,7 +145,8 @@ class EnergyTable:
     task: str
     methods: list[str]
     cells: dict[tuple[str, str], EnergyCell]  # (component, method) -> cell
-    notes: dict[str, str]  # method -> why its energy is missing or partial
+    notes: dict[str, str]  # method -> why its energy is missing or partial (tables.csv's sentence)
+    files_missing: set[str]  # the methods whose note is about missing files: a table says MISSING_ENERGY
     reduction: Summary | None  # % over seeds, paired by seed: 100 * (1 - SDMB total / PSSA total)
     paper_reduction_from_table: float | None  # the same from the paper's table 4 totals
 
@@ -271,7 +278,8 @@ def _task_rows(by_run, plan: Plan, reported: Reported, table: int | None, tasks,
             else:
                 note = _missing_note(runs)
             per_seed = {p: {r.seed: r.score(p) for r in done} for p in PROTOCOLS}
-            rows.append(ScoreRow(task, method, planned, per_seed, paper, paper_note, note))
+            runs_missing = bool(runs) and not done and not any(r.unavailable for r in runs)
+            rows.append(ScoreRow(task, method, planned, per_seed, paper, paper_note, note, runs_missing))
     return rows
 
 
@@ -357,7 +365,7 @@ def energy_tables(records: list[RunRecord], plan: Plan, reported: Reported) -> l
     for task in tasks or [ENERGY_TASK]:
         runs = [r for r in expected if r.task == task]
         methods = order_methods({r.method for r in runs} | set(paper_methods))
-        cells, notes = {}, {}
+        cells, notes, files_missing = {}, {}, set()
         for method in methods:
             mine = [r for r in runs if r.method == method]
             done = [r for r in mine if r.energy is not None]
@@ -366,10 +374,12 @@ def energy_tables(records: list[RunRecord], plan: Plan, reported: Reported) -> l
                 notes[method] = "not run by this profile" if tasks else "the profile has no energy runs"
             elif missing:
                 notes[method] = _missing_energy_note(mine, missing)
+                if not any(r.unavailable for r in missing):  # an unavailable dataset says why itself
+                    files_missing.add(method)
             for component in ENERGY_COMPONENTS:
                 values = [float(r.energy["components"][component]) for r in done if component in r.energy["components"]]
                 cells[(component, method)] = EnergyCell(summarize(values), reported.energy(component, method))
-        out.append(EnergyTable(task, methods, cells, notes, _reduction(runs), paper_reduction))
+        out.append(EnergyTable(task, methods, cells, notes, files_missing, _reduction(runs), paper_reduction))
     return out
 
 
