@@ -40,6 +40,7 @@ from typing import NamedTuple
 import yaml
 
 from sdmb.core.errors import UserError
+from sdmb.core.layout import DATASET_INFO
 
 DVC_LOCK = Path("dvc.lock")
 DVC_CACHE = Path(".dvc/cache/files/md5")
@@ -164,7 +165,7 @@ def manifest_file_records(manifest: str) -> dict[str, str]:
 
 def manifest_dataset_sha256(folder: str | os.PathLike) -> Record | None:
     """The sha256 over a task's Minari datasets (`dataset_hash`) that its tree's manifest records."""
-    manifest = tree_manifest(Path(folder) / "dataset.json")
+    manifest = tree_manifest(Path(folder) / DATASET_INFO)
     if manifest is None:
         return None
     entry = _read_manifest(str(manifest), os.stat(manifest).st_mtime_ns).get("datasets", {}).get(Path(folder).name) or {}

@@ -22,6 +22,12 @@ from pathlib import Path
 
 from sdmb.core.errors import UserError
 
+# The files inside an artifact's folder: the modules that read and write a folder name them from here.
+MODEL = "model.pt"  # a checkpoint's weights, config and normalisation
+HISTORY = "history.json"  # its training record (and model.pt's sha256)
+BEHAVIOUR_RECORD = "training.json"  # a behaviour folder's record of its learner and policies
+DATASET_INFO = "dataset.json"  # a dataset folder's record of where its data came from
+
 
 @dataclass(frozen=True)
 class Paths:
@@ -99,16 +105,16 @@ class Paths:
 
     # The files Snakemake tracks, one function each, so the Snakefile and sdmb.pipeline.freshness agree.
     def behaviour_info(self, domain: str) -> Path:
-        return self.behaviour_dir(domain) / "training.json"
+        return self.behaviour_dir(domain) / BEHAVIOUR_RECORD
 
     def dataset_info(self, task: str) -> Path:
-        return self.dataset_dir(task) / "dataset.json"
+        return self.dataset_dir(task) / DATASET_INFO
 
     def model(self, task: str, method: str, seed: int | str) -> Path:
-        return self.checkpoint_dir(task, method, seed) / "model.pt"
+        return self.checkpoint_dir(task, method, seed) / MODEL
 
     def history(self, task: str, method: str, seed: int | str) -> Path:
-        return self.checkpoint_dir(task, method, seed) / "history.json"
+        return self.checkpoint_dir(task, method, seed) / HISTORY
 
     def metrics(self, task: str, method: str, seed: int | str) -> Path:
         return self.run_dir(task, method, seed) / "metrics.json"

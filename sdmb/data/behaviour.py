@@ -42,6 +42,7 @@ from tqdm.auto import tqdm
 from sdmb.core.errors import UserError
 from sdmb.core.integrity import Record, file_hash, held_by_git, note_made, note_made_hash, restore_hint, verify_artifact
 from sdmb.core.io import atomic_path, hashes_of, read_json, write_json
+from sdmb.core.layout import BEHAVIOUR_RECORD
 from sdmb.core.schema import Bool, Count, NonNegative, NonNegativeInt, Number, Text
 from sdmb.data.datasets import minari_root
 from sdmb.data.envs import make_env
@@ -166,9 +167,9 @@ def train_behaviour(domain: str, behaviour_root: Path, generation: GenerationCon
     folder appears only when complete, so an existing one is reused as it is.
     """
     home = Path(behaviour_root) / domain
-    if (home / "training.json").exists():
-        held_by_git(home / "training.json", file_hash(home / "training.json"), _restore(home, domain))
-        record = read_json(home / "training.json")
+    if (home / BEHAVIOUR_RECORD).exists():
+        held_by_git(home / BEHAVIOUR_RECORD, file_hash(home / BEHAVIOUR_RECORD), _restore(home, domain))
+        record = read_json(home / BEHAVIOUR_RECORD)
         if record["config"] != generation.training_dict():
             raise UserError(
                 f"{home} was trained with other generation settings than those requested: "
@@ -211,10 +212,10 @@ def train_behaviour(domain: str, behaviour_root: Path, generation: GenerationCon
             "versions": _versions(),
             "files": hashes_of(tmp)[1],  # the policies and the replay, checked before each use
         }
-        write_json(tmp / "training.json", record)
+        write_json(tmp / BEHAVIOUR_RECORD, record)
         note_made_hash(*record["files"].values())  # receipts: made here (sdmb.core.integrity)
-        note_made(tmp / "training.json")
-    return read_json(home / "training.json")
+        note_made(tmp / BEHAVIOUR_RECORD)
+    return read_json(home / BEHAVIOUR_RECORD)
 
 
 def _learn(task: Task, folder: Path, generation: GenerationConfig, target: float) -> _Checkpoints:
@@ -468,7 +469,7 @@ def verified_replay(home: Path, dataset_id: str, training: dict[str, Any]) -> Pa
 def verified_file(home: Path, relative: str, training: dict[str, Any]) -> Path:
     """`home/relative` once it matches git's record for it (sdmb.core.integrity), else the hash training.json records."""
     path = Path(home) / relative
-    local = Record(training.get("files", {}).get(relative), str(Path(home) / "training.json"))
+    local = Record(training.get("files", {}).get(relative), str(Path(home) / BEHAVIOUR_RECORD))
     verify_artifact(path, local, _restore(home, training["domain"]))
     return path
 

@@ -30,11 +30,10 @@ from sdmb.core.errors import UserError
 from sdmb.core.integrity import (CorruptArtifact, file_hash, held_by_git, made_here, manifest_dataset_sha256, not_frozen, note_made,
                                  note_made_hash, restore_hint)
 from sdmb.core.io import atomic_path, hashes_of, read_json, sha256_of, write_json
+from sdmb.core.layout import DATASET_INFO
 from sdmb.data.tasks import Task, get_task
 
 log = logging.getLogger(__name__)
-
-INFO_FILE = "dataset.json"
 
 
 @dataclass
@@ -109,7 +108,7 @@ def verify_dataset(folder: Path, info: dict[str, Any], restore: str) -> None:
     data; data it vouches for need no more. Else dataset.json's sha256 per Minari dataset (over its
     file names and bytes) and, since this check exists, per file. One read of each file checks all.
     """
-    info_path = Path(folder) / INFO_FILE
+    info_path = Path(folder) / DATASET_INFO
     read = {dataset_id: _read_part(Path(folder) / dataset_id, restore) for dataset_id in info["ids"]}
     if _held_by_manifest(folder, read, restore):
         return
@@ -201,10 +200,10 @@ def record_dataset(
         "versions": {name: importlib.metadata.version(name) for name in ("minari", "gymnasium", "mujoco")},
         **(extra or {}),
     }
-    write_json(Path(folder) / INFO_FILE, info)
+    write_json(Path(folder) / DATASET_INFO, info)
     if source != "local":  # sdmb made or downloaded these bytes (a "local" folder came from elsewhere): receipts
         note_made_hash(*(sha256 for part in parts for sha256 in part["files"].values()))
-        note_made(Path(folder) / INFO_FILE)
+        note_made(Path(folder) / DATASET_INFO)
     return info
 
 
@@ -233,7 +232,7 @@ def load_dataset(task: Task | str, data_root: Path, remake: str | None = None) -
     """
     task = as_task(task)
     folder = task_dir(task, data_root)
-    info_path = folder / INFO_FILE
+    info_path = folder / DATASET_INFO
     remake = remake or f"sdmb dataset {task.name}"
     if not info_path.exists():
         raise UserError(

@@ -23,7 +23,8 @@ import numpy as np
 
 from sdmb.core.errors import UserError
 from sdmb.core.io import atomic_path, read_json
-from sdmb.data.datasets import INFO_FILE, dataset_hash, minari_root, record_dataset, task_dir
+from sdmb.core.layout import DATASET_INFO
+from sdmb.data.datasets import dataset_hash, minari_root, record_dataset, task_dir
 from sdmb.data.tasks import KINDS, NoiseSpec
 
 LEVELS = (0.0, 0.1, 0.2, 0.5)  # the study's named levels (issue 11): fractions of each dimension's std
@@ -65,14 +66,14 @@ def derive_dataset(task, parent, data_root: Path) -> dict[str, Any]:
     from minari.data_collector import EpisodeBuffer
 
     parent_folder, folder = task_dir(parent, data_root), task_dir(task, data_root)
-    parent_info_path = parent_folder / INFO_FILE
+    parent_info_path = parent_folder / DATASET_INFO
     if not parent_info_path.exists():
         raise UserError(f"the noisy task '{task.name}' is made from '{parent.name}', whose dataset is missing: "
                         f"run `sdmb dataset {parent.name}` first.")
     parent_info = read_json(parent_info_path)
     record = {"task": parent.name, "sha256": parent_info["sha256"]}
     specs = [s.as_dict() for s in task.noise]
-    info_path = folder / INFO_FILE
+    info_path = folder / DATASET_INFO
     if info_path.exists():
         existing = read_json(info_path)
         if (existing.get("derived_from") == record and existing.get("noise") == specs

@@ -21,11 +21,12 @@ import minari
 
 from sdmb.core.errors import UserError
 from sdmb.core.io import atomic_path, read_json
+from sdmb.core.layout import DATASET_INFO
 from sdmb.core.schema import SOURCES
 from sdmb.data import d4rl
 from sdmb.data.behaviour import GenerationConfig, generate_task_datasets
 from sdmb.data.d4rl import minari_record
-from sdmb.data.datasets import INFO_FILE, as_task, dataset_hash, minari_root, record_dataset, task_dir
+from sdmb.data.datasets import as_task, dataset_hash, minari_root, record_dataset, task_dir
 from sdmb.data.standins import make_standin
 from sdmb.data.tasks import STANDIN_SOURCE, Task
 
@@ -88,7 +89,7 @@ def fetch_hint(task: Task, data_root: Path) -> str:
 
 
 def _from_local(task: Task, folder: Path, generation: GenerationConfig, behaviour_root: Path) -> dict[str, Any]:
-    info_path = folder / INFO_FILE
+    info_path = folder / DATASET_INFO
     if not info_path.exists():
         raise _Unavailable(f"{info_path} does not exist")
     info = read_json(info_path)

@@ -17,6 +17,7 @@ import numpy as np
 
 from sdmb.core.errors import UserError
 from sdmb.core.io import read_json
+from sdmb.core.layout import BEHAVIOUR_RECORD
 from sdmb.pipeline.config import settings_digest
 
 SETTINGS_DIGEST = "training_settings_digest"  # the checkpoint meta key
@@ -68,7 +69,7 @@ def check_dataset(folder: Path, info: dict, task: str, remake: str) -> None:
 
 def check_behaviour(home: Path, domain: str, remake: str) -> None:
     """Refuse a behaviour policy folder trained for another domain (nothing to check until one exists)."""
-    record = Path(home) / "training.json"
+    record = Path(home) / BEHAVIOUR_RECORD
     if not record.exists():
         return
     held = read_json(record).get("domain", domain)

@@ -19,10 +19,10 @@ from sdmb.core.errors import UserError
 from sdmb.core.integrity import (CorruptArtifact, Record, file_hash, held_by_git, not_plain_data, note_made, note_made_hash,
                                  restore_hint, verify_artifact)
 from sdmb.core.io import atomic_path, read_json, write_json
+from sdmb.core.layout import HISTORY, MODEL
 from sdmb.models.methods import Dims, PolicyModel, build_config, get_method
 from sdmb.running.trajectories import Normalization
 
-HISTORY = "history.json"
 
 
 def save_checkpoint(path: Path, method: str, model: PolicyModel, model_config, dims: Dims,
@@ -82,7 +82,7 @@ def load_checkpoint(path: Path, device: torch.device | str = "cpu", restore: str
 def write_history(ckpt_dir: Path, history: dict, checkpoint_sha256: str) -> None:
     """Write the run's history.json, which records model.pt's sha256, and leave a receipt for it (sdmb.core.integrity)."""
     path = Path(ckpt_dir) / HISTORY
-    write_json(path, {**history, "checkpoint": {"file": "model.pt", "sha256": checkpoint_sha256}})
+    write_json(path, {**history, "checkpoint": {"file": MODEL, "sha256": checkpoint_sha256}})
     note_made(path)
 
 
@@ -92,7 +92,7 @@ def load_run_checkpoint(ckpt_dir: Path, device: torch.device | str = "cpu", rema
     Git's record (dvc.lock, the tree's manifest) comes first; history.json's sha256 applies where git
     records none or this machine made the file (sdmb.core.integrity). A checkpoint nothing vouches for is refused.
     """
-    path = Path(ckpt_dir) / "model.pt"
+    path = Path(ckpt_dir) / MODEL
     restore = restore_hint(remake, ckpt_dir)
     if not path.exists():
         raise UserError(f"no checkpoint at {path}: run `{remake}` first." if remake else f"no checkpoint at {path}.")
