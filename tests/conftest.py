@@ -6,6 +6,8 @@ pyproject.toml: a file's module fixtures are built once). Benchmarks time one pr
 `--benchmark-enable` runs without workers (pytest-benchmark would otherwise disable itself).
 """
 
+import os
+
 import pytest
 import torch
 
@@ -29,8 +31,9 @@ def _one_torch_thread():
 
 @pytest.fixture(scope="session")
 def shared_trees(tmp_path_factory):
-    """Where the shared smoke trees live: every xdist worker's base temp lies in this one folder."""
-    return tmp_path_factory.getbasetemp().parent
+    """Where the shared smoke trees live: this run's base temp, whose folder holds every xdist worker's."""
+    base = tmp_path_factory.getbasetemp()
+    return base.parent if os.environ.get("PYTEST_XDIST_WORKER") else base  # never a folder earlier runs used
 
 
 @pytest.fixture(scope="session")

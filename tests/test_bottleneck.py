@@ -76,7 +76,7 @@ def test_entropy_term_raises_the_entropy_of_the_bottleneck():
 
 def test_sdmb_noentropy_differs_from_sdmb_only_in_lam():
     sdmb, ablation = get_method("sdmb"), get_method("sdmb-noentropy")
-    assert sdmb.models.spiking and ablation.spiking and sdmb.build is ablation.build
+    assert sdmb.spiking and ablation.spiking and sdmb.build is ablation.build
     full, no_entropy = dataclasses.asdict(SDMBConfig()), dataclasses.asdict(SDMBNoEntropyConfig())
     assert {k for k in full if full[k] != no_entropy[k]} == {"lam"}
     assert full["lam"] > 0 and no_entropy["lam"] == 0.0

@@ -164,8 +164,8 @@ def test_the_paper_profile_takes_d4rls_files_before_generation_and_minaris_mujoc
                              capture_output=True, text=True)
     assert planned.returncode == 0, planned.stderr[-3000:]
     plan = json.loads(planned.stdout)
-    assert not [t for t in plan.generated_tasks if t.startswith(("hopper", "walker2d", "halfcheetah"))]
-    assert {"pen-human", "door-cloned"} <= set(plan.download_tasks)
+    assert not [t for t in plan["generated_tasks"] if t.startswith(("hopper", "walker2d", "halfcheetah"))]
+    assert {"pen-human", "door-cloned"} <= set(plan["download_tasks"])
 
 
 def test_an_imported_dataset_trains_through_sdmb_train(workspace):

@@ -87,6 +87,7 @@ def repo(smoke_made_by_dvc, tmp_path_factory):
     run_in(["git", "config", "user.email", "ci@example.org"], workdir)
     run_in(["git", "config", "user.name", "CI"], workdir)
     (workdir / ".gitignore").write_text("__pycache__/\n")  # out/<profile>/ committed, as results/ is
+    run_in(["dvc", "commit", "-f", "-q"], workdir)  # DVC writes an ignore entry per output only where git does not ignore it
     run_in(["git", "add", "-A"], workdir)
     run_in(["git", "commit", "-q", "-m", "smoke baseline"], workdir)
     return workdir
