@@ -25,14 +25,13 @@ WORKFLOW_FILES = ("Snakefile", "params.yaml", "paper/reported.csv", ".dvcignore"
 PACKAGES = ("sdmb", "baselines")  # DVC stages depend on the sources
 ENV = {**os.environ, "PYTHONPATH": str(ROOT)}
 WORKSPACE_FILES = ("Snakefile", "params.yaml", ".gitignore", "paper/reported.csv")
-WORKSPACE_TREES = ("sdmb", "baselines", "results")  # the sources DVC stages depend on; the frozen results to keep intact
+WORKSPACE_TREES = (*PACKAGES, "results")  # and the frozen results, to keep intact
 SMOKE = ["snakemake", "--cores", "2", "--config", "profile=smoke"]  # the README's smoke command
 
 
 def run(cmd: list[str], cwd: Path) -> subprocess.CompletedProcess:
-    result = subprocess.run(cmd, cwd=cwd, capture_output=True, text=True, env=ENV)
-    assert result.returncode == 0, f"{' '.join(cmd)} failed:\n{result.stdout[-3000:]}\n{result.stderr[-3000:]}"
-    return result
+    """`run_in` with this checkout's package on PYTHONPATH, for the scratch repositories' `python -m sdmb.cli`."""
+    return run_in(cmd, cwd, env=ENV)
 
 
 def sdmb(*args: str) -> list[str]:

@@ -40,11 +40,10 @@ from typing import NamedTuple
 import yaml
 
 from sdmb.core.errors import UserError
-from sdmb.core.layout import DATASET_INFO
+from sdmb.core.layout import DATASET_INFO, Paths
 
 DVC_LOCK = Path("dvc.lock")
 DVC_CACHE = Path(".dvc/cache/files/md5")
-MANIFEST = Path("results/manifest.json")  # within a profile's tree
 RECEIPTS = Path(".sdmb/made")
 VERIFIED_PULL = "`dvc remote modify bundle verify true && dvc pull` from the published bundle (docs/ARTIFACTS.md)"
 
@@ -149,10 +148,8 @@ def git_records(path: str | os.PathLike) -> list[Record]:
 
 def tree_manifest(path: str | os.PathLike) -> Path | None:
     """The manifest of the tree `path` lies in: the nearest `results/manifest.json` above it."""
-    for folder in Path(_relative(path)).parents:
-        if (folder / MANIFEST).is_file():
-            return folder / MANIFEST
-    return None
+    manifests = (Paths(folder).manifest for folder in Path(_relative(path)).parents)
+    return next((manifest for manifest in manifests if manifest.is_file()), None)
 
 
 def manifest_file_records(manifest: str) -> dict[str, str]:

@@ -158,7 +158,7 @@ class Paths:
 
     def datasets_on_disk(self) -> list[str]:
         """The tasks with a dataset.json in this tree."""
-        return sorted(info.parent.name for info in self.data.glob("*/dataset.json"))
+        return sorted(info.parent.name for info in self.data.glob(f"*/{DATASET_INFO}"))
 
     def finished_runs(self) -> list[tuple[str, str, int]]:
         """(task, method, seed) of every run with a metrics.json in this tree, for a report without a plan."""

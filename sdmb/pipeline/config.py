@@ -10,8 +10,9 @@ the other sections are the pydantic models of sdmb/core/schema.py. `Profile` is 
 resolved profile; `run_settings` merges a method's reference hyperparameters with the
 profile's overrides.
 
-The method registry, the trainer and the behaviour module are imported where they are used:
-at the top they would load torch and SB3 for every `sdmb` call, `sdmb --help` included.
+The behaviour module is imported where it is used (`validate_params`), so that `sdmb tasks` and
+`sdmb methods`, which import this module but read no params.yaml, do not load Stable-Baselines3
+and Minari.
 """
 
 from __future__ import annotations
