@@ -62,6 +62,8 @@ def _parser() -> argparse.ArgumentParser:
     publish = add("publish-study", "copy a study profile's reports into the frozen results/studies/<profile>/, which tables.md links")
     publish.add_argument("--merge", nargs="+", default=[], metavar="PROFILE",
                          help="other profiles whose runs join this one's robustness report (e.g. noise-eval0.1 noise-eval0.2)")
+    add("record", "write the settings stamps and the record of what made each output, as Snakemake does after a run "
+                  "(`dvc repro`'s last stage: a tree DVC made is then up to date for Snakemake)")
     add("timings", "print where the profile's time went: its jobs' benchmark files, summed per stage")
     reproduce = add("reproduce", "rerun the profile from nothing into its own tree and compare it with the frozen results")
     reproduce.add_argument("--into", default=None, help="the rerun's tree (default: reproductions/<profile>)")
@@ -135,6 +137,8 @@ def run(argv: list[str] | None = None) -> int:
         pipeline.stage_tables(params, profile, paths)
     elif args.command == "appendix":
         pipeline.stage_appendix(params, profile, paths)
+    elif args.command == "record":
+        pipeline.stage_record(params, profile, paths)
     elif args.command == "publish-study":
         from sdmb.core.layout import Paths
         from sdmb.reports.published import publish_study

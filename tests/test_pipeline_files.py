@@ -52,7 +52,28 @@ def test_each_stage_declares_the_params_of_its_own_method_and_profile_only():
             assert "profiles.smoke.overrides" not in keys, name
             assert [k for k in keys if k.startswith("profiles.smoke.overrides.")] in ([], [f"profiles.smoke.overrides.{method}"])
     assert "generation.domains.pendulum" in dvc["stages"]["behaviour-pendulum"]["params"]
-    assert dvc["stages"]["tables"]["metrics"] == [{f"{paths.results}/summary.json": {"cache": False}}]
+    assert dvc["stages"]["tables"]["metrics"] == [f"{paths.results}/metrics/{m}.json" for m in profile.methods]
+
+
+def test_a_tree_outside_git_has_every_output_cached_by_dvc_and_the_frozen_tree_commits_its_small_ones():
+    """out/<profile>/ is git-ignored: DVC must hold its metrics and tables, or `dvc metrics diff HEAD`,
+    `dvc exp show` and a bundle would find none of them at another revision."""
+    params = _params()
+    smoke = yaml.safe_load(render(params, get_profile(params, "smoke"), Paths.for_profile(params, "smoke")))
+    assert "cache: false" not in yaml.safe_dump(smoke)
+    frozen = yaml.safe_load((ROOT / "dvc.yaml").read_text())["stages"]
+    assert frozen["tables"]["metrics"][0] == {"results/metrics/bc.json": {"cache": False}}
+    assert {"results/artifacts.json": {"cache": False}} in frozen["record"]["outs"]
+
+
+def test_dvc_repros_last_stage_reads_every_output_and_every_key_of_the_other_stages():
+    stages = yaml.safe_load((ROOT / "dvc.yaml").read_text())["stages"]
+    record = stages.pop("record")
+    outs = {next(iter(o)) if isinstance(o, dict) else o for stage in stages.values()
+            for kind in ("outs", "metrics") for o in stage.get(kind, [])}
+    assert outs <= set(record["deps"]) | {"results/figures", "results/plots", "results/summary.json"} | {
+        o for o in outs if o.startswith("results/metrics/")}
+    assert {k for stage in stages.values() for k in stage.get("params", [])} == set(record["params"])
 
 
 def test_dvc_stages_cover_every_run_of_the_default_profile():

@@ -144,6 +144,26 @@ class Paths:
         return self.results / "summary.json"
 
     @property
+    def method_metrics_dir(self) -> Path:
+        """One file of headline numbers per method, DVC's metrics: `dvc metrics show` reads as a table of
+        methods (rows) by task and protocol (columns)."""
+        return self.results / "metrics"
+
+    def method_metrics(self, method: str) -> Path:
+        return self.method_metrics_dir / f"{method}.json"
+
+    @property
+    def record(self) -> Path:
+        """What each output was made from (sdmb/pipeline/freshness.py), written after a successful run."""
+        return self.results / "artifacts.json"
+
+    @property
+    def committed(self) -> bool:
+        """The frozen profile's tree, the repository root: its small outputs are committed to git, while
+        every other tree lies under a git-ignored folder and DVC caches all of its outputs."""
+        return self.root == Path(".")
+
+    @property
     def views(self) -> Path:
         """The tables' plot views, which DVC's plots read (sdmb/pipeline/dvc_plots.py)."""
         return self.results / "plots"
@@ -154,7 +174,7 @@ class Paths:
 
     def tables_written(self) -> list[Path]:
         """Everything `sdmb tables` writes, folders included: what DVC tracks."""
-        return [self.tables_md, self.tables_csv, self.runs_csv, self.figures, self.manifest, self.views]
+        return [self.tables_md, self.tables_csv, self.runs_csv, self.figures, self.manifest, self.views, self.summary]
 
     def datasets_on_disk(self) -> list[str]:
         """The tasks with a dataset.json in this tree."""

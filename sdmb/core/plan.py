@@ -48,6 +48,11 @@ class Plan:
         return list(dict.fromkeys([*(r.task for r in self.runs), *self.unavailable]))
 
     @property
+    def methods(self) -> list[str]:
+        """The runs' methods in plan order."""
+        return list(dict.fromkeys(r.method for r in self.runs))
+
+    @property
     def seeds(self) -> list[int]:
         return sorted({r.seed for r in self.runs})
 

@@ -16,7 +16,7 @@ from pathlib import Path
 
 from sdmb.core.errors import UserError
 from sdmb.core.io import write_text
-from sdmb.models.methods import builtin_methods
+from sdmb.models.methods import builtin_methods, get_method
 from sdmb.reports.figures import color
 
 VEGA_LITE = "https://vega.github.io/schema/vega-lite/v5.json"
@@ -51,13 +51,24 @@ PLOTS = (
 )
 
 
-def plot_definitions(paths) -> list[dict]:
-    """dvc.yaml's top-level `plots:` over the views in <results>/plots/."""
-    return [
+def plot_definitions(paths, methods: list[str]) -> list:
+    """dvc.yaml's top-level `plots:`: the Vega views over <results>/plots/, then the tables' own figures.
+
+    DVC's page loads Vega from a CDN, so offline its Vega plots stay blank; the figures (PNG) are
+    image plots, which the page shows as they are, offline too, and `dvc plots diff` side by side."""
+    views = [
         {plot.name: {"template": plot.template, "x": plot.x, "y": {(paths.views / plot.view).as_posix(): plot.y},
                      "title": plot.title, "x_label": plot.x_label, "y_label": plot.y_label}}
         for plot in PLOTS
     ]
+    return views + [(paths.figures / f"{name}.png").as_posix() for name in static_figures(methods)]
+
+
+def static_figures(methods: list[str]) -> list[str]:
+    """The figures `sdmb tables` draws for a profile of these methods (sdmb/reports/figures.py `figure_plan`)."""
+    specs = [get_method(m) for m in methods]
+    return ["curves", "aggregates", "profiles", *(["firing_rates"] if any(s.spiking for s in specs) else []),
+            *(["energy"] if any(s.measures_energy for s in specs) else [])]
 
 
 def _anchor(name: str) -> str:

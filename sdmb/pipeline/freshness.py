@@ -33,7 +33,6 @@ from sdmb.core.layout import Paths
 from sdmb.pipeline.jobs import Graph
 
 BASE = 978_307_200  # 2001-01-01T00:00:00Z: settled artifacts are dated BASE + their depth in the DAG
-RECORD = "artifacts.json"
 
 
 def write_stamps(graph: Graph) -> list[str]:
@@ -94,15 +93,20 @@ class _Hashes:
 
 
 def _read_record(paths: Paths) -> dict:
-    path = paths.results / RECORD
+    path = paths.record
     try:
         return read_json(path)["outputs"]
     except (FileNotFoundError, KeyError, ValueError, TypeError):
         return {}
 
 
-def record(graph: Graph) -> dict:
-    """After a successful run: remember every up-to-date output with its and its inputs' hashes."""
+def record(graph: Graph, vouched: bool = False) -> dict:
+    """After a successful run: remember every up-to-date output with its and its inputs' hashes.
+
+    Snakemake's run (`onsuccess`) judges an output up to date by its modification time, as Snakemake
+    did. `vouched`: the last stage of `dvc repro`, which DVC runs only once every stage before it is up
+    to date by its own record (dvc.lock), so every output whose inputs are all here is; the times of
+    files DVC checked out or pulled say nothing."""
     paths, steps, previous = graph.paths, dag(graph), _read_record(graph.paths)
     depth, hashes = _depths(steps), _Hashes(previous)
     kept: dict[str, dict] = {}
@@ -112,14 +116,14 @@ def record(graph: Graph) -> dict:
                 continue
             digest = hashes(output, BASE + depth[output])
             present = [i for i in job.inputs if i.exists()]
-            fresh = all(output.stat().st_mtime >= i.stat().st_mtime for i in present)
+            fresh = vouched or all(output.stat().st_mtime >= i.stat().st_mtime for i in present)
             upstream_ok = all(str(i) in kept or i not in depth for i in present)
             if fresh and upstream_ok and len(present) == len(job.inputs):
                 kept[str(output)] = {"sha256": digest, "size": output.stat().st_size,
                                      "inputs": {str(i): hashes(i, BASE + depth.get(i, 0)) for i in present}}
             elif (old := previous.get(str(output))) and old["sha256"] == digest:
                 kept[str(output)] = old  # made elsewhere (its inputs not here): keep what it was made from
-    write_json(paths.results / RECORD, {
+    write_json(paths.record, {
         "about": "sdmb/pipeline/freshness.py: outputs and the input hashes they were made from; `settle` dates them from it",
         "profile": graph.profile.name, "outputs": kept,
     })
@@ -226,5 +230,5 @@ def restamp(graph: Graph) -> dict:
                                or hashes(i)) for i in step.inputs}
             if None not in inputs.values():
                 outputs[output] = {**kept[output], "inputs": inputs}
-    write_json(paths.results / RECORD, {**read_json(paths.results / RECORD), "outputs": outputs})
+    write_json(paths.record, {**read_json(paths.results / RECORD), "outputs": outputs})
     return {"kept": len(outputs), "dropped": sorted(set(rec) - set(outputs))}

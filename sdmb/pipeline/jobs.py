@@ -211,7 +211,8 @@ def _jobs(params: dict, profile: Profile, paths: Paths, plan: Plan) -> list[Job]
                                                                            ("seed", "max_episode_steps"))),
                             ("sdmb/running/energy.py",), cached=False))
     runs = [o for rule in ("evaluate", "energy") for j in jobs if j.rule == rule for o in j.outputs]
-    jobs.append(Job("availability", (), "plan", (), (paths.availability,), (), (), engines=("snakemake",)))
+    jobs.append(Job("availability", (), f"plan --output {paths.availability}", (), (paths.availability,),
+                    (paths.availability,), (), ("sdmb/pipeline/stages.py", "sdmb/core/plan.py"), cached=False))
     jobs.append(Job("tables", (), "tables", (paths.availability, *runs), tuple(paths.tables_outputs()),
                     tuple(paths.tables_written()), present(params, f"{prof}.bootstrap_reps"),
                     ("sdmb/reports", str(REPORTED_CSV)), cached=False))
@@ -221,7 +222,18 @@ def _jobs(params: dict, profile: Profile, paths: Paths, plan: Plan) -> list[Job]
                     # it lists the profile, every method's settings, the generation and the energy settings
                     device + present(params, "energy", *(f"methods.{m}" for m in dict.fromkeys(map(_base, profile.methods))), prof) + tuple(listed),
                     ("sdmb/reports",), cached=False))
+    jobs.append(_record_job(jobs, paths))
     return jobs
+
+
+def _record_job(jobs: list[Job], paths: Paths) -> Job:
+    """`dvc repro`'s last stage: the settings stamps and the record of what each output was made from
+    (sdmb/pipeline/freshness.py), which Snakemake writes after its own runs, so that a tree DVC made is up
+    to date for Snakemake too. It reads every output and every key DVC's stages read."""
+    made = [job for job in jobs if "dvc" in job.engines]
+    return Job("record", (), "record", tuple(o for job in made for o in job.outputs), (paths.record,),
+               (paths.stamps, paths.record), tuple(dict.fromkeys(k for job in made for k in job.keys)),
+               ("sdmb/pipeline/freshness.py", "sdmb/pipeline/jobs.py"), cached=False, engines=("dvc",))
 
 
 def stamp_text(content: dict) -> str:

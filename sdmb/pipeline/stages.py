@@ -363,3 +363,13 @@ def stage_appendix(params: dict, profile: Profile, paths: Paths):
         "energy": params.get("energy", {}),
     }
     return build_appendix(paths, _base_methods_only(_report_plan(profile, paths)), _report_settings(profile), used)
+
+
+def stage_record(params: dict, profile: Profile, paths: Paths) -> dict:
+    """`dvc repro`'s last stage: the stamps and the record Snakemake writes after its runs (jobs.py `_record_job`)."""
+    from sdmb.pipeline.freshness import record, write_stamps
+    from sdmb.pipeline.jobs import Graph
+
+    graph = Graph(params, profile, paths, plan(profile, paths))
+    write_stamps(graph)
+    return record(graph, vouched=True)

@@ -26,7 +26,7 @@ from sdmb.reports.manifest import update_manifest
 from sdmb.reports.markdown import render_markdown
 from sdmb.reports.plot_views import write_plot_views
 from sdmb.reports.report import Report, ReportSettings, assemble_report
-from sdmb.reports.summary import write_summary
+from sdmb.reports.summary import write_method_metrics, write_summary
 from sdmb.reports.tables import tables_frame
 
 
@@ -76,11 +76,12 @@ def build_tables(paths: Paths, plan: Plan, settings: ReportSettings, studies: Se
     _write_csv(runs_frame(report.records), paths.runs_csv)
     _write_csv(tables_frame(report.tables, report.energy, report.aggregates), paths.tables_csv)
     write_text(paths.tables_md, render_markdown(report, figures, paths.figures.name) + _study_links(studies))
-    write_summary(report, paths.summary)
+    summary = write_summary(report, paths.summary)
+    metrics = write_method_metrics(summary, paths, plan.methods)
     views = write_plot_views(report, paths.views)
     # The manifest last: it hashes the outputs above as well as the inputs.
     update_manifest(paths, report, outputs=[paths.tables_md, paths.tables_csv, paths.runs_csv, *written.figures,
-                                            paths.summary, *views])
+                                            paths.summary, *metrics, *views])
     return written
 
 

@@ -14,6 +14,14 @@ and experiments, so it holds numbers only, nested a few levels deep (DVC flatten
                                         evaluation (unweighted over layers), mean over runs
 
 Every protocol the report aggregates appears (last, best, and any the reports add).
+
+`dvc metrics show` prints one row per metrics file, a column per flattened key: summary.json alone
+would be one row of ~140 columns. So DVC's metrics are instead one small file per method
+(`results/metrics/<method>.json`, `method_metrics`), and the table it prints has a row per method:
+
+    <task>.{last, best}                 mean normalised score over seeds, per protocol
+    iqm.{last, best}                    the IQM over the common tasks (its interval: summary.json)
+    energy_uj, firing_rate              as above, for the methods that have them
 """
 
 from __future__ import annotations
@@ -21,6 +29,7 @@ from __future__ import annotations
 import math
 import os
 from collections.abc import Iterable
+from pathlib import Path
 
 import numpy as np
 
@@ -47,8 +56,39 @@ def build_summary(report) -> dict:
     }
 
 
-def write_summary(report, path: str | os.PathLike) -> None:
-    write_json(path, build_summary(report))
+def write_summary(report, path: str | os.PathLike) -> dict:
+    summary = build_summary(report)
+    write_json(path, summary)
+    return summary
+
+
+METRICS_PROTOCOLS = ("last", "best")  # the columns of `dvc metrics show`; every protocol stays in summary.json
+
+
+def method_metrics(summary: dict) -> dict[str, dict]:
+    """Method -> its row of `dvc metrics show`, taken from the summary."""
+    rows: dict[str, dict] = {}
+    for task, protocols in summary["task"].items():
+        for protocol in METRICS_PROTOCOLS:
+            for method, score in protocols.get(protocol, {}).items():
+                rows.setdefault(method, {}).setdefault(task, {})[protocol] = score
+    for protocol in METRICS_PROTOCOLS:
+        for method, numbers in summary["aggregate"].get(protocol, {}).items():
+            rows.setdefault(method, {}).setdefault("iqm", {})[protocol] = numbers["iqm"]
+    for key in ("energy_uj", "firing_rate"):
+        for method, value in summary[key].items():
+            rows.setdefault(method, {})[key] = value
+    return rows
+
+
+def write_method_metrics(summary: dict, paths, methods) -> list[Path]:
+    """One metrics file per method of the profile (a method without runs yet: an empty one, so that
+    DVC finds every file it declares)."""
+    rows = method_metrics(summary)
+    written = [paths.method_metrics(method) for method in methods]
+    for method, path in zip(methods, written):
+        write_json(path, rows.get(method, {}))
+    return written
 
 
 def _aggregates(report) -> dict:
