@@ -12,6 +12,7 @@ import sys
 from sdmb.core.errors import UserError
 from sdmb.core.io import read_json
 from sdmb.data.tasks import get_task
+from sdmb.pipeline.dvc_stages import commit_for_dvc
 from sdmb.pipeline.freshness import record, settle
 from sdmb.pipeline.jobs import Graph
 from sdmb.pipeline.resources import ProfileResources
@@ -38,8 +39,9 @@ if workflow.is_main_process:  # jobs on a cluster re-read this file: only the sc
     LOST = settle(GRAPH)["lost"]
 
 
-onsuccess:
+onsuccess:  # what each output was made from, for the next parse; and for DVC, when dvc.yaml is this profile's
     record(GRAPH)
+    commit_for_dvc(config, PROFILE, PATHS)
 
 
 localrules: all, availability, download  # on the submit host: it has the network, compute nodes may not

@@ -13,6 +13,8 @@ again, as any change to params.yaml does.
 
 from __future__ import annotations
 
+import subprocess
+import sys
 from pathlib import Path
 
 import yaml
@@ -75,6 +77,29 @@ def _without_empty(stage: dict) -> dict:
 def render(params: dict, profile: Profile, paths) -> str:
     body = yaml.safe_dump(dvc_stages(params, profile, paths), sort_keys=False, width=120, allow_unicode=True)
     return HEADER.format(profile=profile.name, metrics=paths.method_metrics_dir.as_posix()) + body
+
+
+def commit_for_dvc(params: dict, profile: Profile, paths, dvc_yaml: Path = Path("dvc.yaml")) -> list[str]:
+    """After a Snakemake run: `dvc commit` every stage whose files are all here, when dvc.yaml holds this
+    profile's stages as `sdmb dvc-yaml` writes them now, so that DVC sees the tree Snakemake made as up to
+    date, as Snakemake sees the one `dvc repro` made (its `record` stage). Returns the stages committed."""
+    if not Path(".dvc").is_dir() or not dvc_yaml.is_file() or dvc_yaml.read_text() != render(params, profile, paths):
+        return []
+    stages = yaml.safe_load(dvc_yaml.read_text())["stages"]
+    here = [name for name, stage in stages.items()
+            if all(Path(_path(f)).exists() for kind in ("deps", "outs", "metrics") for f in stage.get(kind, []))]
+    if not here:
+        return []
+    done = subprocess.run(["dvc", "commit", "--force", "--quiet", *here], capture_output=True, text=True)
+    if done.returncode != 0:
+        print(f"sdmb: warning: `dvc commit` failed ({done.stderr.strip()[-400:]}); run `dvc commit` so that DVC "
+              "records this run.", file=sys.stderr)
+        return []
+    return here
+
+
+def _path(entry: str | dict) -> str:
+    return entry if isinstance(entry, str) else next(iter(entry))
 
 
 def write_dvc_yaml(params: dict, profile: Profile, paths, output: str | Path = "dvc.yaml") -> list[Path]:
