@@ -95,10 +95,13 @@ def build_smoke_clone(folder: Path) -> None:
 
 
 def build_dvc_smoke(folder: Path) -> None:
-    """The workflow under git and DVC, then `sdmb --profile smoke dvc-yaml` and `dvc repro` (no thread setting of ours)."""
+    """The workflow under git and DVC, then `sdmb --profile smoke dvc-yaml`, `dvc repro` (no thread setting of
+    ours) and `git commit`, as the README's worked example has it: out/smoke/ stays git-ignored."""
     workspace(folder)
-    for cmd in (["git", "init", "-q"], ["dvc", "init", "-q"], ["dvc", "config", "core.analytics", "false"],
-                ["sdmb", "--profile", "smoke", "dvc-yaml"], ["dvc", "repro"]):
+    for cmd in (["git", "init", "-q"], ["git", "config", "user.email", "ci@example.org"], ["git", "config", "user.name", "CI"],
+                ["dvc", "init", "-q"], ["dvc", "config", "core.analytics", "false"],
+                ["sdmb", "--profile", "smoke", "dvc-yaml"], ["dvc", "repro"], ["git", "add", "-A"],
+                ["git", "commit", "-qm", "smoke made by dvc repro"]):
         run_in(cmd, folder)
 
 

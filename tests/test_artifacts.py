@@ -15,7 +15,7 @@ from pathlib import Path
 import pytest
 
 from sdmb.pipeline.artifacts import Output, cached_outputs
-from smoke_repo import run, sdmb
+from smoke_repo import run, run_in, sdmb
 
 pytestmark = pytest.mark.slow
 
@@ -124,3 +124,20 @@ def test_artifacts_older_than_their_hash_records_are_checked_against_dvc_lock(or
         load_run_checkpoint(ckpt)
     with pytest.raises(CorruptArtifact, match="is not the file that dvc.lock in git records"):
         verified_policy(home, "medium", training)
+
+
+def test_a_profile_outside_git_round_trips_through_its_bundle_into_a_fresh_clone(smoke_made_by_dvc, tmp_path):
+    """The README's smoke profile under the committed .gitignore (out/smoke/ ignored): DVC caches every output,
+    so the bundle holds the metrics and tables too, and the clone it fills is up to date for both engines."""
+    bundle = tmp_path / "sdmb-smoke"
+    run_in(["sdmb", "--profile", "smoke", "artifacts", "export", str(bundle)], smoke_made_by_dvc)
+    clone = tmp_path / "clone"
+    run_in(["git", "clone", "-q", str(smoke_made_by_dvc), str(clone)], tmp_path)
+    assert not (clone / "out").exists()
+    for cmd in (["dvc", "remote", "add", "-d", "bundle", str(bundle)], ["dvc", "remote", "modify", "bundle", "verify", "true"],
+                ["dvc", "pull", "-q"]):
+        run_in(cmd, clone)
+    assert (clone / "out/smoke/results/metrics/sdmb.json").is_file()
+    assert "up to date" in run_in(["dvc", "status"], clone).stdout.lower()
+    dry = run_in(["snakemake", "-n", "--config", "profile=smoke"], clone)
+    assert "Nothing to be done" in dry.stdout + dry.stderr

@@ -87,3 +87,12 @@ def test_lists():
     result = sdmb("tasks")
     assert result.returncode == 0 and "relocate-cloned" in result.stdout and "pendulum-medium" in result.stdout
     assert "bc" in sdmb("methods").stdout.split()
+
+
+def test_reproduce_without_the_tables_it_compares_with_says_so_before_running_anything(tmp_path):
+    """A fresh clone has no smoke tables: the rerun would take minutes and then have nothing to compare with."""
+    params = tmp_path / "params.yaml"
+    params.write_text((ROOT / "params.yaml").read_text())
+    result = sdmb("--params", str(params), "--profile", "smoke", "reproduce", cwd=tmp_path)
+    _assert_one_sentence_error(result, "snakemake --cores 2 --config profile=smoke", "sdmb --profile smoke reproduce")
+    assert not (tmp_path / "reproductions").exists()

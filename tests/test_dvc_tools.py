@@ -23,7 +23,7 @@ from sdmb.pipeline.dvc_plots import PLOTS
 from sdmb.pipeline.stages import _base_methods_only, _report_plan, _report_settings, resolve
 from sdmb.reports.plot_views import write_plot_views
 from sdmb.reports.report import assemble_report
-from sdmb.reports.summary import build_summary
+from sdmb.reports.summary import build_summary, method_metrics
 
 SMOKE = "smoke"
 # A smoke setting of one method: the experiment must rerun that method's stages and no other's.
@@ -57,6 +57,16 @@ def test_committed_summary_is_the_tables_stages_summary_of_the_frozen_runs(froze
         "results/summary.json is stale: run `sdmb tables` (or `dvc repro tables`) and commit it"
 
 
+def test_each_methods_metrics_file_is_its_row_of_the_summary(frozen):
+    report, profile, paths = frozen
+    rows = method_metrics(build_summary(report))
+    for method in profile.methods:
+        committed = json.loads((ROOT / paths.results / "metrics" / f"{method}.json").read_text())
+        assert committed == json.loads(json.dumps(rows[method])), f"results/metrics/{method}.json is stale: run `sdmb tables`"
+    assert set(rows["pssa"]) == {*profile.tasks, "iqm", "energy_uj", "firing_rate"}
+    assert set(rows["bc"]) == {*profile.tasks, "iqm"}
+
+
 def test_committed_plot_views_are_the_tables_stages_views_of_the_frozen_runs(frozen, tmp_path):
     report, _, paths = frozen
     for written in write_plot_views(report, tmp_path / "plots"):
@@ -82,29 +92,22 @@ def test_summary_matches_the_aggregate_rows_of_tables_csv(frozen):
 # ------------------------------------------------------------------------------ smoke, for real
 @pytest.fixture(scope="module")
 def repo(smoke_made_by_dvc, tmp_path_factory):
-    """The shared smoke tree made by `dvc repro`, committed as the experiments' baseline in a copy of its own."""
-    workdir = copied(smoke_made_by_dvc, tmp_path_factory.mktemp("dvc-tools") / "workflow")
-    run_in(["git", "config", "user.email", "ci@example.org"], workdir)
-    run_in(["git", "config", "user.name", "CI"], workdir)
-    (workdir / ".gitignore").write_text("__pycache__/\n")  # out/<profile>/ committed, as results/ is
-    run_in(["dvc", "commit", "-f", "-q"], workdir)  # DVC writes an ignore entry per output only where git does not ignore it
-    run_in(["git", "add", "-A"], workdir)
-    run_in(["git", "commit", "-q", "-m", "smoke baseline"], workdir)
-    return workdir
+    """The shared smoke tree `dvc repro` made and git committed (out/smoke/ ignored, as a clone has it), in a
+    copy of its own: the experiment changes it."""
+    return copied(smoke_made_by_dvc, tmp_path_factory.mktemp("dvc-tools") / "workflow")
 
 
 @pytest.mark.slow
-def test_dvc_metrics_show_lists_every_methods_iqm(repo):
+def test_dvc_metrics_show_is_a_table_of_methods_by_task(repo):
     _, profile, paths = _resolve(repo, SMOKE)
     (workspace,) = json.loads(run_in(["dvc", "metrics", "show", "--json"], repo).stdout).values()
-    summary = workspace["data"][str(paths.results / "summary.json")]["data"]
-    for protocol in ("last", "best"):
-        for method in profile.methods:
-            numbers = summary["aggregate"][protocol][method]
-            assert all(isinstance(numbers[k], float) for k in ("iqm", "iqm_low", "iqm_high", "mean")), numbers
-            assert numbers["iqm_low"] <= numbers["iqm"] <= numbers["iqm_high"]
-    table = run_in(["dvc", "metrics", "show"], repo).stdout
-    assert all(f"aggregate.last.{m}.iqm" in table for m in profile.methods)
+    for method in profile.methods:
+        row = workspace["data"][str(paths.results / "metrics" / f"{method}.json")]["data"]
+        assert all(isinstance(row[task][p], float) for task in profile.tasks for p in ("last", "best")), row
+        assert isinstance(row["iqm"]["last"], float)
+    table = run_in(["dvc", "metrics", "show"], repo).stdout.splitlines()
+    assert len(table) == 1 + len(profile.methods)  # a header, then a row per method
+    assert all(len(line) < 200 for line in table) and "pendulum-medium.last" in table[0]
 
 
 @pytest.mark.slow
@@ -121,6 +124,8 @@ def test_dvc_plots_show_writes_html_with_every_plot(repo, tmp_path):
         data = spec["data"]["values"]
         assert data and {plot.x, plot.y, "method", "rev"} <= set(data[0]), plot.name
         assert {d["method"] for d in data} == drawn[plot.view], plot.name
+    images = re.findall(r"<img src=\"([^\"]+)\"", html)  # the tables' figures, drawn offline too
+    assert all(any(i.endswith(f"figures_{name}.png") for i in images) for name in ("curves", "aggregates", "energy")), images
     losses = {d["term"] for d in specs[[p.view for p in PLOTS].index("losses.csv")]["data"]["values"]}
     assert {"action_loss", "mi_input", "reward_nll", "entropy_z"} <= losses
 
@@ -137,8 +142,12 @@ def test_dvc_exp_run_reruns_only_the_changed_methods_stages(repo):
     baseline = next(row for row in shown if row["typ"] == "baseline" and row["rev"] != "workspace")
     experiment = next(row for row in shown if row["Experiment"] == "dt-narrow")
     assert (baseline[key], experiment[key]) == (str(SMOKE_VALUE), str(value))
-    column = f"aggregate.last.{method}.iqm"
+    column = f"out/smoke/results/metrics/{method}.json:iqm.last"
     assert float(baseline[column]) >= 0 and float(experiment[column]) >= 0
+    # the baseline's metrics come from git's revision, though out/ is git-ignored: DVC caches them
+    diff = run_in(["dvc", "metrics", "diff", "HEAD"], repo)
+    assert "failed to load" not in diff.stdout + diff.stderr
+    assert re.search(rf"{method}\.json\s+iqm\.last\s+[\d.]+\s+[\d.]+", diff.stdout), diff.stdout
 
 
 def test_the_experiments_setting_exists_in_the_smoke_profile():

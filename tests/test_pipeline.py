@@ -205,4 +205,21 @@ def test_an_edited_setting_plans_the_same_jobs_under_snakemake_and_dvc(smoke_clo
         if job.name in direct or made.intersection(job.inputs):
             made.update(job.outputs)
             downstream[job.rule] = downstream.get(job.rule, 0) + 1
+    assert downstream.pop("record", 0) == (1 if expected else 0)  # DVC's last stage reads every key
     assert downstream == expected
+
+
+def test_a_tree_dvc_repro_made_is_up_to_date_for_snakemake(dvc_smoke):
+    """`dvc repro`'s last stage writes the stamps and the record Snakemake's own run leaves."""
+    assert _planned(dvc_smoke, "--config", "profile=smoke") == {}
+
+
+def test_a_tree_snakemake_made_is_up_to_date_for_dvc(smoke_clone, tmp_path):
+    """Snakemake's run ends with `dvc commit` of the stages it made, when dvc.yaml is the profile's."""
+    tree = copied(smoke_clone, tmp_path / "tree")
+    for cmd in (["dvc", "init", "-q"], ["dvc", "config", "core.analytics", "false"], ["sdmb", "--profile", "smoke", "dvc-yaml"]):
+        run_in(cmd, tree)
+    (tree / "out/smoke/paper/appendix.tex").unlink()  # something for Snakemake to run, so that its run ends
+    run_in(SMOKE, tree)
+    assert "up to date" in run_in(["dvc", "status"], tree).stdout.lower()
+    assert _planned(tree, "--config", "profile=smoke") == {}
