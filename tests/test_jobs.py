@@ -128,7 +128,10 @@ def test_dvc_params_and_snakemake_stamps_are_the_same_keys(name):
         if "dvc" not in job.engines:
             continue
         assert stages[job.name].get("params", []) == list(job.keys)
-        assert not job.keys or set(stamps[job.stamp]) == set(job.keys), job.name
+        if "snakemake" in job.engines:
+            assert not job.keys or set(stamps[job.stamp]) == set(job.keys), job.name
+        else:  # DVC's last stage, which writes every stamp, reads every key of them
+            assert set(job.keys) == {k for stamp in stamps.values() for k in stamp}, job.name
 
 
 def test_the_evaluation_seed_is_read_by_training_and_energy_but_no_other_profiles_key():
