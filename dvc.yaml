@@ -1314,6 +1314,10 @@ stages:
         cache: false
     - results/summary.json:
         cache: false
+    - results/claims.md:
+        cache: false
+    - results/claims.csv:
+        cache: false
     metrics:
     - results/metrics/bc.json:
         cache: false

@@ -20,11 +20,14 @@ def test_committed_tables_regenerate_from_the_committed_runs(tmp_path):
     scratch = Paths(tmp_path)  # the committed runs, no datasets: they come from the runs' metrics
     scratch.results.mkdir()
     scratch.runs.symlink_to(frozen.runs)
+    scratch.studies.symlink_to(frozen.studies)  # the claims read the published studies too
     settings = ReportSettings(profile.name, profile.raw, ROOT / "paper/reported.csv",
                               bootstrap_reps=int(profile.raw["bootstrap_reps"]))
     build_tables(scratch, plan(profile, frozen), settings, committed_studies(frozen))
     assert scratch.tables_md.read_text() == frozen.tables_md.read_text()
     assert scratch.tables_csv.read_text() == frozen.tables_csv.read_text()
+    for made in (scratch.claims_md, scratch.claims_csv, *scratch.method_metrics_dir.glob("*.json")):
+        assert made.read_text() == (frozen.root / made.relative_to(scratch.root)).read_text(), made.name
 
 
 def test_committed_appendix_regenerates_from_the_committed_runs(tmp_path, monkeypatch):

@@ -144,6 +144,15 @@ class Paths:
         return self.results / "summary.json"
 
     @property
+    def claims_md(self) -> Path:
+        """The paper's claims with this tree's measurement and verdict (sdmb/reports/claims.py)."""
+        return self.results / "claims.md"
+
+    @property
+    def claims_csv(self) -> Path:
+        return self.results / "claims.csv"
+
+    @property
     def method_metrics_dir(self) -> Path:
         """One file of headline numbers per method, DVC's metrics: `dvc metrics show` reads as a table of
         methods (rows) by task and protocol (columns)."""
@@ -174,7 +183,8 @@ class Paths:
 
     def tables_written(self) -> list[Path]:
         """Everything `sdmb tables` writes, folders included: what DVC tracks."""
-        return [self.tables_md, self.tables_csv, self.runs_csv, self.figures, self.manifest, self.views, self.summary]
+        return [self.tables_md, self.tables_csv, self.runs_csv, self.figures, self.manifest, self.views, self.summary,
+                self.claims_md, self.claims_csv]
 
     def datasets_on_disk(self) -> list[str]:
         """The tasks with a dataset.json in this tree."""

@@ -1,7 +1,8 @@
 """The two entry points the CLI calls: `sdmb tables` and `sdmb appendix`. Files in, files out.
 
     build_tables   -> <results>/tables.md, tables.csv, runs.csv, figures/*.png|pdf, manifest.json,
-                      summary.json (DVC metrics), plots/*.csv (DVC plots)
+                      summary.json, metrics/<method>.json (DVC metrics), plots/*.csv (DVC plots),
+                      claims.md and claims.csv (the paper's claims, measured)
     build_appendix -> <paper>/appendix.tex, and appendix.pdf beside it when asked and pdflatex
                       is installed
 
@@ -16,16 +17,21 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import pandas as pd
+
 from sdmb.core.io import atomic_path, write_text
 from sdmb.core.layout import Paths
 from sdmb.core.plan import Plan
+from sdmb.models.variants import parse as parse_variant
 from sdmb.reports.appendix import compile_pdf, render_appendix
+from sdmb.reports.claims import Source, write_claims
 from sdmb.reports.collect import runs_frame
 from sdmb.reports.figures import figure_plan, write_figures
 from sdmb.reports.manifest import update_manifest
 from sdmb.reports.markdown import render_markdown
 from sdmb.reports.plot_views import write_plot_views
 from sdmb.reports.report import Report, ReportSettings, assemble_report
+from sdmb.reports.sensitivity import study_frame
 from sdmb.reports.summary import write_method_metrics, write_summary
 from sdmb.reports.tables import tables_frame
 
@@ -64,6 +70,22 @@ def _study_links(studies: Sequence[str]) -> str:
                                          for name in studies)
 
 
+def claim_sources(report, paths: Paths, studies: Sequence[str]) -> list[Source]:
+    """The runs the claims are measured on: this tree's, then every study's beside its tables."""
+    sources = [Source(f"{report.profile_name} profile", "tables.md", study_frame(report.records))]
+    for name in studies:
+        csv = paths.results / f"{name}.csv"
+        if csv.exists():
+            sources.append(Source(f"{Path(name).parent.name or Path(name).name} study", f"{name}.md", pd.read_csv(csv)))
+    return sources
+
+
+def reading_defaults(report) -> dict[str, dict]:
+    """Base method -> the model settings its runs recorded: what a study's variant changes."""
+    return {r.method: r.metrics["config"]["model"] for r in report.records
+            if r.ok and not parse_variant(r.method).is_variant and "config" in r.metrics}
+
+
 def build_tables(paths: Paths, plan: Plan, settings: ReportSettings, studies: Sequence[str] = ()) -> TablesOutput:
     """Aggregate every planned run of the tree into its tables, per-seed CSV, figures and manifest.
 
@@ -79,9 +101,11 @@ def build_tables(paths: Paths, plan: Plan, settings: ReportSettings, studies: Se
     summary = write_summary(report, paths.summary)
     metrics = write_method_metrics(summary, paths, plan.methods)
     views = write_plot_views(report, paths.views)
+    claims = write_claims(claim_sources(report, paths, studies), reading_defaults(report), report.profile_name,
+                          paths.claims_md, paths.claims_csv)
     # The manifest last: it hashes the outputs above as well as the inputs.
     update_manifest(paths, report, outputs=[paths.tables_md, paths.tables_csv, paths.runs_csv, *written.figures,
-                                            paths.summary, *metrics, *views])
+                                            paths.summary, *metrics, *views, *claims])
     return written
 
 

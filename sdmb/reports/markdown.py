@@ -68,6 +68,8 @@ def render_markdown(report: Report, figures: list[Figure], figures_prefix: str =
         "one row per cell, also under *Detail* below), every evaluation of every seed in [runs.csv](runs.csv), "
         "the hashes of every input in [manifest.json](manifest.json).",
         "",
+        "**The paper's claims, each with this harness's measurement and verdict: [claims.md](claims.md).**",
+        "",
         _setup(report),
     ]
     for table in report.tables:
