@@ -11,6 +11,7 @@ that changes a tree works in its own copy (`copied`).
 from __future__ import annotations
 
 import fcntl
+import json
 import os
 import shutil
 import subprocess
@@ -127,3 +128,17 @@ def copied(tree: Path, dest: Path) -> Path:
     """A copy of a shared tree, modification times kept, to change freely."""
     shutil.copytree(tree, dest, symlinks=True)
     return dest
+
+
+def assert_same_runs(tree: Path, other: Path, expected: int = 5) -> None:
+    """One pipeline, one result: every smoke run of `tree` has the weights and scores of `other`'s."""
+    from sdmb.running.checkpoints import weights_digest
+
+    runs = sorted((tree / "out/smoke/results/runs").glob("*/*/seed*/metrics.json"))
+    assert len(runs) == expected
+    for metrics in runs:
+        run = metrics.parent.relative_to(tree / "out/smoke/results/runs")
+        model = Path("out/smoke/checkpoints") / run / "model.pt"
+        assert weights_digest(tree / model) == weights_digest(other / model), run
+        made = [json.loads((t / "out/smoke/results/runs" / run / "metrics.json").read_text()) for t in (tree, other)]
+        assert (made[0]["last"], made[0]["best"]) == (made[1]["last"], made[1]["best"]), run

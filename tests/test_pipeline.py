@@ -12,13 +12,12 @@ import os
 import random
 import re
 import shutil
-import subprocess
 import sys
 from pathlib import Path
 
 import pytest
 
-from smoke_repo import SMOKE, copied, run_in, workspace
+from smoke_repo import SMOKE, assert_same_runs, copied, run_in, workspace
 
 ROOT = Path(__file__).resolve().parents[1]
 SMOKE_TABLES = Path("out/smoke/results/tables.md")
@@ -146,17 +145,7 @@ def test_dvc_repro_smoke_then_up_to_date(dvc_smoke):
 
 def test_snakemake_and_dvc_repro_make_the_same_weights_and_scores(smoke_clone, dvc_smoke):
     """One pipeline, one result: each job runs on the threads it declares, whichever engine starts it."""
-    from sdmb.running.checkpoints import weights_digest
-
-    runs = sorted((smoke_clone / "out/smoke/results/runs").glob("*/*/seed*/metrics.json"))
-    assert len(runs) == 5
-    for metrics in runs:
-        run = metrics.parent.relative_to(smoke_clone / "out/smoke/results/runs")
-        model = Path("out/smoke/checkpoints") / run / "model.pt"
-        assert weights_digest(smoke_clone / model) == weights_digest(dvc_smoke / model), run
-        made = [json.loads((tree / "out/smoke/results/runs" / run / "metrics.json").read_text())
-                for tree in (smoke_clone, dvc_smoke)]
-        assert [(m["last"], m["best"]) for m in made][0] == [(m["last"], m["best"]) for m in made][1], run
+    assert_same_runs(smoke_clone, dvc_smoke)
 
 
 # An edit of params.yaml -> the jobs it makes out of date, the same under both engines (sdmb/pipeline/jobs.py).

@@ -15,7 +15,7 @@ from pathlib import Path
 
 import pytest
 
-from smoke_repo import workspace
+from smoke_repo import assert_same_runs, workspace
 
 ROOT = Path(__file__).resolve().parents[1]
 PROFILE = "profiles/slurm-local"
@@ -46,7 +46,7 @@ def local_slurm():
         assert not (conf.exists() and "written by sdmb-bench" in conf.read_text()), f"slurm-local-down left {conf}"
 
 
-def test_smoke_profile_runs_through_slurm(local_slurm, tmp_path):
+def test_smoke_profile_runs_through_slurm(local_slurm, smoke_made_by_snakemake, tmp_path):
     workdir = workspace(tmp_path)
     shutil.copytree(ROOT / PROFILE, workdir / PROFILE)
     prefix = f"sdmb{uuid.uuid4().hex[:8]}"  # names this test's jobs in sacct
@@ -74,3 +74,4 @@ def test_smoke_profile_runs_through_slurm(local_slurm, tmp_path):
     for method in ("BC", "DT", "PSSA", "SDMB"):
         assert method in tables
     assert (workdir / "out/smoke/results/runs/pendulum-medium/bc/seed0/metrics.json").exists()
+    assert_same_runs(workdir, smoke_made_by_snakemake)  # each Slurm job ran on the threads it declares
