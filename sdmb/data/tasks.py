@@ -33,6 +33,12 @@ class D4RLStats:
     episodes: int  # episodes, a last unfinished one included
     steps: int  # transitions
     source: str  # where each figure was read
+    # The spread of the finished episodes' returns, where it has been measured (the tables show it beside
+    # the data's own); not part of dataset.json's record, which the datasets' calibration reads.
+    return_std: float | None = None
+    return_min: float | None = None
+    return_max: float | None = None
+    spread_source: str = ""
 
     def as_dict(self, reference: tuple[float, float]) -> dict:
         """dataset.json's `d4rl` record: the figures and the mean normalised with `reference`."""
@@ -57,7 +63,9 @@ _D4RL_SOURCE = (
 D4RL_DATASETS = {
     # 2187 = 2186 finished episodes (what d4rl.sequence_dataset yields; issue 26 gives 2186 and returns with std 379,
     # min 316, max 3222) + the unfinished last one (sdmb/data/d4rl.py checks imported files against these).
-    ("hopper", "medium"): D4RLStats(1422.06, 2187, 1_000_000, _D4RL_SOURCE.format(quality="medium")),
+    ("hopper", "medium"): D4RLStats(1422.06, 2187, 1_000_000, _D4RL_SOURCE.format(quality="medium"),
+                                    return_std=379.0, return_min=316.0, return_max=3222.0,
+                                    spread_source="the 2186 finished episodes of hopper_medium-v2.hdf5, as issue 26 measured them"),
     ("hopper", "medium-replay"): D4RLStats(467.30, 2041, 402_000, _D4RL_SOURCE.format(quality="medium-replay")),
 }
 

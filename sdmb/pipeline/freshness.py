@@ -232,3 +232,20 @@ def restamp(graph: Graph) -> dict:
                 outputs[output] = {**kept[output], "inputs": inputs}
     write_json(paths.record, {**read_json(paths.results / RECORD), "outputs": outputs})
     return {"kept": len(outputs), "dropped": sorted(set(rec) - set(outputs))}
+
+
+def rerecord(graph: Graph, rules: set[str]) -> list[str]:
+    """Record anew the outputs of the jobs of `rules` that were just rerun by hand (`sdmb tables`, `sdmb appendix`)
+    in a tree that lacks some of its other outputs (the frozen tree without its datasets and checkpoints, whose
+    records Snakemake's own `record` would drop); every other entry is kept as it is. Returns what it recorded."""
+    rec, hashes, done = _read_record(graph.paths), _Hashes({}), []
+    for job in graph.jobs:
+        if job.rule not in rules or "snakemake" not in job.engines:
+            continue
+        for output in filter(Path.exists, job.outputs):
+            old = rec.get(str(output), {}).get("inputs", {})
+            inputs = {str(i): hashes(i) or old.get(str(i)) for i in graph.inputs_with_stamps(job)}
+            rec[str(output)] = {"sha256": hashes(output), "size": output.stat().st_size, "inputs": inputs}
+            done.append(str(output))
+    write_json(graph.paths.record, {**read_json(graph.paths.record), "outputs": rec})
+    return done

@@ -26,13 +26,12 @@ from sdmb.core.io import write_text
 from sdmb.data.tasks import get_task
 from sdmb.models.variants import parse as parse_variant
 from sdmb.reports.findings import Point
-from sdmb.reports.paper import display_name
+from sdmb.reports.paper import ENERGY_TASK, display_name
 from sdmb.reports.statistics import t_interval
 
 SUPPORTED, CONTRADICTED, INCONCLUSIVE, NOT_TESTED = ("supported", "contradicted", "inconclusive at this scale",
                                                      "not tested here")
 PROTOCOLS = ("last", "best")  # the harness's primary protocol, and DSFormer's (the paper's PSSA numbers)
-ENERGY_TASK = "hopper-medium-replay"  # table 4's task
 READING_KEYS = ("reward_target", "train_neurons")  # the settings that make a reading (docs/SDMB.md); other sweeps do not
 
 
@@ -180,7 +179,7 @@ def ledger(sources: Sequence[Source], defaults: dict[str, dict]) -> dict[str, li
     found: dict[str, list[Measurement]] = {c.key: [] for c in CLAIMS}
     for claim in CLAIMS:
         done: set[str] = set()
-        for source in sources:
+        for source in (s for s in sources if not s.frame.empty):  # a tree with no finished run yet measures nothing
             for sdmb, reading in _readings(source.frame, defaults).items():
                 if reading not in done and (measured := measure(claim, source, sdmb, reading)):
                     found[claim.key] += measured

@@ -3,6 +3,7 @@ folded away, the long format (one row per task and method, with every note and d
 
 from __future__ import annotations
 
+from sdmb.data.tasks import get_task
 from sdmb.reports.collect import PROTOCOL_LABELS, PROTOCOLS
 from sdmb.reports.figures import Figure
 from sdmb.reports.grids import (
@@ -121,12 +122,43 @@ def _setup(report: Report) -> str:
     lines += ["", "Reference source `d4rl`: D4RL's random / expert returns (d4rl/infos.py); `dataset`: the dataset's "
               "own random policy / best behaviour policy (locally generated data). — : not recorded (runs evaluated "
               "before the data's return statistics were kept)."]
+    beside = _beside_d4rl(report)
+    if beside:
+        lines += ["", "#### The data beside D4RL's", "", beside]
     versions = env_versions_note(report.datasets)
     if versions:
         lines += ["", versions]
     if report.warnings:
         lines += ["", "### Warnings", ""] + [f"- {w}" for w in report.warnings]
     return "\n".join(lines)
+
+
+def _beside_d4rl(report: Report) -> str:
+    """Each dataset's size and return spread, ours / D4RL's: the data differ where it matters to the methods,
+    not only in their mean."""
+    rows, sources = [], []
+    for task, info in report.datasets.items():
+        stats = get_task(task).d4rl
+        if info.d4rl is None or stats is None or report.plan.unavailable.get(task):
+            continue
+        ours = info.returns or {}
+
+        def pair(mine, theirs, digits: int = 0) -> str:
+            text = lambda v: "—" if v is None else f"{v:.{digits}f}"  # noqa: E731
+            return f"{text(mine)} / {text(theirs)}"
+
+        rows.append([task, pair(info.episodes, stats.episodes), pair(info.steps, stats.steps),
+                     pair(ours.get("mean"), stats.return_mean), pair(ours.get("std"), stats.return_std),
+                     pair(ours.get("min"), stats.return_min), pair(ours.get("max"), stats.return_max),
+                     pair(ours.get("normalized_mean"), (info.d4rl or {}).get("normalized_mean"), 1)])
+        sources += [s for s in (stats.spread_source,) if s and s not in sources]
+    if not rows:
+        return ""
+    table = _table(["Task", "Episodes", "Steps", "Return mean", "Return std", "Return min", "Return max",
+                    "Mean normalised return"], rows)
+    return (table + "\n\nEach cell: this tree's data / D4RL's v2 dataset of the task (its episodes count a last unfinished "
+            "one; its mean, as in the table above). D4RL's spread: " + ("; ".join(sources) or "not measured") +
+            "; — : not measured.")
 
 
 # ----------------------------------------------------------------------------------- tables 1-3
