@@ -137,7 +137,7 @@ def test_dvc_exp_run_reruns_only_the_changed_methods_stages(repo):
     ran = set(re.findall(r"Running stage '([^']+)'", result.stdout + result.stderr))
     _, profile, _ = _resolve(repo, SMOKE)
     runs = [f"{t}-{method}-seed{s}" for t in profile.tasks for s in profile.seeds]
-    assert ran == {f"{stage}-{r}" for r in runs for stage in ("train", "evaluate", "energy")} | {"tables", "appendix"}
+    assert ran == {f"{stage}-{r}" for r in runs for stage in ("train", "evaluate", "energy")} | {"tables", "appendix", "record"}
     shown = list(csv.DictReader(io.StringIO(run_in(["dvc", "exp", "show", "--csv"], repo).stdout)))
     baseline = next(row for row in shown if row["typ"] == "baseline" and row["rev"] != "workspace")
     experiment = next(row for row in shown if row["Experiment"] == "dt-narrow")
