@@ -11,6 +11,7 @@ from sdmb.core.layout import Paths
 from sdmb.pipeline.config import get_profile, load_params, run_settings
 from sdmb.pipeline.dvc_plots import PLOTS, render_template, templates
 from sdmb.pipeline.dvc_stages import render
+from sdmb.pipeline.jobs import Graph
 from sdmb.pipeline.stages import plan
 from sdmb.reports.plot_views import VIEWS
 
@@ -67,12 +68,19 @@ def test_a_tree_outside_git_has_every_output_cached_by_dvc_and_the_frozen_tree_c
 
 
 def test_dvc_repros_last_stage_reads_every_output_and_every_key_of_the_other_stages():
+    """What it records is what Snakemake tracks (the jobs' outputs), so it must rerun when any of them changes."""
+    params = _params()
+    profile = get_profile(params)
+    paths = Paths.for_profile(params, profile.name)
+    graph = Graph(params, profile, paths, plan(profile, paths))
     stages = yaml.safe_load((ROOT / "dvc.yaml").read_text())["stages"]
     record = stages.pop("record")
-    outs = {next(iter(o)) if isinstance(o, dict) else o for stage in stages.values()
-            for kind in ("outs", "metrics") for o in stage.get(kind, [])}
-    assert outs <= set(record["deps"]) | {"results/figures", "results/plots", "results/summary.json"} | {
-        o for o in outs if o.startswith("results/metrics/")}
+    tracked = {t for job in graph.jobs if job.rule != "record" for t in job.tracked}
+    for job in graph.jobs:
+        if "dvc" in job.engines and job.rule != "record":
+            for output in job.outputs:
+                home = next(t for t in tracked if output == t or output.is_relative_to(t))
+                assert str(home) in record["deps"], output
     assert {k for stage in stages.values() for k in stage.get("params", [])} == set(record["params"])
 
 
