@@ -206,3 +206,23 @@ def test_settings_are_checked(tmp_path):
     with pytest.raises(UserError, match="expert_return"):
         train_behaviour("pendulum", tmp_path, dataclasses.replace(TINY, expert_return=None))
     assert not (tmp_path / "pendulum").exists()
+
+
+def test_the_learner_gets_a_copy_of_the_hyperparameters(monkeypatch, tmp_path):
+    """SB3's SAC writes `use_sde` into the policy_kwargs it is given: the settings recorded (and later checked
+    by the dataset stage) must stay the ones requested."""
+    import sdmb.data.behaviour as behaviour
+
+    class Built(Exception):
+        pass
+
+    def sac_like(policy, env, policy_kwargs=None, **kwargs):
+        policy_kwargs["use_sde"] = False
+        raise Built
+
+    monkeypatch.setitem(behaviour.ALGORITHMS, "sac", sac_like)
+    requested = {"policy_kwargs": {"net_arch": [64, 64]}}
+    generation = GenerationConfig(algorithm="sac", hyperparameters={"policy_kwargs": {"net_arch": [64, 64]}})
+    with pytest.raises(Built):
+        behaviour._learn(get_task("pendulum-medium"), tmp_path, generation, target=1.0)
+    assert generation.hyperparameters == requested

@@ -15,6 +15,7 @@ are collected, on enough episodes that the choice is not a lucky draw (`_Checkpo
 from __future__ import annotations
 
 import contextlib
+import copy
 import dataclasses
 import importlib.metadata
 import json
@@ -227,7 +228,10 @@ def _learn(task: Task, folder: Path, generation: GenerationConfig, target: float
     checkpoints = _Checkpoints(folder, recorder, evaluate, calibrate, target, generation, task.domain)
     try:
         algorithm = ALGORITHMS[generation.algorithm]
-        model = algorithm("MlpPolicy", learner_env, seed=generation.seed, device="cpu", verbose=0, **generation.hyperparameters)
+        # a copy: SB3's off-policy algorithms write `use_sde` into the policy_kwargs they are given, which would
+        # then be recorded as requested and fail the dataset stage's check of the settings
+        model = algorithm("MlpPolicy", learner_env, seed=generation.seed, device="cpu", verbose=0,
+                          **copy.deepcopy(generation.hyperparameters))
         model.learn(total_timesteps=generation.total_timesteps, callback=checkpoints)
         checkpoints.finish()
     finally:
