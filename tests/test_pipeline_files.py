@@ -136,3 +136,13 @@ def test_dvc_lock_records_the_committed_package_sources():
     result = subprocess.run([sys.executable, str(ROOT / "tools/relock-sources"), "--check"], cwd=ROOT,
                             capture_output=True, text=True)
     assert result.returncode == 0, f"stale source hashes in dvc.lock (run tools/relock-sources):\n{result.stdout}"
+
+
+def test_dvc_lock_holds_every_stage_as_the_committed_files_are():
+    """What a fresh clone's `dvc repro --dry --allow-missing` says: every stage, the record stage included, is up
+    to date with dvc.lock (only the files a clone has not pulled are missing)."""
+    if not (ROOT / ".git").exists() or not (ROOT / ".dvc").is_dir():
+        pytest.skip("not a git + DVC checkout")
+    result = subprocess.run(["dvc", "repro", "--dry", "--allow-missing"], cwd=ROOT, capture_output=True, text=True)
+    assert result.returncode == 0 and "Data and pipelines are up to date." in result.stdout, \
+        f"dvc.lock is stale (tools/relock-sources --restage / dvc commit):\n{result.stdout[-2000:]}{result.stderr[-1000:]}"
