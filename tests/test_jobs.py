@@ -155,3 +155,22 @@ def test_a_profile_dvc_cannot_address_is_refused_in_one_sentence():
     profile = get_profile(PARAMS, "noise-eval0.2")
     with pytest.raises(UserError, match="DVC cannot address the settings of profile 'noise-eval0.2'"):
         dvc_stages(PARAMS, profile, Paths.for_profile(PARAMS, profile.name))
+
+
+def test_restamp_and_rerecord_rewrite_a_trees_record_in_place(tmp_path):
+    """tools/restamp's two uses, on a smoke tree whose record holds one output (the appendix) and whose
+    other outputs never arrived: both keep what they cannot see and write the record where Paths says."""
+    from sdmb.core.io import read_json, write_json
+    from sdmb.pipeline.freshness import rerecord, restamp, write_stamps
+
+    profile = get_profile(PARAMS, "smoke")
+    paths = Paths(tmp_path)
+    graph = Graph(PARAMS, profile, paths, plan(profile, paths))
+    paths.appendix.parent.mkdir(parents=True)
+    paths.appendix.write_text("appendix\n")
+    write_stamps(graph)
+    write_json(paths.record, {"profile": "smoke", "outputs": {}})
+    assert restamp(graph) == {"kept": 0, "dropped": []}
+    assert rerecord(graph, {"appendix"}) == [str(paths.appendix)]
+    entry = read_json(paths.record)["outputs"][str(paths.appendix)]
+    assert read_json(paths.record)["profile"] == "smoke" and entry["size"] == len("appendix\n")

@@ -83,9 +83,10 @@ def commit_for_dvc(params: dict, profile: Profile, paths, dvc_yaml: Path = Path(
     """After a Snakemake run: `dvc commit` every stage whose files are all here, when dvc.yaml holds this
     profile's stages as `sdmb dvc-yaml` writes them now, so that DVC sees the tree Snakemake made as up to
     date, as Snakemake sees the one `dvc repro` made (its `record` stage). Returns the stages committed."""
-    if not Path(".dvc").is_dir() or not dvc_yaml.is_file() or dvc_yaml.read_text() != render(params, profile, paths):
+    text = dvc_yaml.read_text() if Path(".dvc").is_dir() and dvc_yaml.is_file() else None
+    if text != render(params, profile, paths):
         return []
-    stages = yaml.safe_load(dvc_yaml.read_text())["stages"]
+    stages = yaml.safe_load(text)["stages"]
     here = [name for name, stage in stages.items()
             if all(Path(_path(f)).exists() for kind in ("deps", "outs", "metrics") for f in stage.get(kind, []))]
     if not here:

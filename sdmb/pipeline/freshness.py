@@ -230,7 +230,7 @@ def restamp(graph: Graph) -> dict:
                                or hashes(i)) for i in step.inputs}
             if None not in inputs.values():
                 outputs[output] = {**kept[output], "inputs": inputs}
-    write_json(paths.record, {**read_json(paths.results / RECORD), "outputs": outputs})
+    write_json(paths.record, {**read_json(paths.record), "outputs": outputs})
     return {"kept": len(outputs), "dropped": sorted(set(rec) - set(outputs))}
 
 

@@ -40,7 +40,7 @@ def reproduce(params_file: str, params: dict, profile: str, reference: Paths, in
     """`sdmb reproduce`: rerun into a tree of the profile's own (never the reference tree), then compare."""
     rerun = resolve(params, profile, into or f"reproductions/{profile}")[1]
     _check_distinct(reference, rerun)
-    _check_reference(reference, profile, reference.committed)  # up front: the rerun takes minutes to hours
+    _check_reference(reference, profile)  # up front: the rerun takes minutes to hours
     if not compare_only:
         run_reproduction(params_file, profile, rerun.root, cores)
     return write_comparison(reference, rerun)
@@ -53,9 +53,9 @@ def _check_distinct(frozen: Paths, rerun: Paths) -> None:
                         "proves nothing: pass --into a folder of its own, e.g. the default reproductions/<profile>.")
 
 
-def _check_reference(reference: Paths, profile: str, frozen: bool) -> None:
+def _check_reference(reference: Paths, profile: str) -> None:
     if not reference.tables_csv.exists():
-        build = "snakemake --cores 2 results/tables.md" if frozen else f"snakemake --cores 2 --config profile={profile}"
+        build = "snakemake --cores 2 results/tables.md" if reference.committed else f"snakemake --cores 2 --config profile={profile}"
         raise UserError(f"no tables of profile '{profile}' to compare a rerun with at {reference.tables_csv}: build them "
                         f"first (`{build}`), or `dvc pull` them, then `sdmb --profile {profile} reproduce`.")
 

@@ -25,7 +25,7 @@ import pandas as pd
 from sdmb.core.io import write_text
 from sdmb.data.tasks import get_task
 from sdmb.models.variants import parse as parse_variant
-from sdmb.reports.findings import Point
+from sdmb.reports.findings import Point, apart
 from sdmb.reports.paper import ENERGY_TASK, display_name
 from sdmb.reports.statistics import t_interval
 
@@ -120,8 +120,13 @@ def _per_seed(frame: pd.DataFrame, method: str, value: Callable[[pd.DataFrame], 
     return value(rows).groupby(rows["seed"]).mean()
 
 
+def _clean(frame: pd.DataFrame) -> pd.DataFrame:
+    """The runs on clean data, evaluated without noise."""
+    return frame[(frame["data_noise"].fillna("") == "") & (frame["eval_obs_noise"].fillna(0) == 0)]
+
+
 def _common_tasks(frame: pd.DataFrame, methods: Sequence[str], keep: Callable[[str], bool]) -> tuple[str, ...]:
-    clean = frame[(frame["data_noise"].fillna("") == "") & (frame["eval_obs_noise"].fillna(0) == 0)]
+    clean = _clean(frame)
     sets = [set(clean.loc[clean["method"] == m, "task"]) for m in methods]
     return tuple(sorted(t for t in set.intersection(*sets) if keep(t))) if sets and all(sets) else ()
 
@@ -129,7 +134,7 @@ def _common_tasks(frame: pd.DataFrame, methods: Sequence[str], keep: Callable[[s
 def _noise_drop(frame: pd.DataFrame, method: str, protocol: str) -> pd.Series:
     """Per seed, the mean over noisy tasks of (clean score - noisy score) of the same seed."""
     rows = frame[frame["method"] == method]
-    clean = rows[(rows["data_noise"].fillna("") == "") & (rows["eval_obs_noise"].fillna(0) == 0)]
+    clean = _clean(rows)
     noisy = rows.drop(clean.index)
     base = clean.set_index(["parent_task", "seed"])[f"score_{protocol}"]
     drops = [base.get((r.parent_task, r.seed), math.nan) - getattr(r, f"score_{protocol}") for r in noisy.itertuples()]
@@ -137,13 +142,10 @@ def _noise_drop(frame: pd.DataFrame, method: str, protocol: str) -> pd.Series:
 
 
 def _verdict(ours: Point, other: Point, higher: bool) -> str:
-    if any(math.isnan(v) for v in (ours.low, ours.high, other.low, other.high)):
+    """The studies' rule: only intervals apart decide, and then the side SDMB's lies on."""
+    if not apart(ours, other):
         return INCONCLUSIVE
-    if ours.low > other.high:
-        return SUPPORTED if higher else CONTRADICTED
-    if ours.high < other.low:
-        return CONTRADICTED if higher else SUPPORTED
-    return INCONCLUSIVE
+    return SUPPORTED if (ours.mean > other.mean) == higher else CONTRADICTED
 
 
 def measure(claim: Claim, source: Source, sdmb: str, reading: str) -> list[Measurement]:
@@ -176,11 +178,13 @@ def measure(claim: Claim, source: Source, sdmb: str, reading: str) -> list[Measu
 def ledger(sources: Sequence[Source], defaults: dict[str, dict]) -> dict[str, list[Measurement]]:
     """Claim key -> its measurements, each SDMB reading apart, each on the first source that measures it
     (the profile's own runs first, then the studies in order)."""
+    readings = [(source, _readings(source.frame, defaults))
+                for source in sources if not source.frame.empty]  # a tree with no finished run yet measures nothing
     found: dict[str, list[Measurement]] = {c.key: [] for c in CLAIMS}
     for claim in CLAIMS:
         done: set[str] = set()
-        for source in (s for s in sources if not s.frame.empty):  # a tree with no finished run yet measures nothing
-            for sdmb, reading in _readings(source.frame, defaults).items():
+        for source, methods in readings:
+            for sdmb, reading in methods.items():
                 if reading not in done and (measured := measure(claim, source, sdmb, reading)):
                     found[claim.key] += measured
                     done.add(reading)

@@ -47,7 +47,7 @@ def _points(frame: pd.DataFrame, points: list[tuple[str, pd.Index]], column: str
     return [Point(label, *interval(frame.loc[rows, column])) for label, rows in points]
 
 
-def _apart(a: Point, b: Point) -> bool:
+def apart(a: Point, b: Point) -> bool:
     """The two 95% intervals do not overlap (never true without intervals)."""
     if any(math.isnan(v) for v in (a.low, a.high, b.low, b.high)):
         return False
@@ -68,8 +68,8 @@ def _setting_sentence(setting: str, score: list[Point], energy: list[Point], num
     default_energy = next(p for p in energy if p.label.endswith("(default)"))
     best, worst = max(score, key=lambda p: p.mean), min(score, key=lambda p: p.mean)
     low, high = min(energy, key=lambda p: p.mean), max(energy, key=lambda p: p.mean)
-    moved = [p.label for p in score if p is not default and _apart(p, default)]
-    moved_energy = [p.label for p in energy if p is not default_energy and _apart(p, default_energy)]
+    moved = [p.label for p in score if p is not default and apart(p, default)]
+    moved_energy = [p.label for p in energy if p is not default_energy and apart(p, default_energy)]
     parts = [f"**{setting}**: score (last) from {worst.mean:.1f} at {worst.label} to {best.mean:.1f} at {best.label}, "
              f"energy from {low.mean:.3f} µJ at {low.label} to {high.mean:.3f} µJ at {high.label}"]
     parts.append(f"the score differs from the default at {', '.join(moved)}" if moved
@@ -135,8 +135,8 @@ def robustness_findings(part: pd.DataFrame, kind: str, rows: dict[str, list[pd.I
             lines.append(f"- **{method}**: clean {clean.text(1)}; no noisy level has a finished run yet.")
             continue
         changes = ", ".join(f"{p.label}: {_drop_text(clean, p)}" for p in noisy)
-        fell = [p.label for p in noisy if _apart(p, clean) and p.mean < clean.mean]
-        rose = [p.label for p in noisy if _apart(p, clean) and p.mean > clean.mean]
+        fell = [p.label for p in noisy if apart(p, clean) and p.mean < clean.mean]
+        rose = [p.label for p in noisy if apart(p, clean) and p.mean > clean.mean]
         verdict = (f"falls at {', '.join(fell)}" if fell else "no level is apart from clean") + \
                   (f"; rises at {', '.join(rose)}" if rose else "")
         trend = _direction([clean, *noisy], True, "the score", "the noise", "the levels")
@@ -147,8 +147,8 @@ def robustness_findings(part: pd.DataFrame, kind: str, rows: dict[str, list[pd.I
         less_abs = [f"{lv:g}" for lv, bp, rp in pairs if bp.mean - b[0].mean > rp.mean - r[0].mean]
         less_rel = [f"{lv:g}" for lv, bp, rp in pairs
                     if b[0].mean > 0 and r[0].mean > 0 and bp.mean / b[0].mean > rp.mean / r[0].mean]
-        above = [f"{lv:g}" for lv, bp, rp in pairs if _apart(bp, rp) and bp.mean > rp.mean]
-        below = [f"{lv:g}" for lv, bp, rp in pairs if _apart(bp, rp) and bp.mean < rp.mean]
+        above = [f"{lv:g}" for lv, bp, rp in pairs if apart(bp, rp) and bp.mean > rp.mean]
+        below = [f"{lv:g}" for lv, bp, rp in pairs if apart(bp, rp) and bp.mean < rp.mean]
         sentence = (f"- **{base} against {reference}**: {base} loses less than {reference} in points at "
                     f"{', '.join(less_abs) or 'no level'} and keeps a larger fraction of its clean score at "
                     f"{', '.join(less_rel) or 'no level'} (of {len(pairs)} noisy levels); its score is apart from and "
@@ -157,7 +157,7 @@ def robustness_findings(part: pd.DataFrame, kind: str, rows: dict[str, list[pd.I
             level, bp, rp = pairs[-1]
             sentence += (f" At the strongest level, {level:g}, {base} keeps {bp.mean / b[0].mean:.0%} of its clean score "
                          f"and {reference} {rp.mean / r[0].mean:.0%}.")
-        if _apart(b[0], r[0]) and b[0].mean < r[0].mean:
+        if apart(b[0], r[0]) and b[0].mean < r[0].mean:
             sentence += (f" {base} starts far below {reference} on the clean task ({b[0].text(1)} against "
                          f"{r[0].text(1)}), so a smaller loss in points there says little about the bottleneck.")
         lines.append(sentence)

@@ -133,6 +133,12 @@ def _setup(report: Report) -> str:
     return "\n".join(lines)
 
 
+def _pair(mine, theirs, digits: int = 0) -> str:
+    """`ours / D4RL's`, each to `digits` decimals, — where not measured."""
+    text = lambda v: "—" if v is None else f"{v:.{digits}f}"  # noqa: E731
+    return f"{text(mine)} / {text(theirs)}"
+
+
 def _beside_d4rl(report: Report) -> str:
     """Each dataset's size and return spread, ours / D4RL's: the data differ where it matters to the methods,
     not only in their mean."""
@@ -142,15 +148,10 @@ def _beside_d4rl(report: Report) -> str:
         if info.d4rl is None or stats is None or report.plan.unavailable.get(task):
             continue
         ours = info.returns or {}
-
-        def pair(mine, theirs, digits: int = 0) -> str:
-            text = lambda v: "—" if v is None else f"{v:.{digits}f}"  # noqa: E731
-            return f"{text(mine)} / {text(theirs)}"
-
-        rows.append([task, pair(info.episodes, stats.episodes), pair(info.steps, stats.steps),
-                     pair(ours.get("mean"), stats.return_mean), pair(ours.get("std"), stats.return_std),
-                     pair(ours.get("min"), stats.return_min), pair(ours.get("max"), stats.return_max),
-                     pair(ours.get("normalized_mean"), (info.d4rl or {}).get("normalized_mean"), 1)])
+        rows.append([task, _pair(info.episodes, stats.episodes), _pair(info.steps, stats.steps),
+                     _pair(ours.get("mean"), stats.return_mean), _pair(ours.get("std"), stats.return_std),
+                     _pair(ours.get("min"), stats.return_min), _pair(ours.get("max"), stats.return_max),
+                     _pair(ours.get("normalized_mean"), info.d4rl.get("normalized_mean"), 1)])
         sources += [s for s in (stats.spread_source,) if s and s not in sources]
     if not rows:
         return ""
