@@ -45,7 +45,8 @@ def _trained(build, seed: int, tmp_path, name: str):
 @pytest.mark.parametrize("sdmb_fields", [ZERO, {**ZERO, "bottleneck_layer": "blocks.-1.attn.attn_lif"}])
 def test_sdmb_without_its_bottleneck_trains_to_pssas_weights_and_losses(tmp_path, sdmb_fields):
     pssa, pssa_history = _trained(lambda: PSSA(PSSAConfig(**SMALL), DIMS), 3, tmp_path, "pssa")
-    sdmb, sdmb_history = _trained(lambda: SDMB(SDMBConfig(**SMALL, **sdmb_fields), DIMS), 3, tmp_path, "sdmb")
+    constants = dict(train_neurons=False)  # PSSA's LIF; the trained case is the test below
+    sdmb, sdmb_history = _trained(lambda: SDMB(SDMBConfig(**SMALL, **constants, **sdmb_fields), DIMS), 3, tmp_path, "sdmb")
     sdmb_weights = sdmb.state_dict()
     backbone = {k: v for k, v in sdmb_weights.items() if not k.startswith("reward_head.")}
     assert backbone.keys() == pssa.state_dict().keys()
@@ -61,7 +62,8 @@ def test_sdmb_without_its_bottleneck_trains_to_pssas_weights_and_losses(tmp_path
 
 def test_the_anchor_can_fail_any_nonzero_coefficient_changes_the_weights(tmp_path):
     pssa, _ = _trained(lambda: PSSA(PSSAConfig(**SMALL), DIMS), 3, tmp_path, "pssa")
-    sdmb, _ = _trained(lambda: SDMB(SDMBConfig(**SMALL, **{**ZERO, "beta": 0.1}), DIMS), 3, tmp_path, "sdmb")
+    sdmb, _ = _trained(lambda: SDMB(SDMBConfig(**SMALL, **{**ZERO, "beta": 0.1}, train_neurons=False), DIMS), 3, tmp_path,
+                       "sdmb")
     assert not torch.equal(pssa.state_dict()["head.weight"], sdmb.state_dict()["head.weight"])
 
 

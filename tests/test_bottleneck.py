@@ -97,9 +97,9 @@ def test_sdmb_noentropy_differs_from_sdmb_only_in_lam():
 
 
 def test_the_bottleneck_acts_only_in_training():
-    """SDMB's policy is PSSA's: the same backbone weights give the same actions."""
+    """SDMB's policy is PSSA's: the same backbone weights (neuron parameters included) give the same actions."""
     torch.manual_seed(0)
-    pssa = PSSA(PSSAConfig(**SMALL), DIMS)
+    pssa = PSSA(PSSAConfig(**SMALL, train_neurons=SDMBConfig.train_neurons), DIMS)
     sdmb = build()
     assert set(sdmb.state_dict()) - set(pssa.state_dict()) == {k for k in sdmb.state_dict() if k.startswith("reward_head.")}
     sdmb.load_state_dict(pssa.state_dict(), strict=False)

@@ -81,6 +81,28 @@ def test_dataset_json_records_the_episode_returns_raw_and_normalised(medium):
     assert info["d4rl"] is None  # the smoke task has no D4RL dataset
 
 
+def test_dataset_json_records_episode_lengths_and_the_actions_at_a_bound(medium):
+    """Issue 26's statistics: length quartiles, and the share of action components at a bound, which
+    clipped Gaussian actions pile up at and tanh-squashed ones (D4RL's SAC) almost never reach."""
+    _, expected, info = medium
+    lengths = [len(e["rewards"]) for e in expected]
+    assert info["lengths"] == pytest.approx(dict(zip(("q25", "median", "q75"), np.percentile(lengths, [25, 50, 75]))))
+    actions = np.concatenate([e["actions"] for e in expected])  # uniform on [-3, 3]: a bound within 0.006 is rare
+    near = (np.abs(np.abs(actions) - 3.0) <= 0.006).mean()
+    assert info["action_bound_fraction"] == pytest.approx(near)
+
+
+def test_the_bound_fraction_counts_a_point_mass_at_the_bounds():
+    from gymnasium.spaces import Box
+
+    from sdmb.data.datasets import _at_bounds
+
+    space = Box(-1.0, 1.0, shape=(2,))
+    clipped = np.clip(np.array([[0.3, 1.7], [-2.0, 0.0], [0.9985, -0.5]]), -1, 1)  # two clipped, one within 0.1% of the range
+    assert _at_bounds(clipped, space) == (3, 6)
+    assert _at_bounds(np.zeros((4, 2)), space) == (0, 8)
+
+
 def test_a_d4rl_task_records_d4rl_statistics_beside_its_own(tmp_path):
     task = dataclasses.replace(get_task("hopper-medium"), env_id="InvertedPendulum-v5")  # any data will do
     folder = task_dir(task, tmp_path)

@@ -116,5 +116,6 @@ def test_a_builtin_methods_sources_are_its_specs_and_its_dvc_training_stage_decl
     stages = dvc_stages(params, quick, Paths.for_profile(params, "quick"))["stages"]
     for spec in builtin_methods():
         assert method_sources(spec.name) == list(spec.sources), spec.name
-        assert set(spec.sources) <= set(stages[f"train-hopper-medium-{spec.name}-seed0"]["deps"]), spec.name
+        if spec.name in quick.methods:
+            assert set(spec.sources) <= set(stages[f"train-hopper-medium-{spec.name}-seed0"]["deps"]), spec.name
         assert all((ROOT / source).is_file() for source in spec.sources), spec.name

@@ -341,7 +341,7 @@ def test_energy_table_has_components_in_rows_and_methods_in_columns(workspace):
     assert table["embedding"]["SDMB w/o entropy"] == "" and "SDMB w/o entropy paper" not in table["embedding"]
     assert "Missing energy.json (see tables.csv): column SDMB w/o entropy" in _footnotes(md, "4")
     long = _section(md, "Detail")
-    assert "50.0% ± 0.0 (n=3) (paper: 49.7%; 49.7% from its table 4; Δ +0.3 points)" in long
+    assert "Total energy below PSSA's: SDMB 50.0% ± 0.0 (n=3), Δ +0.3 points (paper: SDMB 49.7%; 49.7% from its table 4)." in long
     assert "| total | 400.0 ± 0.0 | 410.5 | -10.5 |" in long
 
 

@@ -47,7 +47,7 @@ class SDMBConfig(PSSAConfig):
     bottleneck_tokens: Integer | None = None  # n: None = the last real token of each window (n = batch size)
     input_width: NonNegative = 1.0  # sigma_x = input_width * sqrt(dim [s, a]): states are standardised
     rate_width: NonNegative = 0.25  # sigma_z = rate_width * sqrt(dim Z): rates are in [0, 1] and sparse
-    reward_target: Text = "return_to_go"  # R_t: the scaled return-to-go of the token, or "reward" r_t
+    reward_target: Text = "return_to_go"  # R_t: the token's scaled return-to-go, or "reward" r_t (docs/SDMB.md)
     reward_head_hidden: Count = 128  # p(R_t | Z_t): Linear(dim Z, hidden) - ReLU - Linear(hidden, 1)
 
     def __post_init__(self) -> None:
@@ -63,6 +63,12 @@ class SDMBConfig(PSSAConfig):
                             f"model: name one of {', '.join(layers)} (or blocks.{{last}}.<layer>).")
 
 
+def _pinned(config: SDMBConfig, method: str, key: str, value: object, meaning: str) -> None:
+    """A named reading or ablation is its name's promise: refuse a config that breaks it."""
+    if getattr(config, key) != value:
+        raise UserError(f"{method} is {meaning} ({key} = {value}): remove {key} ({getattr(config, key)}) from its parameters.")
+
+
 @dataclass
 class SDMBNoEntropyConfig(SDMBConfig):
     """The ablation of table 3: SDMB without L_entropy, i.e. lam = 0 and nothing else changed."""
@@ -71,8 +77,29 @@ class SDMBNoEntropyConfig(SDMBConfig):
 
     def __post_init__(self) -> None:
         super().__post_init__()
-        if self.lam != 0.0:
-            raise UserError(f"sdmb-noentropy is SDMB with lam = 0: remove lam ({self.lam}) from its parameters.")
+        _pinned(self, "sdmb-noentropy", "lam", 0.0, "SDMB without the entropy term")
+
+
+@dataclass
+class SDMBReturnToGoConfig(SDMBConfig):
+    """The other reading of R_t: the token's return-to-go (figure 1's input) as the bottleneck's target."""
+
+    reward_target: Text = "return_to_go"
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        _pinned(self, "sdmb-rtg", "reward_target", "return_to_go", "SDMB with R_t read as the return-to-go")
+
+
+@dataclass
+class SDMBReturnToGoNoEntropyConfig(SDMBReturnToGoConfig):
+    """Table 3's ablation of the return-to-go reading."""
+
+    lam: NonNegative = 0.0
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        _pinned(self, "sdmb-rtg-noentropy", "lam", 0.0, "the return-to-go reading without the entropy term")
 
 
 def resolve_layer(name: str, n_layer: int) -> str:
@@ -179,8 +206,10 @@ register(
         config_cls=SDMBConfig,
         build=SDMB,
         spiking=True,
-        description="PSSA + spiking decision-making bottleneck (Renyi MI compression, reward relevance, max entropy)",
+        description="PSSA + spiking decision-making bottleneck (Renyi MI compression, reward relevance, max entropy); "
+                    "its reading of R_t and of the neurons: params.yaml",
         display_name="SDMB",
+        ablation="sdmb-noentropy",
         order=4,
         paper_name="SDMB",
         # (work, seconds) per training step at the smoke, quick and reference sizes (sdmb/pipeline/resources.py says how)
@@ -199,6 +228,35 @@ register(
         order=5,  # the ablation, after the methods it ablates
         paper_name="SDMB-noentropy",
         costs_as="sdmb",  # lam = 0 drops one term, not one matmul
+        sources=SOURCES,
+    )
+)
+register(
+    MethodSpec(
+        name="sdmb-rtg",
+        config_cls=SDMBReturnToGoConfig,
+        build=SDMB,
+        spiking=True,
+        description="SDMB with R_t read as the token's return-to-go (figure 1's input), nothing else changed",
+        display_name="SDMB (R=RTG)",
+        ablation="sdmb-rtg-noentropy",
+        order=4.5,  # beside the reading it is the alternative to
+        paper_name="SDMB",  # the same method of the paper, read otherwise
+        costs_as="sdmb",  # the same model; only the reward head's target differs
+        sources=SOURCES,
+    )
+)
+register(
+    MethodSpec(
+        name="sdmb-rtg-noentropy",
+        config_cls=SDMBReturnToGoNoEntropyConfig,
+        build=SDMB,
+        spiking=True,
+        description="the return-to-go reading of SDMB without the maximum-entropy term (lam = 0; table 3's ablation)",
+        display_name="SDMB w/o entropy (R=RTG)",
+        order=5.5,
+        paper_name="SDMB-noentropy",
+        costs_as="sdmb",
         sources=SOURCES,
     )
 )

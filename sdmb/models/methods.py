@@ -114,6 +114,7 @@ class MethodSpec:
     # for an unmeasured method, which costs as `costs_as` does.
     step_seconds: tuple[tuple[float, float], ...] = ()
     costs_as: str = ""  # the measured method whose cost curve stands for this one; "": as PSSA if spiking, else DT
+    ablation: str = ""  # the method that is this one without its entropy term (table 3's pair); "": none
     # Repository-relative files its training depends on beyond the shared trainer (DVC reruns only what
     # they touch); () for a plugin, whose package source stands in (`method_sources`).
     sources: tuple[str, ...] = ()

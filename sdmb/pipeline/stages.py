@@ -167,7 +167,7 @@ def stage_evaluate(params: dict, profile: Profile, task_name: str, method: str, 
     metrics = {
         "task": task.name, "method": method, "seed": seed, "profile": profile.name,
         "dataset": {k: dataset.get(k) for k in ("ids", "source", "sha256", "reference", "reference_source", "episodes", "steps",
-                                                "returns", "d4rl")},
+                                                "returns", "lengths", "action_bound_fraction", "d4rl")},
         "protocol": {
             "eval_episodes": episodes, "train_eval_episodes": history["config"]["eval_episodes"],
             "obs_noise": evaluation.obs_noise,

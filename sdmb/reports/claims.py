@@ -27,6 +27,7 @@ from sdmb.data.tasks import get_task
 from sdmb.models.variants import parse as parse_variant
 from sdmb.reports.findings import Point, apart
 from sdmb.reports.paper import ENERGY_TASK, display_name
+from sdmb.reports.readings import ablation_of, reading_label, readings
 from sdmb.reports.statistics import t_interval
 
 SUPPORTED, CONTRADICTED, INCONCLUSIVE, NOT_TESTED = ("supported", "contradicted", "inconclusive at this scale",
@@ -91,27 +92,15 @@ CLAIMS = (
 
 
 # ------------------------------------------------------------------------------------ readings
-def reading_label(model: dict) -> str:
-    """An SDMB run's reading of the paper (docs/SDMB.md): what R_t is, and whether the neuron parameters train."""
-    target = "per-step reward r_t" if model.get("reward_target") == "reward" else "return-to-go"
-    trained = str(model.get("train_neurons", False)).lower() in ("true", "1")
-    return f"R_t = {target}, {'trained' if trained else 'fixed'} neuron parameters"
-
-
 def _model(method: str, defaults: dict[str, dict]) -> dict:
     variant = parse_variant(method)
     return {**defaults.get(variant.base, {}), **dict(variant.changes)}
 
 
 def _readings(frame: pd.DataFrame, defaults: dict[str, dict]) -> dict[str, str]:
-    """SDMB method -> its reading: `sdmb`, and its variants that change only the reading's settings."""
-    return {m: reading_label(_model(m, defaults)) for m in frame["method"].unique()
-            if (v := parse_variant(m)).base == "sdmb" and all(k in READING_KEYS for k, _ in v.changes)}
-
-
-def _ablation_of(method: str) -> str:
-    """The no-entropy run of the same reading: sdmb@x=y -> sdmb-noentropy@x=y."""
-    return "sdmb-noentropy" + method[len("sdmb"):]
+    """SDMB method -> its reading: each named reading, and its variants that change only the reading's settings."""
+    return {m: reading_label(_model(m, defaults)) for m in readings(frame["method"].unique())
+            if all(k in READING_KEYS for k, _ in parse_variant(m).changes)}
 
 
 # ------------------------------------------------------------------------------------- measuring
@@ -150,8 +139,8 @@ def _verdict(ours: Point, other: Point, higher: bool) -> str:
 
 def measure(claim: Claim, source: Source, sdmb: str, reading: str) -> list[Measurement]:
     """The claim measured on one source for one SDMB reading, per protocol (energy: once)."""
-    frame, other = source.frame, (_ablation_of(sdmb) if claim.other == "noentropy" else claim.other)
-    if other not in set(frame["method"]):
+    frame, other = source.frame, (ablation_of(sdmb) if claim.other == "noentropy" else claim.other)
+    if other is None or other not in set(frame["method"]):
         return []
     protocols = ("-",) if claim.quantity in ("energy", "gap") else PROTOCOLS  # a gap is of both protocols at once
     suite = "adroit" if claim.quantity == "adroit" else "mujoco"

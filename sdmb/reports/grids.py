@@ -308,18 +308,19 @@ def energy_grid(tables: list[EnergyTable]) -> Grid:
                 if paired[method]:
                     cells.append(Cell("" if cell is None else _paper(cell.paper)))
             rows.append(cells)
-        if "sdmb" in methods and "pssa" in methods:
+        if table.reductions:
             cells = [Cell("SDMB below PSSA (%)")]
             for method in methods:
-                mine = table.reduction if method == "sdmb" else None
+                mine = table.reductions.get(method)
                 cells.append(Cell("" if mine is None else fmt_summary(mine)))
                 if paired[method]:
-                    cells.append(Cell(fmt(PAPER_ENERGY_REDUCTION_PCT) if method == "sdmb" else ""))
+                    cells.append(Cell(fmt(PAPER_ENERGY_REDUCTION_PCT) if method in table.reductions else ""))
             rows.append(cells)
     footnote = empty.footnote([t.task for t in tables], [display_name(m) for m in methods])
     footnotes += [footnote] if footnote else []
+    footnotes += list(dict.fromkeys(note for t in tables for note in t.footnotes))
     footnotes.append("Paper cells not shown: the paper's table 4 has no such value (BC and the ablation are "
-                     f"not in it). SDMB below PSSA: 100 (1 − SDMB total / PSSA total), paired by seed; the paper's "
+                     f"not in it). SDMB below PSSA: each SDMB reading's 100 (1 − its total / PSSA total), paired by seed; the paper's "
                      f"{PAPER_ENERGY_REDUCTION_PCT}% is its abstract's.")
     caption = (f"Theoretical inference energy per component (µJ per inference, paper eq. 14), mean ± std over seeds, "
                f"beside the paper's table 4, which reports {ENERGY_TASK} only.")

@@ -147,19 +147,27 @@ def _beside_d4rl(report: Report) -> str:
         stats = get_task(task).d4rl
         if info.d4rl is None or stats is None or report.plan.unavailable.get(task):
             continue
-        ours = info.returns or {}
-        rows.append([task, _pair(info.episodes, stats.episodes), _pair(info.steps, stats.steps),
-                     _pair(ours.get("mean"), stats.return_mean), _pair(ours.get("std"), stats.return_std),
-                     _pair(ours.get("min"), stats.return_min), _pair(ours.get("max"), stats.return_max),
-                     _pair(ours.get("normalized_mean"), info.d4rl.get("normalized_mean"), 1)])
+        ours, lengths = info.returns or {}, info.lengths or {}
+        row = [task, _pair(info.episodes, stats.episodes), _pair(info.steps, stats.steps),
+               _pair(ours.get("mean"), stats.return_mean), _pair(ours.get("std"), stats.return_std),
+               _pair(ours.get("min"), stats.return_min), _pair(ours.get("max"), stats.return_max),
+               _pair(ours.get("normalized_mean"), info.d4rl.get("normalized_mean"), 1)]
+        if any(i.lengths or i.action_bound_fraction is not None for i in report.datasets.values()):  # recorded since issue 26
+            quartiles = "/".join("—" if lengths.get(q) is None else f"{lengths[q]:.0f}" for q in ("q25", "median", "q75"))
+            bound = "—" if info.action_bound_fraction is None else f"{100 * info.action_bound_fraction:.2f}%"
+            row += [f"{quartiles} / —", f"{bound} / —"]
+        rows.append(row)
         sources += [s for s in (stats.spread_source,) if s and s not in sources]
     if not rows:
         return ""
-    table = _table(["Task", "Episodes", "Steps", "Return mean", "Return std", "Return min", "Return max",
-                    "Mean normalised return"], rows)
+    header = ["Task", "Episodes", "Steps", "Return mean", "Return std", "Return min", "Return max", "Mean normalised return"]
+    extra = len(rows[0]) > len(header)
+    table = _table(header + (["Episode length q25/median/q75", "Actions at a bound"] if extra else []), rows)
+    bound = (" Actions at a bound: the fraction of action components within 0.1% of the action range from a bound "
+             "(clipped Gaussian actions pile up there; D4RL's SAC took tanh-squashed ones)." if extra else "")
     return (table + "\n\nEach cell: this tree's data / D4RL's v2 dataset of the task (its episodes count a last unfinished "
             "one; its mean, as in the table above). D4RL's spread: " + ("; ".join(sources) or "not measured") +
-            "; — : not measured.")
+            "; — : not measured." + bound)
 
 
 # ----------------------------------------------------------------------------------- tables 1-3
@@ -251,11 +259,14 @@ def _long_energy(table: EnergyTable) -> str:
 
 
 def reduction_text(table: EnergyTable) -> str:
-    mine = "—" if table.reduction is None else (
-        f"{table.reduction.mean:.1f}% ± {table.reduction.std:.1f} (n={table.reduction.n})")
+    """Each SDMB reading's total energy below PSSA's, beside the paper's claim."""
     from_table = "" if table.paper_reduction_from_table is None else f"; {table.paper_reduction_from_table:.1f}% from its table 4"
-    diff = "" if table.reduction is None else f"; Δ {table.reduction.mean - PAPER_ENERGY_REDUCTION_PCT:+.1f} points"
-    return f"SDMB's total energy below PSSA's: {mine} (paper: {PAPER_ENERGY_REDUCTION_PCT}%{from_table}{diff})."
+    parts = []
+    for method, reduction in table.reductions.items():
+        mine = "—" if reduction is None else f"{reduction.mean:.1f}% ± {reduction.std:.1f} (n={reduction.n})"
+        diff = "" if reduction is None else f", Δ {reduction.mean - PAPER_ENERGY_REDUCTION_PCT:+.1f} points"
+        parts.append(f"{display_name(method)} {mine}{diff}")
+    return (f"Total energy below PSSA's: {'; '.join(parts) or '—'} (paper: SDMB {PAPER_ENERGY_REDUCTION_PCT}%{from_table}).")
 
 
 def _detail_section(report: Report) -> str:

@@ -18,6 +18,7 @@ from sdmb.core.plan import Plan
 from sdmb.reports.collect import PROTOCOLS, RunRecord, collect_runs, load_datasets, order_methods, scores_frame
 from sdmb.reports.grids import flatten, format_value
 from sdmb.reports.paper import Reported
+from sdmb.reports.readings import comparison_pairs
 from sdmb.reports.statistics import DEFAULT_REPS, DEFAULT_SEED, Aggregates, compute_aggregates
 from sdmb.reports.tables import EnergyTable, ScoreTable, energy_tables, score_tables
 
@@ -41,6 +42,8 @@ class DatasetInfo:
     # where D4RL has none or no stage has recorded it yet.
     d4rl: dict | None = None
     d4rl_data: bool | None = None  # whether the data are D4RL's own (dataset.json); None: not recorded
+    lengths: dict | None = None  # episode-length quartiles {q25, median, q75}; None: not recorded (earlier data)
+    action_bound_fraction: float | None = None  # action components at a bound (sdmb/data/datasets.py); None: not recorded
 
     @property
     def source_label(self) -> str:
@@ -106,7 +109,8 @@ def assemble_report(paths: Paths, plan: Plan, settings: ReportSettings) -> Repor
     records = collect_runs(paths, plan)
     datasets, warnings = dataset_infos(records, load_datasets(paths, plan.tasks), plan.tasks)
     scores = scores_frame(records)
-    aggregates = ({p: compute_aggregates(scores, p, settings.bootstrap_reps, settings.bootstrap_seed) for p in PROTOCOLS}
+    pairs = comparison_pairs(order_methods(scores["method"].unique())) if len(scores) else []
+    aggregates = ({p: compute_aggregates(scores, p, settings.bootstrap_reps, settings.bootstrap_seed, pairs) for p in PROTOCOLS}
                   if len(scores) else {})
     return Report(
         profile_name=settings.profile_name,
@@ -149,9 +153,11 @@ def dataset_infos(records: list[RunRecord], files: dict[str, dict | None], tasks
             info = DatasetInfo(task, origin="no dataset.json and no run")
         # Return statistics from the first record that has them: runs evaluated before they were
         # recorded have none, and then a dataset.json that has them still fills the cells.
-        for key in ("returns", "d4rl"):
+        for key in ("returns", "lengths", "d4rl"):
             found = next((d[key] for d in [*copied, data or {}] if isinstance(d.get(key), Mapping)), None)
             setattr(info, key, dict(found) if found is not None else None)
+        info.action_bound_fraction = next((d["action_bound_fraction"] for d in [*copied, data or {}]
+                                           if isinstance(d.get("action_bound_fraction"), (int, float))), None)
         infos[task] = info
         for r in runs:
             used = (r.metrics.get("dataset") or {}).get("sha256")

@@ -22,8 +22,10 @@ from sdmb.reports.paper import (
                                 SUITE_MEAN_TASK,
                                 PaperValue,
                                 Reported,
+                                display_name,
                                 paper_methods,
                                 )
+from sdmb.reports.readings import ablation_of, reading_label, readings
 from sdmb.reports.statistics import Aggregates, Summary, summarize
 
 MEAN_ROW = "mean"
@@ -147,8 +149,9 @@ class EnergyTable:
     cells: dict[tuple[str, str], EnergyCell]  # (component, method) -> cell
     notes: dict[str, str]  # method -> why its energy is missing or partial (tables.csv's sentence)
     files_missing: set[str]  # the methods whose note is about missing files: a table says MISSING_ENERGY
-    reduction: Summary | None  # % over seeds, paired by seed: 100 * (1 - SDMB total / PSSA total)
+    reductions: dict[str, Summary | None]  # SDMB reading -> % over seeds, paired by seed: 100 (1 - its total / PSSA's)
     paper_reduction_from_table: float | None  # the same from the paper's table 4 totals
+    footnotes: list[str] = field(default_factory=list)  # what each SDMB reading is (reading_notes)
 
     @property
     def comparable(self) -> bool:
@@ -181,7 +184,7 @@ def score_tables(records: list[RunRecord], plan: Plan, reported: Reported, profi
         skipped = [t for t in paper_tasks if t not in planned_tasks]
         if skipped:
             footnotes.append(f"Paper tasks not in profile '{profile}': {', '.join(skipped)}.")
-        footnotes += _data_caveats(records, tasks)
+        footnotes += _data_caveats(records, tasks) + reading_notes(records, shown)
         paper_only = {t: {m: reported.get(number, t, m) for m in PAPER_ONLY_METHODS} for t in tasks}
         tables.append(ScoreTable(str(number), title, caption, rows, footnotes, paper_only))
     tables.append(_ablation_table(by_run, plan, reported, profile))
@@ -218,6 +221,21 @@ def _float(value) -> float | None:
     return None if value is None else float(value)
 
 
+def reading_notes(records: list[RunRecord], methods: list[str]) -> list[str]:
+    """One footnote naming each SDMB reading's settings as its runs recorded them (docs/SDMB.md), so that no
+    column is taken for the paper's method read the one way."""
+    labels = {}
+    for method in readings(methods):
+        run = next((r for r in records if r.ok and r.method == method), None)
+        if run is not None:
+            labels[method] = reading_label(run.metrics.get("config", {}).get("model", {}))
+    if not labels:
+        return []
+    named = "; ".join(f"{display_name(m)}: {label}" for m, label in labels.items())
+    return [f"The paper's SDMB under each reading of its text (docs/SDMB.md, \"Where the paper is ambiguous\"): {named}. "
+            "Each is set beside the paper's one SDMB number."]
+
+
 def _data_caveats(records: list[RunRecord], tasks: list[str]) -> list[str]:
     """Footnotes for rows that cannot be set beside the paper's: stand-in data, capped evaluation episodes."""
     mine = [r for r in records if r.ok and r.task in tasks]
@@ -233,15 +251,23 @@ def _data_caveats(records: list[RunRecord], tasks: list[str]) -> list[str]:
     return notes
 
 
+def ablation_methods(planned: list[str]) -> list[str]:
+    """Table 3's columns: each SDMB reading the plan runs beside its no-entropy run, then PSSA (the paper's three
+    where the plan runs no ablation)."""
+    pairs = [(m, ablation) for m in readings(planned) if (ablation := ablation_of(m)) in planned]
+    return [m for pair in pairs for m in pair] + ["pssa"] if pairs else list(ABLATION_METHODS)
+
+
 def _ablation_table(by_run, plan: Plan, reported: Reported, profile: str) -> ScoreTable:
     """Table 3 on the tasks the ablation ran, plus the paper's door tasks beside them."""
-    methods = list(ABLATION_METHODS)
-    ran = [t for t in plan.tasks if any(r.method == "sdmb-noentropy" and r.task == t for r in plan.runs)]
+    methods = ablation_methods(order_methods(r.method for r in plan.runs))
+    ablations = set(methods) - set(readings(methods)) - {"pssa"}
+    ran = [t for t in plan.tasks if any(r.method in ablations and r.task == t for r in plan.runs)]
     ran += [t for t in plan.unavailable if t in ABLATION_TASKS and t not in ran]
     tasks = ran + [t for t in ABLATION_TASKS if t not in ran]
     rows = _task_rows(by_run, plan, reported, 3, tasks, methods, not_planned=f"not in profile '{profile}'")
     rows += _mean_rows(rows, reported, 3, [t for t in tasks if t in ran], methods, list(ABLATION_TASKS))
-    footnotes = []
+    footnotes = reading_notes([r for rs in by_run.values() for r in rs], methods)
     if not ran:
         footnotes.append(f"Profile '{profile}' runs no ablation (SDMB w/o entropy); the paper's numbers are shown alone.")
     if any(t not in ABLATION_TASKS for t in ran):
@@ -379,7 +405,9 @@ def energy_tables(records: list[RunRecord], plan: Plan, reported: Reported) -> l
             for component in ENERGY_COMPONENTS:
                 values = [float(r.energy["components"][component]) for r in done if component in r.energy["components"]]
                 cells[(component, method)] = EnergyCell(summarize(values), reported.energy(component, method))
-        out.append(EnergyTable(task, methods, cells, notes, files_missing, _reduction(runs), paper_reduction))
+        reductions = {m: _reduction(runs, m) for m in readings(methods)} if "pssa" in methods else {}
+        out.append(EnergyTable(task, methods, cells, notes, files_missing, reductions, paper_reduction,
+                               reading_notes(runs, methods)))
     return out
 
 
@@ -391,11 +419,11 @@ def _missing_energy_note(runs: list[RunRecord], missing: list[RunRecord]) -> str
     return f"{prefix}missing energy: no energy.json for {seeds} in {missing[0].energy_path.parent.parent}"
 
 
-def _reduction(runs: list[RunRecord]) -> Summary | None:
-    """SDMB's total energy below PSSA's, in %, paired by seed."""
+def _reduction(runs: list[RunRecord], reading: str) -> Summary | None:
+    """An SDMB reading's total energy below PSSA's, in %, paired by seed."""
     totals = {(r.method, r.seed): float(r.energy["components"]["total"]) for r in runs if r.energy is not None}
-    seeds = sorted({s for m, s in totals if m == "sdmb"} & {s for m, s in totals if m == "pssa"})
-    return summarize(100.0 * (1.0 - totals[("sdmb", s)] / totals[("pssa", s)]) for s in seeds)
+    seeds = sorted({s for m, s in totals if m == reading} & {s for m, s in totals if m == "pssa"})
+    return summarize(100.0 * (1.0 - totals[(reading, s)] / totals[("pssa", s)]) for s in seeds)
 
 
 # ------------------------------------------------------------------------------ CSV
@@ -443,14 +471,15 @@ def tables_frame(scores: list[ScoreTable], energy: list[EnergyTable], aggregates
                 "difference": cell.difference(table.comparable), "paper_note": paper_note if cell.paper else NOT_IN_PAPER,
                 "note": table.notes.get(method, ""),
             })
-        rows.append({
-            "table": "4", "task": table.task, "component": "total", "statistic": "reduction vs PSSA (%)",
-            "method": "sdmb", "n_seeds": _get(table.reduction, "n") or 0,
-            "mean": _get(table.reduction, "mean"), "std": _get(table.reduction, "std"),
-            "paper_mean": PAPER_ENERGY_REDUCTION_PCT,
-            "difference": None if table.reduction is None else table.reduction.mean - PAPER_ENERGY_REDUCTION_PCT,
-            "paper_note": "abstract and section 5.3", "note": "",
-        })
+        for method, reduction in table.reductions.items():
+            rows.append({
+                "table": "4", "task": table.task, "component": "total", "statistic": "reduction vs PSSA (%)",
+                "method": method, "n_seeds": _get(reduction, "n") or 0,
+                "mean": _get(reduction, "mean"), "std": _get(reduction, "std"),
+                "paper_mean": PAPER_ENERGY_REDUCTION_PCT,
+                "difference": None if reduction is None else reduction.mean - PAPER_ENERGY_REDUCTION_PCT,
+                "paper_note": "abstract and section 5.3", "note": "",
+            })
     for protocol, agg in aggregates.items():
         for method, estimates in agg.estimates.items():
             for name, interval in estimates.items():
