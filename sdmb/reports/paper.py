@@ -42,8 +42,13 @@ def paper_name(method: str) -> str:
 
 
 def paper_methods() -> list[str]:
-    """The built-in methods the paper reports, in table order (the rest of a paper column is reported.csv's)."""
-    return [spec.name for spec in builtin_methods() if spec.paper_name]
+    """The built-in methods the paper reports, in table order, one per paper name (the first: `sdmb`, not its
+    other readings); the rest of a paper column is reported.csv's."""
+    first: dict[str, str] = {}
+    for spec in builtin_methods():
+        if spec.paper_name:
+            first.setdefault(spec.paper_name, spec.name)
+    return list(first.values())
 
 
 @dataclass(frozen=True)

@@ -24,6 +24,7 @@ from sdmb.reports.paper import (
                                 Reported,
                                 display_name,
                                 paper_methods,
+                                paper_name,
                                 )
 from sdmb.reports.readings import ablation_of, reading_label, readings
 from sdmb.reports.statistics import Aggregates, Summary, summarize
@@ -176,15 +177,18 @@ def score_tables(records: list[RunRecord], plan: Plan, reported: Reported, profi
     ):
         paper_tasks = reported.tasks(number)
         tasks = [t for t in paper_tasks if t in planned_tasks]
-        # The paper's methods always, so its numbers stand beside whatever the profile ran.
-        shown = order_methods(set(methods) | {m for m in paper_methods() if reported.get(number, paper_tasks[0], m)})
+        # The paper's methods always, so its numbers stand beside whatever the profile ran (a paper method once: a
+        # profile that runs another reading of SDMB only shows that one beside the paper's SDMB).
+        covered = {paper_name(m) for m in methods}
+        shown = order_methods(set(methods) | {m for m in paper_methods()
+                                              if reported.get(number, paper_tasks[0], m) and paper_name(m) not in covered})
         rows = _task_rows(by_run, plan, reported, number, tasks, shown, not_planned=f"not in profile '{profile}'")
         rows += _mean_rows(rows, reported, number, tasks, shown, paper_tasks)
         footnotes = []
         skipped = [t for t in paper_tasks if t not in planned_tasks]
         if skipped:
             footnotes.append(f"Paper tasks not in profile '{profile}': {', '.join(skipped)}.")
-        footnotes += _data_caveats(records, tasks) + reading_notes(records, shown)
+        footnotes += _data_caveats(records, tasks) + (reading_notes(records, shown) if tasks else [])
         paper_only = {t: {m: reported.get(number, t, m) for m in PAPER_ONLY_METHODS} for t in tasks}
         tables.append(ScoreTable(str(number), title, caption, rows, footnotes, paper_only))
     tables.append(_ablation_table(by_run, plan, reported, profile))
