@@ -20,6 +20,9 @@ class _Parser(argparse.ArgumentParser):
         raise UserError(f"{self.prog}: {message}; see `{self.prog} --help`.")
 
 
+IMPORT_D4RL = "import-d4rl"  # a command of its own and, in the task's place, a form of `sdmb dataset` (issue 26)
+
+
 def _seed(text: str) -> int:
     """A training seed: a non-negative integer (numpy, torch and the environments refuse negative ones)."""
     try:
@@ -51,9 +54,13 @@ def _parser() -> argparse.ArgumentParser:
     plan = add("plan", "print, as JSON, what the profile runs and which tasks' data cannot be had now")
     plan.add_argument("--output", default=None, help="write the JSON to this file (atomically) instead")
     add("behaviour", "train the behaviour policies of a domain (for locally generated datasets)", "domain")
-    add("dataset", "make or fetch a task's dataset into <root>/data/<task>/", "task")
-    importer = add("import-d4rl", "convert D4RL's own v2 HDF5 file of a task into <root>/data/<task>/ (docs/ARTIFACTS.md)", "file")
-    importer.add_argument("--task", default=None, help="the task it holds (default: from D4RL's file name, e.g. hopper_medium-v2.hdf5)")
+    dataset = add("dataset", "make or fetch a task's dataset into <root>/data/<task>/; "
+                             f"`sdmb dataset {IMPORT_D4RL} FILE` converts D4RL's own file, as `sdmb {IMPORT_D4RL}` does", "task")
+    dataset.add_argument("file", nargs="?", default=None, help=f"with {IMPORT_D4RL} in place of the task: D4RL's v2 HDF5 file")
+    importer = add(IMPORT_D4RL, "convert D4RL's own v2 HDF5 file of a task into <root>/data/<task>/ (docs/ARTIFACTS.md)", "file")
+    for command in (dataset, importer):
+        command.add_argument("--task", dest="holds", default=None,
+                             help="the task the D4RL file holds (default: from D4RL's file name, e.g. hopper_medium-v2.hdf5)")
     add("train", "train a method on a task with a seed", "task", "method", "seed")
     add("evaluate", "evaluate a trained checkpoint and write its metrics.json", "task", "method", "seed")
     add("energy", "count MACs and SOPs of a trained checkpoint and write its energy.json", "task", "method", "seed")
@@ -119,14 +126,15 @@ def run(argv: list[str] | None = None) -> int:
             print(json.dumps(planned, indent=2))
     elif args.command == "behaviour":
         pipeline.stage_behaviour(params, profile, args.domain, paths)
+    elif args.command == IMPORT_D4RL or (args.command == "dataset" and args.task == IMPORT_D4RL):
+        if args.file is None:
+            raise UserError(f"`sdmb dataset {IMPORT_D4RL}` needs D4RL's file: `sdmb dataset {IMPORT_D4RL} hopper_medium-v2.hdf5`.")
+        _import_d4rl(Path(args.file), args.holds, paths)
     elif args.command == "dataset":
+        if args.file is not None or args.holds is not None:
+            raise UserError(f"`sdmb dataset {args.task}` takes no file or --task: to convert D4RL's own file, run "
+                            f"`sdmb dataset {IMPORT_D4RL} FILE`.")
         pipeline.stage_dataset(params, profile, args.task, paths)
-    elif args.command == "import-d4rl":
-        from sdmb.data.d4rl import import_into
-
-        info = import_into(Path(args.file), args.task, paths.data)
-        print(f"imported {args.file} into {paths.data / info['task']}: {info['episodes']} episodes, {info['steps']} steps "
-              f"({info['origin']['dropped_partial_episode_steps']} steps of a trailing unfinished episode dropped)")
     elif args.command == "train":
         pipeline.stage_train(params, profile, args.task, args.method, args.seed, paths)
     elif args.command == "evaluate":
@@ -174,6 +182,14 @@ def run(argv: list[str] | None = None) -> int:
         print(f"wrote {args.dest}: {summary['objects']} objects, {summary['bytes'] / 1e6:.1f} MB"
               + (f"; {summary['tarball']}" if "tarball" in summary else "") + f" (see {args.dest}/README.md)")
     return 0
+
+
+def _import_d4rl(file: Path, task: str | None, paths) -> None:
+    from sdmb.data.d4rl import import_into
+
+    info = import_into(file, task, paths.data)
+    print(f"imported {file} into {paths.data / info['task']}: {info['episodes']} episodes, {info['steps']} steps "
+          f"({info['origin']['dropped_partial_episode_steps']} steps of a trailing unfinished episode dropped)")
 
 
 def main(argv: list[str] | None = None) -> None:

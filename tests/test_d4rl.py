@@ -127,6 +127,20 @@ def test_the_file_sha256_is_recorded(workspace):
     assert info["origin"]["sha256"] == expected
 
 
+def test_sdmb_dataset_import_d4rl_is_the_same_conversion(workspace, tmp_path):
+    """The issue's spelling, `sdmb dataset import-d4rl FILE`, converts as `sdmb import-d4rl FILE` does."""
+    other = tmp_path / "other"
+    shutil.copytree(workspace, other, ignore=shutil.ignore_patterns("out"))
+    made = sdmb(other, "dataset", "import-d4rl", "pendulum_medium-v2.hdf5", "--task", TASK)
+    assert made.returncode == 0, made.stderr[-3000:]
+    assert json.loads((data_folder(other) / "dataset.json").read_text())["sha256"] == \
+        json.loads((data_folder(workspace) / "dataset.json").read_text())["sha256"]
+    line = one_sentence_error(sdmb(other, "dataset", "import-d4rl"))
+    assert "needs D4RL's file" in line
+    line = one_sentence_error(sdmb(other, "dataset", TASK, "pendulum_medium-v2.hdf5"))
+    assert "takes no file" in line and "sdmb dataset import-d4rl FILE" in line
+
+
 def test_a_file_with_the_wrong_shapes_is_refused(workspace, tmp_path):
     write_d4rl_file(tmp_path / "pendulum.hdf5")
     line = one_sentence_error(sdmb(workspace, "import-d4rl", str(tmp_path / "pendulum.hdf5"), "--task", "hopper-medium"))
