@@ -95,12 +95,13 @@ def test_dataset_json_records_episode_lengths_and_the_actions_at_a_bound(medium)
 def test_the_bound_fraction_counts_a_point_mass_at_the_bounds():
     from gymnasium.spaces import Box
 
-    from sdmb.data.datasets import _at_bounds
+    from sdmb.data.datasets import _at_bounds, _bounds
 
-    space = Box(-1.0, 1.0, shape=(2,))
+    bounds = _bounds(Box(-1.0, 1.0, shape=(2,)))
     clipped = np.clip(np.array([[0.3, 1.7], [-2.0, 0.0], [0.9985, -0.5]]), -1, 1)  # two clipped, one within 0.1% of the range
-    assert _at_bounds(clipped, space) == (3, 6)
-    assert _at_bounds(np.zeros((4, 2)), space) == (0, 8)
+    assert (_at_bounds(clipped, *bounds).sum(), _at_bounds(clipped, *bounds).size) == (3, 6)
+    assert (_at_bounds(np.zeros((4, 2)), *bounds).sum(), _at_bounds(np.zeros((4, 2)), *bounds).size) == (0, 8)
+    assert _bounds(Box(-np.inf, np.inf, shape=(2,))) is None
 
 
 def test_a_d4rl_task_records_d4rl_statistics_beside_its_own(tmp_path):

@@ -175,17 +175,21 @@ def record_dataset(
         reference_source = "dataset"
     else:
         raise ValueError(f"task {task.name} has no D4RL reference returns: pass the dataset's own")
-    parts, returns, lengths, at_bounds = [], [], [], [0, 0]
+    parts, returns, lengths = [], [], []
+    near, components = 0, 0  # action components at a bound, of all of them
     with minari_root(folder):
         for dataset_id in minari_ids:
             data = minari.load_dataset(dataset_id)
             digest, files = hashes_of(Path(folder) / dataset_id)
             parts.append({"id": dataset_id, "sha256": digest, "episodes": data.total_episodes, "steps": data.total_steps,
                           "files": files})
+            bounds = _bounds(data.action_space)
             for episode in data.iterate_episodes():
                 returns.append(float(np.sum(episode.rewards)))
                 lengths.append(len(episode.rewards))
-                at_bounds = [a + b for a, b in zip(at_bounds, _at_bounds(np.asarray(episode.actions), data.action_space))]
+                if bounds is not None:
+                    at_bound = _at_bounds(np.asarray(episode.actions), *bounds)
+                    near, components = near + int(at_bound.sum()), components + at_bound.size
     reference = (float(reference[0]), float(reference[1]))
     info = {
         "task": task.name,
@@ -200,7 +204,7 @@ def record_dataset(
         "lengths": dict(zip(("q25", "median", "q75"), (float(q) for q in np.percentile(lengths, [25, 50, 75])))),
         # action components within 0.1% of the range from a bound: clipped Gaussian actions pile up there
         # (point masses); tanh-squashed ones, as D4RL's SAC took them, almost never reach it
-        "action_bound_fraction": at_bounds[0] / at_bounds[1] if at_bounds[1] else None,
+        "action_bound_fraction": near / components if components else None,
         "d4rl": None if task.d4rl is None else task.d4rl.as_dict(reference),
         "parts": parts,
         "generation": generation,
@@ -217,14 +221,18 @@ def record_dataset(
 BOUND_TOLERANCE = 1e-3  # of the action range: "at a bound" in dataset.json's action_bound_fraction
 
 
-def _at_bounds(actions: np.ndarray, space: Any) -> tuple[int, int]:
-    """(components within BOUND_TOLERANCE of the range from a bound, components) of one episode's actions."""
+def _bounds(space: Any) -> tuple[np.ndarray, np.ndarray] | None:
+    """(low, high) of a box action space; None for a discrete or unbounded one, which has no bounds to pile up at."""
     low, high = getattr(space, "low", None), getattr(space, "high", None)
     if low is None or high is None or not np.all(np.isfinite(low)) or not np.all(np.isfinite(high)):
-        return 0, 0  # a discrete or unbounded space has no bounds to pile up at
+        return None
+    return low, high
+
+
+def _at_bounds(actions: np.ndarray, low: np.ndarray, high: np.ndarray) -> np.ndarray:
+    """Which action components lie within BOUND_TOLERANCE of the range from a bound."""
     margin = BOUND_TOLERANCE * (high - low)
-    near = (actions <= low + margin) | (actions >= high - margin)
-    return int(near.sum()), int(near.size)
+    return (actions <= low + margin) | (actions >= high - margin)
 
 
 def return_statistics(task: Task, returns: list[float], reference: tuple[float, float]) -> dict[str, Any]:

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import re
 from dataclasses import dataclass
+from typing import ClassVar
 
 import torch
 from torch import nn
@@ -32,6 +33,7 @@ from sdmb.models.methods import Batch, Dims, MethodSpec, register
 from sdmb.models.spiking import capture_spikes
 
 REWARD_TARGETS = ("return_to_go", "reward")
+Pins = tuple[str, str, dict[str, object]]
 REWARD_HEAD_SEED_OFFSET = 7919  # the reward head's (and token draw's) stream: the run's seed + this
 
 
@@ -49,6 +51,9 @@ class SDMBConfig(PSSAConfig):
     rate_width: NonNegative = 0.25  # sigma_z = rate_width * sqrt(dim Z): rates are in [0, 1] and sparse
     reward_target: Text = "return_to_go"  # R_t: the token's scaled return-to-go, or "reward" r_t (docs/SDMB.md)
     reward_head_hidden: Count = 128  # p(R_t | Z_t): Linear(dim Z, hidden) - ReLU - Linear(hidden, 1)
+    # A named reading or ablation is its name's promise: (method, what it is, the settings it fixes); a config that
+    # breaks one is refused. SDMB itself fixes none: its readings are settings.
+    PINNED: ClassVar[Pins] = ("sdmb", "SDMB", {})
 
     def __post_init__(self) -> None:
         if self.alpha <= 0:
@@ -61,12 +66,11 @@ class SDMBConfig(PSSAConfig):
         if resolve_layer(self.bottleneck_layer, self.n_layer) not in layers:
             raise UserError(f"SDMB's bottleneck_layer '{self.bottleneck_layer}' is not a LIF layer of a {self.n_layer}-block "
                             f"model: name one of {', '.join(layers)} (or blocks.{{last}}.<layer>).")
-
-
-def _pinned(config: SDMBConfig, method: str, key: str, value: object, meaning: str) -> None:
-    """A named reading or ablation is its name's promise: refuse a config that breaks it."""
-    if getattr(config, key) != value:
-        raise UserError(f"{method} is {meaning} ({key} = {value}): remove {key} ({getattr(config, key)}) from its parameters.")
+        method, meaning, pins = self.PINNED
+        for key, value in pins.items():
+            if getattr(self, key) != value:
+                raise UserError(f"{method} is {meaning} ({key} = {value}): remove {key} ({getattr(self, key)}) "
+                                "from its parameters.")
 
 
 @dataclass
@@ -74,10 +78,7 @@ class SDMBNoEntropyConfig(SDMBConfig):
     """The ablation of table 3: SDMB without L_entropy, i.e. lam = 0 and nothing else changed."""
 
     lam: NonNegative = 0.0
-
-    def __post_init__(self) -> None:
-        super().__post_init__()
-        _pinned(self, "sdmb-noentropy", "lam", 0.0, "SDMB without the entropy term")
+    PINNED: ClassVar[Pins] = ("sdmb-noentropy", "SDMB without the entropy term", {"lam": 0.0})
 
 
 @dataclass
@@ -85,10 +86,7 @@ class SDMBReturnToGoConfig(SDMBConfig):
     """The other reading of R_t: the token's return-to-go (figure 1's input) as the bottleneck's target."""
 
     reward_target: Text = "return_to_go"
-
-    def __post_init__(self) -> None:
-        super().__post_init__()
-        _pinned(self, "sdmb-rtg", "reward_target", "return_to_go", "SDMB with R_t read as the return-to-go")
+    PINNED: ClassVar[Pins] = ("sdmb-rtg", "SDMB with R_t read as the return-to-go", {"reward_target": "return_to_go"})
 
 
 @dataclass
@@ -96,10 +94,8 @@ class SDMBReturnToGoNoEntropyConfig(SDMBReturnToGoConfig):
     """Table 3's ablation of the return-to-go reading."""
 
     lam: NonNegative = 0.0
-
-    def __post_init__(self) -> None:
-        super().__post_init__()
-        _pinned(self, "sdmb-rtg-noentropy", "lam", 0.0, "the return-to-go reading without the entropy term")
+    PINNED: ClassVar[Pins] = ("sdmb-rtg-noentropy", "the return-to-go reading without the entropy term",
+                              {"reward_target": "return_to_go", "lam": 0.0})
 
 
 def resolve_layer(name: str, n_layer: int) -> str:

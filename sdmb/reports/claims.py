@@ -167,12 +167,12 @@ def measure(claim: Claim, source: Source, sdmb: str, reading: str) -> list[Measu
 def ledger(sources: Sequence[Source], defaults: dict[str, dict]) -> dict[str, list[Measurement]]:
     """Claim key -> its measurements, each SDMB reading apart, each on the first source that measures it
     (the profile's own runs first, then the studies in order)."""
-    readings = [(source, _readings(source.frame, defaults))
-                for source in sources if not source.frame.empty]  # a tree with no finished run yet measures nothing
+    by_source = [(source, _readings(source.frame, defaults))
+                 for source in sources if not source.frame.empty]  # a tree with no finished run yet measures nothing
     found: dict[str, list[Measurement]] = {c.key: [] for c in CLAIMS}
     for claim in CLAIMS:
         done: set[str] = set()
-        for source, methods in readings:
+        for source, methods in by_source:
             for sdmb, reading in methods.items():
                 if reading not in done and (measured := measure(claim, source, sdmb, reading)):
                     found[claim.key] += measured

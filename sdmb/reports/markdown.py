@@ -143,6 +143,7 @@ def _beside_d4rl(report: Report) -> str:
     """Each dataset's size and return spread, ours / D4RL's: the data differ where it matters to the methods,
     not only in their mean."""
     rows, sources = [], []
+    recorded = any(i.lengths or i.action_bound_fraction is not None for i in report.datasets.values())  # since issue 26
     for task, info in report.datasets.items():
         stats = get_task(task).d4rl
         if info.d4rl is None or stats is None or report.plan.unavailable.get(task):
@@ -152,7 +153,7 @@ def _beside_d4rl(report: Report) -> str:
                _pair(ours.get("mean"), stats.return_mean), _pair(ours.get("std"), stats.return_std),
                _pair(ours.get("min"), stats.return_min), _pair(ours.get("max"), stats.return_max),
                _pair(ours.get("normalized_mean"), info.d4rl.get("normalized_mean"), 1)]
-        if any(i.lengths or i.action_bound_fraction is not None for i in report.datasets.values()):  # recorded since issue 26
+        if recorded:
             quartiles = "/".join("—" if lengths.get(q) is None else f"{lengths[q]:.0f}" for q in ("q25", "median", "q75"))
             bound = "—" if info.action_bound_fraction is None else f"{100 * info.action_bound_fraction:.2f}%"
             row += [f"{quartiles} / —", f"{bound} / —"]
@@ -161,10 +162,9 @@ def _beside_d4rl(report: Report) -> str:
     if not rows:
         return ""
     header = ["Task", "Episodes", "Steps", "Return mean", "Return std", "Return min", "Return max", "Mean normalised return"]
-    extra = len(rows[0]) > len(header)
-    table = _table(header + (["Episode length q25/median/q75", "Actions at a bound"] if extra else []), rows)
+    table = _table(header + (["Episode length q25/median/q75", "Actions at a bound"] if recorded else []), rows)
     bound = (" Actions at a bound: the fraction of action components within 0.1% of the action range from a bound "
-             "(clipped Gaussian actions pile up there; D4RL's SAC took tanh-squashed ones)." if extra else "")
+             "(clipped Gaussian actions pile up there; D4RL's SAC took tanh-squashed ones)." if recorded else "")
     return (table + "\n\nEach cell: this tree's data / D4RL's v2 dataset of the task (its episodes count a last unfinished "
             "one; its mean, as in the table above). D4RL's spread: " + ("; ".join(sources) or "not measured") +
             "; — : not measured." + bound)

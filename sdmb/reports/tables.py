@@ -265,7 +265,7 @@ def ablation_methods(planned: list[str]) -> list[str]:
 def _ablation_table(by_run, plan: Plan, reported: Reported, profile: str) -> ScoreTable:
     """Table 3 on the tasks the ablation ran, plus the paper's door tasks beside them."""
     methods = ablation_methods(order_methods(r.method for r in plan.runs))
-    ablations = set(methods) - set(readings(methods)) - {"pssa"}
+    ablations = {ablation_of(m) for m in readings(methods)}
     ran = [t for t in plan.tasks if any(r.method in ablations and r.task == t for r in plan.runs)]
     ran += [t for t in plan.unavailable if t in ABLATION_TASKS and t not in ran]
     tasks = ran + [t for t in ABLATION_TASKS if t not in ran]
@@ -409,7 +409,7 @@ def energy_tables(records: list[RunRecord], plan: Plan, reported: Reported) -> l
             for component in ENERGY_COMPONENTS:
                 values = [float(r.energy["components"][component]) for r in done if component in r.energy["components"]]
                 cells[(component, method)] = EnergyCell(summarize(values), reported.energy(component, method))
-        reductions = {m: _reduction(runs, m) for m in readings(methods)} if "pssa" in methods else {}
+        reductions = _reductions(runs, readings(methods)) if "pssa" in methods else {}
         out.append(EnergyTable(task, methods, cells, notes, files_missing, reductions, paper_reduction,
                                reading_notes(runs, methods)))
     return out
@@ -423,11 +423,13 @@ def _missing_energy_note(runs: list[RunRecord], missing: list[RunRecord]) -> str
     return f"{prefix}missing energy: no energy.json for {seeds} in {missing[0].energy_path.parent.parent}"
 
 
-def _reduction(runs: list[RunRecord], reading: str) -> Summary | None:
-    """An SDMB reading's total energy below PSSA's, in %, paired by seed."""
+def _reductions(runs: list[RunRecord], readings: list[str]) -> dict[str, Summary | None]:
+    """Each SDMB reading's total energy below PSSA's, in %, paired by seed."""
     totals = {(r.method, r.seed): float(r.energy["components"]["total"]) for r in runs if r.energy is not None}
-    seeds = sorted({s for m, s in totals if m == reading} & {s for m, s in totals if m == "pssa"})
-    return summarize(100.0 * (1.0 - totals[(reading, s)] / totals[("pssa", s)]) for s in seeds)
+    pssa = {s for m, s in totals if m == "pssa"}
+    return {reading: summarize(100.0 * (1.0 - totals[(reading, s)] / totals[("pssa", s)])
+                               for s in sorted({s for m, s in totals if m == reading} & pssa))
+            for reading in readings}
 
 
 # ------------------------------------------------------------------------------ CSV
