@@ -61,6 +61,14 @@ methods:
       <<: *sdmb_model
       lam: 0.0
     train: {<<: *spiking_train}
+  sdmb-rtg:          # SDMB with R_t read as the token's return-to-go (figure 1's input; pinned: docs/SDMB.md)
+    model: {<<: *sdmb_model}
+    train: {<<: *spiking_train}
+  sdmb-rtg-noentropy:   # its table 3 ablation: lam = 0
+    model:
+      <<: *sdmb_model
+      lam: 0.0
+    train: {<<: *spiking_train}
 
 profiles:
   smoke:        # CI: one tiny task made locally in seconds, one seed, every method, minutes on 2 cores
@@ -98,6 +106,33 @@ profiles:
       sdmb: {model: {<<: *quick_spiking}}
       sdmb-noentropy: {model: {<<: *quick_spiking}}
     bootstrap_reps: 2000
+
+  mujoco:       # issues 23, 26, 27: table 1 whole at the CPU scale -- the nine MuJoCo tasks, every method and
+    # both readings of SDMB, D4RL-sized data; the successor of quick's frozen tree, built across sessions into
+    # out/mujoco/ (its records committed as they land: docs/MUJOCO.md has the plan, the order and the commands)
+    base: quick
+    tasks: [hopper-medium, hopper-medium-replay, walker2d-medium, walker2d-medium-replay,
+            halfcheetah-medium, halfcheetah-medium-replay,
+            hopper-medium-expert, walker2d-medium-expert, halfcheetah-medium-expert]
+    methods: [bc, dt, pssa, sdmb, sdmb-rtg, sdmb-noentropy, sdmb-rtg-noentropy]
+    generation:
+      domains:   # PPO, as quick (docs/DECISIONS.md: PPO against SAC); D4RL's 1M transitions per medium / expert set
+        hopper: &mujoco_ppo
+          {algorithm: ppo, total_timesteps: 1000000, eval_every: 10000, eval_episodes: 10, calibration_episodes: 50,
+           dataset_steps: 1000000, random_episodes: 20,
+           hyperparameters: {target_kl: 0.015, policy_kwargs: {log_std_init: -1.0}},
+           stop_at_medium: false}   # on to the expert: the best of the 1M steps (medium is the same checkpoint as quick's)
+        walker2d: {<<: *mujoco_ppo}
+        halfcheetah: {<<: *mujoco_ppo}
+    overrides:   # quick's CPU sizes; the spiking methods in float32, which reproduces on every x86 CPU (bf16 does not)
+      dt: {model: {embed_dim: 64, n_layer: 2, context_length: 10}}
+      pssa: {model: {<<: *quick_spiking}, train: &fp32 {bf16: false}}
+      sdmb:   # the paper as written: R_t = the reward, Algorithm 1's trained neuron parameters (docs/SDMB.md)
+        model: &as_written {<<: *quick_spiking, reward_target: reward, train_neurons: true}
+        train: *fp32
+      sdmb-noentropy: {model: {<<: *as_written}, train: *fp32}
+      sdmb-rtg: {model: &rtg_trained {<<: *quick_spiking, train_neurons: true}, train: *fp32}
+      sdmb-rtg-noentropy: {model: {<<: *rtg_trained}, train: *fp32}
 
   # ---- studies (issue 11; docs/STUDIES.md has the commands and the CPU-time estimates) ----------------
   # Scale: the quick profile's CPU sizes (embed 64, 2 blocks, K 10; DT embed 64, 2 layers), 4000 steps,

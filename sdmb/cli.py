@@ -72,6 +72,12 @@ def _parser() -> argparse.ArgumentParser:
     add("record", "write the settings stamps and the record of what made each output, as Snakemake does after a run "
                   "(`dvc repro`'s last stage: a tree DVC made is then up to date for Snakemake)")
     add("timings", "print where the profile's time went: its jobs' benchmark files, summed per stage")
+    resume = add("resume", "go on with the profile from its committed records: the missing runs' data, then the runs in "
+                           "batches that each leave a record, then the tables (for profiles built across machines)")
+    resume.add_argument("--cores", type=int, default=2)
+    resume.add_argument("--batch", type=int, default=4, help="runs per Snakemake call, each recorded when it ends (default 4)")
+    resume.add_argument("--within", type=float, default=None, metavar="HOURS",
+                        help="start no batch that would not end within this many hours, by the slowest batch so far")
     reproduce = add("reproduce", "rerun the profile from nothing into its own tree and compare it with the frozen results")
     reproduce.add_argument("--into", default=None, help="the rerun's tree (default: reproductions/<profile>)")
     reproduce.add_argument("--cores", type=int, default=2)
@@ -160,6 +166,13 @@ def run(argv: list[str] | None = None) -> int:
         from sdmb.pipeline.timings import timings_markdown
 
         print(timings_markdown(paths))
+    elif args.command == "resume":
+        from sdmb.pipeline.resume import Snakemake, resume
+
+        if args.batch < 1 or args.cores < 1 or (args.within is not None and args.within <= 0):
+            raise UserError("sdmb resume: --cores and --batch must be at least 1 and --within a positive number of hours.")
+        resume(Snakemake(args.params, profile.name, args.root, args.cores), pipeline.plan(profile, paths), paths,
+               args.batch, args.within)
     elif args.command == "reproduce":
         from sdmb.pipeline.reproduce import reproduce
 
