@@ -119,6 +119,7 @@ profiles:
       domains:   # PPO, as quick (docs/DECISIONS.md: PPO against SAC); D4RL's 1M transitions per medium / expert set
         hopper: &mujoco_ppo
           {algorithm: ppo, total_timesteps: 1000000, eval_every: 10000, eval_episodes: 10, calibration_episodes: 50,
+           calibration_max_episodes: 600,   # rounds of 50 until the mean is surely inside or outside 5% (docs/MUJOCO.md)
            dataset_steps: 1000000, random_episodes: 20,
            hyperparameters: {target_kl: 0.015, policy_kwargs: {log_std_init: -1.0}},
            stop_at_medium: false}   # on to the expert: the best of the 1M steps (medium is the same checkpoint as quick's)

@@ -173,6 +173,34 @@ def test_medium_is_the_first_measured_checkpoint_within_tolerance_else_the_close
     assert not (tmp_path / "candidate.zip").exists()
 
 
+@pytest.mark.parametrize("spread, rounds", [
+    (10.0, 1),     # 1000 +- 10 around a target of 1000: inside the 5% band after one round
+    (1000.0, 4),   # +-1000: the interval's half-width 1.96 * 1000 / sqrt(n) first fits the band (50) near n 1600
+    (None, 1),     # 1500 +- 10: outside the band after one round
+])
+def test_calibration_measures_in_rounds_until_the_band_decides(tmp_path, spread, rounds):
+    """Rounds of 400 fresh episodes, up to 2000 in all, each round's seeds after the last one's."""
+    starts = []
+
+    def calibrate(model, start=0):
+        starts.append(start)
+        centre, width = (1500.0, 10.0) if spread is None else (1000.0, spread)
+        return [centre + width * (-1) ** i for i in range(400)]
+
+    rounds_of_400 = dataclasses.replace(TINY, calibration_tolerance=0.05, calibration_episodes=400,
+                                        calibration_max_episodes=2000)
+    checkpoints = _Checkpoints(tmp_path, None, None, calibrate, 1000.0, rounds_of_400, "pendulum")
+    checkpoints.bar.close()
+    checkpoints.model = _Saver()
+    assert len(checkpoints.calibrated()) == 400 * rounds and starts == [400 * k for k in range(rounds)]
+
+
+def test_one_round_of_calibration_by_default_and_a_cap_below_a_round_refused():
+    assert GenerationConfig().calibration_max_episodes == 0 and "calibration_max_episodes" not in GenerationConfig().as_dict()
+    with pytest.raises(UserError, match="below one round of calibration_episodes"):
+        GenerationConfig(calibration_episodes=50, calibration_max_episodes=20)
+
+
 def test_a_never_reached_threshold_is_recorded_and_medium_falls_back_to_the_best(tmp_path):
     unreachable = dataclasses.replace(TINY, total_timesteps=1_000, eval_every=500, expert_return=1e6)
     training = train_behaviour("pendulum", tmp_path, unreachable)

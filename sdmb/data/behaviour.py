@@ -61,7 +61,7 @@ QUALITY_PARTS = {
 }
 
 
-LATER_KNOBS = {"stop_at_medium": False}  # GenerationConfig fields newer than the frozen records, with their defaults
+LATER_KNOBS = {"stop_at_medium": False, "calibration_max_episodes": 0}  # GenerationConfig fields newer than the frozen records, with their defaults
 
 
 @dataclass(frozen=True)
@@ -83,6 +83,10 @@ class GenerationConfig:
     calibration_episodes: Count = 50  # fresh stochastic episodes that measure a medium candidate
     calibration_window: NonNegative = 0.25  # a checkpoint within this fraction below the target is measured
     calibration_tolerance: NonNegative = 0.05  # the first measured checkpoint within this fraction of the target is medium
+    # More rounds of calibration_episodes fresh episodes, up to this many in all, until the mean's 95% interval lies
+    # inside or outside the tolerance band (0: one round). 50 episodes of a policy whose returns spread by ~900
+    # (hopper at medium) put the mean only within +-250 of the truth: the data then miss the target by 10%.
+    calibration_max_episodes: NonNegativeInt = 0
     expert_return: Number | None = None  # expert target where D4RL has none (the smoke domain)
     dataset_steps: Count = 1_000_000  # steps per medium / expert dataset (D4RL: 1M)
     random_episodes: Count = 100  # episodes of the random policy for the reference minimum (Minari's default)
@@ -107,6 +111,9 @@ class GenerationConfig:
             raise UserError(f"generation.calibration_window must be in [0, 1), not {self.calibration_window}.")
         if not 0 <= self.calibration_tolerance < 1:
             raise UserError(f"generation.calibration_tolerance must be in [0, 1), not {self.calibration_tolerance}.")
+        if 0 < self.calibration_max_episodes < self.calibration_episodes:
+            raise UserError(f"generation.calibration_max_episodes ({self.calibration_max_episodes}) is below one round of "
+                            f"calibration_episodes ({self.calibration_episodes}): raise it, or set 0 for one round.")
 
     def as_dict(self) -> dict[str, Any]:
         """The settings as they read back from JSON, so that stored and requested settings compare equal.
@@ -335,9 +342,10 @@ class _Evaluator:
         self.seed = _derived_seed(generation.seed, purpose)
         self.deterministic = generation.deterministic_eval
 
-    def __call__(self, model: BaseAlgorithm) -> list[float]:
+    def __call__(self, model: BaseAlgorithm, start: int = 0) -> list[float]:
+        """The returns of `episodes` episodes from the `start`-th seed on (a later round measures new episodes)."""
         act = lambda obs: model.predict(obs, deterministic=self.deterministic)[0]  # noqa: E731
-        return _episode_returns(self.env, act, self.episodes, self.seed)
+        return _episode_returns(self.env, act, self.episodes, self.seed + start)
 
 
 class _Checkpoints(BaseCallback):
@@ -386,10 +394,24 @@ class _Checkpoints(BaseCallback):
             self.best = {"step": self.num_timesteps, "return": mean}
             self.model.save(self.folder / "expert.zip")
         if self.medium is None and mean >= self.target * (1 - self.generation.calibration_window):
-            measured = self.calibrate(self.model)
+            measured = self.calibrated()
             point |= {"calibration_return": float(np.mean(measured)), "calibration_std": float(np.std(measured))}
+            if self.generation.calibration_max_episodes:
+                point["calibration_episodes"] = len(measured)
             self._consider({"step": self.num_timesteps, "return": point["calibration_return"]})
         self.curve.append(point)
+
+    def calibrated(self) -> list[float]:
+        """Calibration returns, a round at a time until the mean's 95% interval is inside or outside the band."""
+        returns = self.calibrate(self.model)
+        while len(returns) < self.generation.calibration_max_episodes and not self._decided(returns):
+            returns += self.calibrate(self.model, start=len(returns))
+        return returns
+
+    def _decided(self, returns: list[float]) -> bool:
+        half = 1.96 * float(np.std(returns, ddof=1)) / np.sqrt(len(returns))
+        gap, band = abs(float(np.mean(returns)) - self.target), self.generation.calibration_tolerance * abs(self.target)
+        return gap + half <= band or gap - half > band
 
     def _consider(self, measured: dict[str, Any]) -> None:
         """Settle medium at the first measured checkpoint within tolerance of the target; else keep the closest."""
