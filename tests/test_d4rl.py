@@ -70,7 +70,7 @@ def workspace(tmp_path_factory) -> Path:
     workdir = tmp_path_factory.mktemp("d4rl")
     params = yaml.safe_load((ROOT / "params.yaml").read_text())
     smoke = params["profiles"]["smoke"]
-    smoke["tasks"] = [TASK, "hopper-medium", "halfcheetah-medium"]  # the last two for the tables' test
+    smoke["tasks"] = [TASK, "hopper-medium", "halfcheetah-medium-expert"]  # the last two for the tables' test
     smoke["dataset_sources"] = ["local", "d4rl"]
     smoke["train"] = {"steps": 30, "eval_every": 30, "eval_episodes": 1, "log_every": 10, "lr": 1.0e-3}
     smoke["evaluation"] = {"episodes": 1}
@@ -211,12 +211,12 @@ def test_the_tables_say_whose_data_each_dataset_is(workspace):
     made = sdmb(workspace, "--params", "params-minari.yaml", "dataset", "hopper-medium")
     assert made.returncode == 0, made.stderr[-3000:]
     assert json.loads((data_folder(workspace, "hopper-medium") / "dataset.json").read_text())["d4rl_data"] is False
-    write_d4rl_file(workspace / "halfcheetah_medium-v2.hdf5", dims=(17, 6))  # D4RL's figures of it are not registered
-    assert sdmb(workspace, "import-d4rl", "halfcheetah_medium-v2.hdf5").returncode == 0
+    write_d4rl_file(workspace / "halfcheetah_medium_expert-v2.hdf5", dims=(17, 6))  # D4RL's figures of it are not registered
+    assert sdmb(workspace, "import-d4rl", "halfcheetah_medium_expert-v2.hdf5").returncode == 0
     tables = sdmb(workspace, "tables")
     assert tables.returncode == 0, tables.stderr[-3000:]
     text = (workspace / "out" / "smoke" / "results" / "tables.md").read_text()
     assert "| hopper-medium | local (not D4RL's data) |" in text
     assert "Data: Minari's re-collection on Gymnasium v5, not D4RL's (hopper-medium)" in text
-    assert ("D4RL's data (halfcheetah-medium) and its reference returns come from gym's mujoco-py environments, "
+    assert ("D4RL's data (halfcheetah-medium-expert) and its reference returns come from gym's mujoco-py environments, "
             "evaluated here on Gymnasium's v5") in text and "HalfCheetah-v2/v3 -> HalfCheetah-v5" in text

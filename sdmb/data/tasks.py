@@ -58,15 +58,48 @@ _D4RL_SOURCE = (
     "transitions (D4RL: medium = 1M samples); return mean: the v2 file's episodes as DT's reference loader reads "
     "them (kzl/decision-transformer gym/experiment.py, 'Average return'), not found in a citable table here"
 )
+_LOADER_OUTPUT = ("DT's loader run on the v2 file, as printed in SiliHuang-ai/IDT@96e81ac gym/data/download_d4rl_datasets.py "
+                  "(its closing output, lines 64-99: the finished episodes' returns)")
+_LOADER_SOURCE = (
+    "episodes: TensorFlow Datasets' catalog of the D4RL v2 files (tensorflow/datasets@57fd938, "
+    "d4rl_mujoco_{domain}/v2-{quality}, Splits 'train'); steps: the v2 file's transitions; return mean: "
+    + _LOADER_OUTPUT
+)
+
+
+def _spread(std: float, low: float, high: float) -> dict:
+    return {"return_std": std, "return_min": low, "return_max": high, "spread_source": _LOADER_OUTPUT}
+
+
 # D4RL v2 dataset statistics, (domain, quality) -> (mean return, episodes, steps). Only the tasks whose
-# three figures could be checked are listed; the others carry none (docs/DECISIONS.md).
+# three figures could be checked are listed (medium-expert, whose mean no source prints, is not); the others
+# carry none (docs/DECISIONS.md).
 D4RL_DATASETS = {
     # 2187 = 2186 finished episodes (what d4rl.sequence_dataset yields; issue 26 gives 2186 and returns with std 379,
     # min 316, max 3222) + the unfinished last one (sdmb/data/d4rl.py checks imported files against these).
     ("hopper", "medium"): D4RLStats(1422.06, 2187, 1_000_000, _D4RL_SOURCE.format(quality="medium"),
                                     return_std=379.0, return_min=316.0, return_max=3222.0,
                                     spread_source="the 2186 finished episodes of hopper_medium-v2.hdf5, as issue 26 measured them"),
-    ("hopper", "medium-replay"): D4RLStats(467.30, 2041, 402_000, _D4RL_SOURCE.format(quality="medium-replay")),
+    ("hopper", "medium-replay"): D4RLStats(467.30, 2041, 402_000, _D4RL_SOURCE.format(quality="medium-replay"),
+                                           **_spread(511.03, -1.44, 3192.93)),
+    ("hopper", "expert"): D4RLStats(3511.36, 1028, 1_000_000, _LOADER_SOURCE.format(domain="hopper", quality="expert"),
+                                    **_spread(328.59, 1645.28, 3759.08)),
+    ("walker2d", "medium"): D4RLStats(2852.09, 1191, 1_000_000, _LOADER_SOURCE.format(domain="walker2d", quality="medium"),
+                                      **_spread(1095.44, -6.61, 4226.94)),
+    ("walker2d", "medium-replay"): D4RLStats(682.70, 1093, 302_000,
+                                             _LOADER_SOURCE.format(domain="walker2d", quality="medium-replay"),
+                                             **_spread(895.96, -50.20, 4132.00)),
+    ("walker2d", "expert"): D4RLStats(4920.51, 1001, 1_000_000, _LOADER_SOURCE.format(domain="walker2d", quality="expert"),
+                                      **_spread(136.39, 763.42, 5011.69)),
+    ("halfcheetah", "medium"): D4RLStats(4770.33, 1000, 1_000_000,
+                                         _LOADER_SOURCE.format(domain="halfcheetah", quality="medium"),
+                                         **_spread(355.75, -310.23, 5309.38)),
+    ("halfcheetah", "medium-replay"): D4RLStats(3093.29, 202, 202_000,
+                                                _LOADER_SOURCE.format(domain="halfcheetah", quality="medium-replay"),
+                                                **_spread(1680.69, -638.49, 4985.14)),
+    ("halfcheetah", "expert"): D4RLStats(10656.43, 1000, 1_000_000,
+                                         _LOADER_SOURCE.format(domain="halfcheetah", quality="expert"),
+                                         **_spread(441.68, 2045.83, 11252.04)),
 }
 
 ENV_IDS = {
