@@ -152,13 +152,12 @@ profiles:
         # default: blocks.{last}.mlp.lif2, the last block's MLP hidden layer; blocks.-1 = the last block
         bottleneck_layer: [blocks.-1.attn.attn_lif, blocks.-1.attn.q_lif]
 
-  readings:     # issue 23: SDMB's ambiguous readings side by side (docs/SDMB.md), on both hopper tasks of quick
-    # R_t = the return-to-go (the default) or the per-step reward; neuron parameters constant (DSFormer's LIF)
-    # or trained with the weights as Algorithm 1 (appendix A.4) does (`train_neurons`, baselines/pssa.py).
-    # PSSA keeps its constants, as its reference does. Not yet run: 4 SDMB readings x 2 tasks x 3 seeds.
-    base: quick
-    methods: [pssa, sdmb, sdmb@train_neurons=true, sdmb@reward_target=reward,
-              sdmb@reward_target=reward@train_neurons=true]
+  readings:     # issue 23: each reading of R_t with constant neurons (DSFormer's LIF) beside the mujoco profile's
+    # trained ones (Algorithm 1): the same data, sizes and seeds, so its runs pair with the mujoco tree's
+    # (docs/SDMB.md). PSSA keeps its constants there, as its reference does. Not yet run: 2 x 2 tasks x 3 seeds.
+    base: mujoco
+    tasks: [hopper-medium, hopper-medium-replay]
+    methods: [sdmb@train_neurons=false, sdmb-rtg@train_neurons=false]
 
   noise:        # dataset noise at 0.1, 0.2, 0.5 of each dimension's std (0 = the clean task)
     # observations at every level, actions at 0.2: the issue's minimum, what 2 CPU cores allowed
