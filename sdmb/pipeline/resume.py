@@ -62,21 +62,28 @@ class Snakemake:
         self.command = ["snakemake", "--cores", str(cores)]
         self.config = ["--configfile", params_file, "--config", f"profile={profile}",
                        *([f"root={root}"] if root is not None else [])]
+        self.sdmb = [sys.executable, "-m", "sdmb.cli", "--params", params_file, "--profile", profile,
+                     *(["--root", root] if root is not None else [])]
 
-    def __call__(self, targets: list[Path]) -> float:
-        """Runs the targets (none: the profile's own target, its tables and appendix); returns the seconds it took."""
+    def tables_so_far(self) -> None:
+        """The tables of the runs recorded so far (the others listed as missing), for a commit between sessions;
+        made outside Snakemake, so never recorded: the last batch's call makes the profile's own."""
+        if subprocess.run([*self.sdmb, "tables"]).returncode:
+            raise UserError("the tables of the runs made so far failed: see the message above; the runs stay recorded.")
+
+    def __call__(self, targets: list[Path]) -> None:
+        """Runs the targets (none: the profile's own target, its tables and appendix)."""
         command = [*self.command, *map(str, targets), *self.config]  # --config takes every word after it
         print("sdmb: " + " ".join(command), file=sys.stderr)
-        start = time.monotonic()
         if subprocess.run(command).returncode:
             raise UserError("a Snakemake call of `sdmb resume` failed: see its log above; after `snakemake --unlock` "
                             "the same `sdmb resume` goes on from the last recorded batch.")
-        return time.monotonic() - start
 
 
-def resume(snakemake: Snakemake, plan: Plan, paths: Paths, batch_size: int, within_hours: float | None) -> dict:
+def resume(snakemake: Snakemake, plan: Plan, paths: Paths, batch_size: int, within_hours: float | None,
+           clock=time.monotonic) -> dict:
     """The data of the missing runs, then the runs in batches, then the tables; stops before a batch that would overrun."""
-    deadline = None if within_hours is None else time.monotonic() + within_hours * 3600
+    deadline = None if within_hours is None else clock() + within_hours * 3600
     missing = missing_runs(plan, paths)
     done, slowest = 0, 0.0
     if missing:
@@ -85,15 +92,19 @@ def resume(snakemake: Snakemake, plan: Plan, paths: Paths, batch_size: int, with
         snakemake(datasets_for(missing, paths))
     todo = batches(missing, batch_size)
     for number, batch in enumerate(todo, 1):
-        if deadline is not None and time.monotonic() + slowest > deadline:
+        if deadline is not None and clock() + slowest > deadline:
             break
         names = ", ".join(f"{run.task}/{run.method}/seed{run.seed}" for run in batch)
         print(f"sdmb: batch {number} of {len(todo)}: {names}", file=sys.stderr)
-        slowest = max(slowest, snakemake([path for run in batch for path in run_outputs(plan, paths, run)]))
+        started = clock()
+        snakemake([path for run in batch for path in run_outputs(plan, paths, run)])
+        slowest = max(slowest, clock() - started)
         done += len(batch)
     left = len(missing) - done
     if left == 0:
         snakemake([])
+    elif done:
+        snakemake.tables_so_far()
     print(f"sdmb: {done} runs made and recorded now, {left} left" + ("; the tables and appendix are up to date" if not left
           else f": commit {paths.results} and run `sdmb --profile {plan.profile} resume` again to go on"), file=sys.stderr)
     return {"made": done, "left": left}
