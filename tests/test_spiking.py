@@ -303,3 +303,25 @@ def test_trained_neurons_start_exactly_at_the_constants(dtype):
     (g_trained,) = torch.autograd.grad((s_trained * weights).sum(), x)
     assert torch.equal(g_fixed, g_trained)
     assert dict(fixed.named_parameters()) == {}  # off: no parameters, the state dict of today's models
+
+
+def test_pssa_attention_passes_no_gradient_below_its_output_projection():
+    """DSFormer's attention feeds attn_lif with q * (P @ (k * v)): spikes times sums of spikes times P (ones
+    at init), so whole numbers, each at |u - threshold| >= 0.5, where the rectangular surrogate is 0. So Q, K,
+    V, their norm, P and the attention's neurons get no gradient, and only the output projection learns; and
+    AdamW's decoupled decay of P (lr 1e-4 x weight decay 1e-4 per step) rounds away in float32, so P stays 1.
+    The same holds in DSFormer's reference code (gym/models/decision_spikeformer_pssa.py: `ActFun` with
+    thresh = lens = 0.5, `pos_bias` ones). docs/SPIKING.md."""
+    from test_anchor import DIMS, _sampler
+
+    from baselines.pssa import PSSA, PSSAConfig
+
+    torch.manual_seed(0)
+    model = PSSA(PSSAConfig(context_length=10, embed_dim=64, n_layer=2, train_neurons=True), DIMS)  # quick's size
+    loss, _ = model.loss(_sampler().sample(64, torch.Generator().manual_seed(0)), 0.5)
+    loss.backward()
+    grads = {name: p.grad for name, p in model.named_parameters() if ".attn." in name and p.grad is not None}
+    below = [n for n in grads if not n.split(".attn.")[1].startswith(("proj.", "proj_norm."))]
+    assert below and all(torch.count_nonzero(grads[n]) == 0 for n in below)
+    assert all(torch.count_nonzero(grads[n]) > 0 for n in grads if ".attn.proj.weight" in n)
+    assert torch.ones(()) * (1 - 1e-4 * 1e-4) == 1.0
