@@ -204,14 +204,14 @@ profiles:
     bootstrap_reps: 50000
 
   paper-mini:   # the paper profile in miniature (tests/test_paper_mini.py): its rules, methods and reference sizes, tiny everything else
-    # Every MuJoCo task of table 1 on locally generated data, and one Adroit task per level (human,
-    # cloned, expert) on locally made stand-ins in the published D4RL/<env>/<level>-v2 Minari
-    # format (sdmb/data/standins.py; labelled as such in dataset.json and the tables). Its scores
-    # measure nothing: 2 training steps, evaluation episodes capped at 30 steps. It checks that the paper
-    # profile's path runs end to end without a network, in minutes on 2 cores.
-    tasks: [halfcheetah-medium, halfcheetah-medium-replay, halfcheetah-medium-expert,
-            hopper-medium, hopper-medium-replay, hopper-medium-expert,
-            walker2d-medium, walker2d-medium-replay, walker2d-medium-expert,
+    # One MuJoCo task per domain and per level (each domain's behaviour learner, the medium, replay and
+    # medium + expert paths) on locally generated data, and one Adroit task per level (human, cloned,
+    # expert) on locally made stand-ins in the published D4RL/<env>/<level>-v2 Minari format
+    # (sdmb/data/standins.py; labelled as such in dataset.json and the tables). Its scores measure
+    # nothing: 2 training steps, evaluation episodes capped at 30 steps. It checks that the paper
+    # profile's path runs end to end without a network, in minutes on 2 cores; all nine MuJoCo rows
+    # with real numbers are the `mujoco` profile's.
+    tasks: [halfcheetah-medium-expert, hopper-medium-replay, walker2d-medium,
             pen-human, door-cloned, hammer-expert]
     seeds: [0]
     methods: [bc, dt, pssa, sdmb, sdmb-noentropy]

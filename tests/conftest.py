@@ -21,6 +21,18 @@ def pytest_cmdline_main(config):
         config.option.dist = "no"
 
 
+# The longest files, slowest first (CI's durations: paper-mini ~500 s after its cut, Slurm ~780 s). With
+# `--no-loadscope-reorder` (pyproject.toml) xdist hands files out in this order, so each worker starts on one
+# and the short files fill in around them; by default it would start with the files holding the most tests
+# and leave these single long files for last, one worker idle while the other finishes them.
+SLOWEST_FIRST = ("test_slurm.py", "test_paper_mini.py", "test_resume.py", "test_pipeline.py", "test_kill.py")
+
+
+def pytest_collection_modifyitems(items):
+    rank = {name: i for i, name in enumerate(SLOWEST_FIRST)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))  # stable: the rest keep their order
+
+
 @pytest.fixture(autouse=True, scope="session")
 def _one_torch_thread():
     threads = torch.get_num_threads()

@@ -1,6 +1,6 @@
 """The paper profile in miniature (params.yaml `paper-mini`), end to end through Snakemake.
 
-Its rules, task list (every MuJoCo task of table 1, one Adroit task per level), reference model
+Its rules, task list (one MuJoCo task per domain and per level, one Adroit task per level), reference model
 sizes and method settings, with tiny behaviour policies, datasets, step counts and capped
 evaluation episodes, run without a network into out/paper-mini/ of a scratch copy: Walker2d and
 HalfCheetah data generation, the Adroit path (Minari loading of `D4RL/<env>/<level>-v2`, the
@@ -31,7 +31,7 @@ WORKFLOW = ("Snakefile", "params.yaml", "paper/reported.csv")
 PACKAGES = ("sdmb", "baselines")
 COMMAND = ["snakemake", "--cores", "2", "--config", "profile=paper-mini"]
 TREE = Path("out/paper-mini")
-MUJOCO = [f"{d}-{q}" for d in ("halfcheetah", "hopper", "walker2d") for q in ("medium", "medium-replay", "medium-expert")]
+MUJOCO = ["halfcheetah-medium-expert", "hopper-medium-replay", "walker2d-medium"]  # one per domain and per level
 ADROIT = ["pen-human", "door-cloned", "hammer-expert"]
 METHODS = ["bc", "dt", "pssa", "sdmb", "sdmb-noentropy"]
 CAP = 30  # params.yaml paper-mini evaluation.max_episode_steps
@@ -81,9 +81,11 @@ def mini(tmp_path_factory):
 
 
 @pytest.mark.slow
-def test_tables_1_and_2_are_filled_for_every_task_and_method(mini):
+def test_tables_1_and_2_are_filled_for_every_task_and_method_of_the_profile(mini):
     workdir, _ = mini
     cells = pd.read_csv(workdir / TREE / "results/tables.csv")
+    scored = cells[(cells["table"].astype(str) == "1") & cells["mean"].notna()]
+    assert set(scored["task"]) == {*MUJOCO, "mean"}  # the other six rows say "not in profile"; the mujoco profile fills them
     for table, tasks in (("1", MUJOCO), ("2", ADROIT)):
         rows = cells[(cells["table"].astype(str) == table) & (cells["statistic"] == "mean over seeds")]
         for task in tasks:
