@@ -167,11 +167,12 @@ def run(argv: list[str] | None = None) -> int:
 
         print(timings_markdown(paths))
     elif args.command == "resume":
-        from sdmb.pipeline.resume import Snakemake, resume
+        from sdmb.pipeline.calls import Pipeline
+        from sdmb.pipeline.resume import resume
 
         if args.batch < 1 or args.cores < 1 or (args.within is not None and args.within <= 0):
             raise UserError("sdmb resume: --cores and --batch must be at least 1 and --within a positive number of hours.")
-        resume(Snakemake(args.params, profile.name, args.root, args.cores), pipeline.plan(profile, paths), paths,
+        resume(Pipeline(args.params, profile.name, args.root, args.cores), pipeline.plan(profile, paths), paths,
                args.batch, args.within)
     elif args.command == "reproduce":
         from sdmb.pipeline.reproduce import reproduce

@@ -77,7 +77,8 @@ class _Pipeline:
     def __init__(self, clock: _Clock, data_s: float, batch_s: float):
         self.clock, self.data_s, self.batch_s, self.calls, self.partial_tables = clock, data_s, batch_s, [], 0
 
-    def __call__(self, targets):
+    def __call__(self, targets=(), *, on_failure):
+        targets = list(targets)
         self.calls.append([Path(t).parent.parent.name if t.name != "dataset.json" else "data" for t in targets][:1])
         self.clock.now += self.data_s if targets and targets[0].name == "dataset.json" else self.batch_s
 

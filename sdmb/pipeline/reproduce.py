@@ -19,8 +19,6 @@ from __future__ import annotations
 
 import csv
 import math
-import subprocess
-import sys
 from pathlib import Path
 
 from scipy import stats
@@ -28,6 +26,7 @@ from scipy import stats
 from sdmb.core.errors import UserError
 from sdmb.core.io import read_json, sha256_of, write_json, write_text
 from sdmb.core.layout import Paths
+from sdmb.pipeline.calls import Pipeline
 from sdmb.pipeline.stages import resolve
 from sdmb.running.checkpoints import weights_digest
 
@@ -42,7 +41,8 @@ def reproduce(params_file: str, params: dict, profile: str, reference: Paths, in
     _check_distinct(reference, rerun)
     _check_reference(reference, profile)  # up front: the rerun takes minutes to hours
     if not compare_only:
-        run_reproduction(params_file, profile, rerun.root, cores)
+        Pipeline(params_file, profile, rerun.root, cores)(on_failure=f"the reproduction of profile '{profile}' failed: see "
+                                                                    "the Snakemake log above; rerun the same command to resume.")
     return write_comparison(reference, rerun)
 
 
@@ -58,14 +58,6 @@ def _check_reference(reference: Paths, profile: str) -> None:
         build = "snakemake --cores 2 results/tables.md" if reference.committed else f"snakemake --cores 2 --config profile={profile}"
         raise UserError(f"no tables of profile '{profile}' to compare a rerun with at {reference.tables_csv}: build them "
                         f"first (`{build}`), or `dvc pull` them, then `sdmb --profile {profile} reproduce`.")
-
-
-def run_reproduction(params_file: str, profile: str, root: Path, cores: int) -> None:
-    """The profile's whole DAG, from nothing, into `root` (Snakemake resumes whatever is already there)."""
-    command = ["snakemake", "--cores", str(cores), "--configfile", params_file, "--config", f"profile={profile}", f"root={root}"]
-    print("sdmb: " + " ".join(command), file=sys.stderr)
-    if subprocess.run(command).returncode:
-        raise UserError(f"the reproduction of profile '{profile}' failed: see the Snakemake log above; rerun the same command to resume.")
 
 
 def _float(text: str | None) -> float | None:

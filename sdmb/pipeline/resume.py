@@ -21,7 +21,6 @@ Each call is the Snakefile's own, so this adds no way of making an output: only 
 
 from __future__ import annotations
 
-import subprocess
 import sys
 import time
 from pathlib import Path
@@ -29,7 +28,12 @@ from pathlib import Path
 from sdmb.core.errors import UserError
 from sdmb.core.layout import Paths
 from sdmb.core.plan import Plan, PlannedRun
+from sdmb.pipeline.calls import Pipeline
 from sdmb.data.tasks import get_task
+
+
+FAILED = ("a Snakemake call of `sdmb resume` failed: see its log above; after `snakemake --unlock` the same "
+          "`sdmb resume` goes on from the last recorded batch.")
 
 
 def run_outputs(plan: Plan, paths: Paths, run: PlannedRun) -> list[Path]:
@@ -55,32 +59,7 @@ def batches(runs: list[PlannedRun], size: int) -> list[list[PlannedRun]]:
     return [runs[start:start + size] for start in range(0, len(runs), size)]
 
 
-class Snakemake:
-    """The Snakefile, called for some targets of one profile's tree."""
-
-    def __init__(self, params_file: str, profile: str, root: str | None, cores: int):
-        self.command = ["snakemake", "--cores", str(cores)]
-        self.config = ["--configfile", params_file, "--config", f"profile={profile}",
-                       *([f"root={root}"] if root is not None else [])]
-        self.sdmb = [sys.executable, "-m", "sdmb.cli", "--params", params_file, "--profile", profile,
-                     *(["--root", root] if root is not None else [])]
-
-    def tables_so_far(self) -> None:
-        """The tables of the runs recorded so far (the others listed as missing), for a commit between sessions;
-        made outside Snakemake, so never recorded: the last batch's call makes the profile's own."""
-        if subprocess.run([*self.sdmb, "tables"]).returncode:
-            raise UserError("the tables of the runs made so far failed: see the message above; the runs stay recorded.")
-
-    def __call__(self, targets: list[Path]) -> None:
-        """Runs the targets (none: the profile's own target, its tables and appendix)."""
-        command = [*self.command, *map(str, targets), *self.config]  # --config takes every word after it
-        print("sdmb: " + " ".join(command), file=sys.stderr)
-        if subprocess.run(command).returncode:
-            raise UserError("a Snakemake call of `sdmb resume` failed: see its log above; after `snakemake --unlock` "
-                            "the same `sdmb resume` goes on from the last recorded batch.")
-
-
-def resume(snakemake: Snakemake, plan: Plan, paths: Paths, batch_size: int, within_hours: float | None,
+def resume(pipeline: Pipeline, plan: Plan, paths: Paths, batch_size: int, within_hours: float | None,
            clock=time.monotonic) -> dict:
     """The data of the missing runs, then the runs in batches, then the tables; stops before a batch that would overrun."""
     deadline = None if within_hours is None else clock() + within_hours * 3600
@@ -89,7 +68,7 @@ def resume(snakemake: Snakemake, plan: Plan, paths: Paths, batch_size: int, with
     if missing:
         print(f"sdmb: {len(plan.runs) - len(missing)} of {len(plan.runs)} runs recorded; first the data of the "
               f"other {len(missing)}", file=sys.stderr)
-        snakemake(datasets_for(missing, paths))
+        pipeline(datasets_for(missing, paths), on_failure=FAILED)
     todo = batches(missing, batch_size)
     for number, batch in enumerate(todo, 1):
         if deadline is not None and clock() + slowest > deadline:
@@ -97,14 +76,14 @@ def resume(snakemake: Snakemake, plan: Plan, paths: Paths, batch_size: int, with
         names = ", ".join(f"{run.task}/{run.method}/seed{run.seed}" for run in batch)
         print(f"sdmb: batch {number} of {len(todo)}: {names}", file=sys.stderr)
         started = clock()
-        snakemake([path for run in batch for path in run_outputs(plan, paths, run)])
+        pipeline([path for run in batch for path in run_outputs(plan, paths, run)], on_failure=FAILED)
         slowest = max(slowest, clock() - started)
         done += len(batch)
     left = len(missing) - done
     if left == 0:
-        snakemake([])
+        pipeline(on_failure=FAILED)
     elif done:
-        snakemake.tables_so_far()
+        pipeline.tables_so_far()
     print(f"sdmb: {done} runs made and recorded now, {left} left" + ("; the tables and appendix are up to date" if not left
           else f": commit {paths.results} and run `sdmb --profile {plan.profile} resume` again to go on"), file=sys.stderr)
     return {"made": done, "left": left}
