@@ -214,7 +214,7 @@ profiles:
     tasks: [halfcheetah-medium-expert, hopper-medium-replay, walker2d-medium,
             pen-human, door-cloned, hammer-expert]
     seeds: [0]
-    methods: [bc, dt, pssa, sdmb, sdmb-noentropy]
+    methods: [bc, dt, pssa, sdmb]   # the paper's without sdmb-noentropy: sdmb's code with lam = 0 (the smoke profile runs it)
     dataset_sources: [local, standin, generate]   # standin: Adroit only; MuJoCo falls through to generate
     generation:   # tiny PPO behaviour policies and datasets; for Adroit, dataset_steps and seed size the stand-in
       defaults: {algorithm: ppo, total_timesteps: 1024, eval_every: 512, eval_episodes: 1, dataset_steps: 1000,

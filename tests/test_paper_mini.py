@@ -33,7 +33,7 @@ COMMAND = ["snakemake", "--cores", "2", "--config", "profile=paper-mini"]
 TREE = Path("out/paper-mini")
 MUJOCO = ["halfcheetah-medium-expert", "hopper-medium-replay", "walker2d-medium"]  # one per domain and per level
 ADROIT = ["pen-human", "door-cloned", "hammer-expert"]
-METHODS = ["bc", "dt", "pssa", "sdmb", "sdmb-noentropy"]
+METHODS = ["bc", "dt", "pssa", "sdmb"]  # the paper profile's but sdmb-noentropy, sdmb's code with lam = 0
 CAP = 30  # params.yaml paper-mini evaluation.max_episode_steps
 
 

@@ -158,6 +158,9 @@ def _params_with_plugin() -> dict:
     smoke = params["profiles"]["smoke"]
     smoke["methods"] = ["bc", METHOD]
     smoke.setdefault("overrides", {})[METHOD] = {"model": {"hidden_dim": 32}}  # the profile's override reaches it
+    # a tiny behaviour learner and dataset (as tests/test_kill.py's): this test reads the reports, not the scores
+    smoke["generation"] = {"domains": {"pendulum": {"total_timesteps": 2048, "eval_every": 1024, "eval_episodes": 2,
+                                                    "dataset_steps": 1000, "random_episodes": 2}}}
     return params
 
 

@@ -1,9 +1,12 @@
-"""The smoke profile through a real Slurm: snakemake-executor-plugin-slurm against the
+"""The smoke profile's pipeline through a real Slurm: snakemake-executor-plugin-slurm against the
 single-node cluster of tools/slurm-local-up (munge, MariaDB, slurmdbd, slurmctld, slurmd).
 
 Skipped, with the reason, where that cluster cannot be had: not root, no plugin, apt or a
-daemon failing. Checks that every job went through Slurm (sacct lists it COMPLETED under the
-test's account) and that the tables were built; then stops the daemons the script started.
+daemon failing. The smoke profile keeps two of its methods here, BC and PSSA (a spiking one, so that
+every rule runs: behaviour, dataset, train, evaluate, energy, tables, appendix), which halves the jobs
+Slurm schedules (each pays sbatch, a job-step Snakemake and the plugin's status polling); their runs
+must equal the full smoke tree's. Checks that every job went through Slurm (sacct lists it COMPLETED
+under the test's account) and that the tables were built; then stops the daemons the script started.
 """
 
 import os
@@ -14,12 +17,14 @@ import uuid
 from pathlib import Path
 
 import pytest
+import yaml
 
 from smoke_repo import assert_same_runs, workspace
 
 ROOT = Path(__file__).resolve().parents[1]
 PROFILE = "profiles/slurm-local"
 STATE = "/run/sdmb-slurm"
+METHODS = ("bc", "pssa")
 
 pytestmark = pytest.mark.slow
 
@@ -49,6 +54,9 @@ def local_slurm():
 def test_smoke_profile_runs_through_slurm(local_slurm, smoke_made_by_snakemake, tmp_path):
     workdir = workspace(tmp_path)
     shutil.copytree(ROOT / PROFILE, workdir / PROFILE)
+    params = yaml.safe_load((workdir / "params.yaml").read_text())
+    params["profiles"]["smoke"]["methods"] = list(METHODS)
+    (workdir / "params.yaml").write_text(yaml.safe_dump(params, sort_keys=False))
     prefix = f"sdmb{uuid.uuid4().hex[:8]}"  # names this test's jobs in sacct
     started = time.perf_counter()
     result = subprocess.run(
@@ -67,11 +75,11 @@ def test_smoke_profile_runs_through_slurm(local_slurm, smoke_made_by_snakemake, 
     for *_, comment in jobs:  # rule_<rule>[_wildcards_...]
         rule = comment.removeprefix("rule_").split("_wildcards_")[0]
         per_rule[rule] = per_rule.get(rule, 0) + 1
-    assert per_rule == {"behaviour": 1, "dataset": 1, "train": 5, "evaluate": 5, "energy": 4, "tables": 1,
+    assert per_rule == {"behaviour": 1, "dataset": 1, "train": 2, "evaluate": 2, "energy": 1, "tables": 1,
                         "appendix": 1}, per_rule  # availability (and all) run on the submit host
 
     tables = (workdir / "out/smoke/results/tables.md").read_text()
-    for method in ("BC", "DT", "PSSA", "SDMB"):
+    for method in ("BC", "PSSA"):
         assert method in tables
     assert (workdir / "out/smoke/results/runs/pendulum-medium/bc/seed0/metrics.json").exists()
-    assert_same_runs(workdir, smoke_made_by_snakemake)  # each Slurm job ran on the threads it declares
+    assert_same_runs(workdir, smoke_made_by_snakemake, expected=len(METHODS))  # each Slurm job ran on the threads it declares
