@@ -1,6 +1,7 @@
 """D4RL-protocol generation of the smoke domain, for real, with a very small PPO budget."""
 
 import dataclasses
+import json
 import os
 import subprocess
 import sys
@@ -254,3 +255,48 @@ def test_the_learner_gets_a_copy_of_the_hyperparameters(monkeypatch, tmp_path):
     with pytest.raises(Built):
         behaviour._learn(get_task("pendulum-medium"), tmp_path, generation, target=1.0)
     assert generation.hyperparameters == requested
+
+
+# ------------------------------------------------------------------------------ normalised learners
+def test_the_observation_scaler_is_vecnormalizes_transform_and_survives_its_file(tmp_path):
+    from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
+
+    from sdmb.core.integrity import CorruptArtifact
+    from sdmb.data.envs import make_env
+    from sdmb.data.observation_scaling import ObservationScaler
+
+    venv = VecNormalize(DummyVecEnv([lambda: make_env(get_task("pendulum-medium"))]))
+    venv.reset()
+    for _ in range(50):  # running statistics away from (0, 1)
+        venv.step(np.array([venv.action_space.sample()]))
+    scaler = ObservationScaler.of(SimpleNamespace(get_vec_normalize_env=lambda: venv))
+    obs = np.random.default_rng(0).normal(size=(4, 4)) * 3
+    np.testing.assert_array_equal(scaler(obs), venv.normalize_obs(obs))
+    scaler.save(tmp_path / "medium.scaling.json")
+    again = ObservationScaler.load(tmp_path / "medium.scaling.json", 4, "restore it")
+    np.testing.assert_array_equal(again(obs), scaler(obs))
+    assert ObservationScaler.of(SimpleNamespace(get_vec_normalize_env=lambda: None)) is None
+    with pytest.raises(CorruptArtifact, match="11-dimensional observations .it has 4 means"):
+        ObservationScaler.load(tmp_path / "medium.scaling.json", 11, "restore it")
+    (tmp_path / "bad.json").write_text('{"mean": [0, 0, 0, 0]}')
+    with pytest.raises(CorruptArtifact, match="not a policy's observation scaling"):
+        ObservationScaler.load(tmp_path / "bad.json", 4, "restore it")
+
+
+def test_a_normalising_learner_keeps_each_policys_scaling_and_its_rollouts_check_it(tmp_path):
+    from sdmb.core.integrity import CorruptArtifact
+
+    normalised = dataclasses.replace(TINY, normalize=True)
+    assert "normalize" not in TINY.as_dict() and normalised.as_dict()["normalize"] is True  # old records match
+    info = prepare_dataset("pendulum-medium", tmp_path / "data", SOURCES, normalised, tmp_path / "behaviour")
+    home = tmp_path / "behaviour" / "pendulum"
+    training = read_json(home / "training.json")
+    assert {"medium.scaling.json", "expert.scaling.json"} <= set(training["files"]) and info["steps"] == TINY.dataset_steps
+    assert not list(home.glob("candidate*"))
+    scaling = read_json(home / "medium.scaling.json")
+    assert any(abs(m) > 1e-3 for m in scaling["mean"]) and any(abs(v - 1) > 1e-3 for v in scaling["var"])  # learned
+    # A rollout reads the scaling only once it matches its recorded hash.
+    scaling["mean"][0] += 1.0
+    (home / "medium.scaling.json").write_text(json.dumps(scaling))
+    with pytest.raises(CorruptArtifact, match="medium.scaling.json"):
+        prepare_dataset("pendulum-medium", tmp_path / "other", SOURCES, normalised, tmp_path / "behaviour")

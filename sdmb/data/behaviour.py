@@ -37,7 +37,7 @@ from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.monitor import Monitor
 from stable_baselines3.common.utils import set_random_seed
-from stable_baselines3.common.vec_env import DummyVecEnv
+from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
 from tqdm.auto import tqdm
 
 from sdmb.core.errors import UserError
@@ -47,6 +47,7 @@ from sdmb.core.layout import BEHAVIOUR_RECORD
 from sdmb.core.schema import Bool, Count, NonNegative, NonNegativeInt, Number, Text
 from sdmb.data.datasets import minari_root
 from sdmb.data.envs import make_env
+from sdmb.data.observation_scaling import ObservationScaler, scaling_file
 from sdmb.data.policy_zip import load_policy
 from sdmb.data.tasks import D4RL_DATASETS, D4RL_REFERENCE, TASKS, Task
 
@@ -61,7 +62,7 @@ QUALITY_PARTS = {
 }
 
 
-LATER_KNOBS = {"stop_at_medium": False, "calibration_max_episodes": 0}  # GenerationConfig fields newer than the frozen records, with their defaults
+LATER_KNOBS = {"stop_at_medium": False, "calibration_max_episodes": 0, "normalize": False}  # GenerationConfig fields newer than the frozen records, with their defaults
 
 
 @dataclass(frozen=True)
@@ -96,6 +97,10 @@ class GenerationConfig:
     # Stop the learner once medium is settled: for profiles whose tasks need no expert data (medium and
     # medium-replay only). The first steps are the same either way; "expert" is then the best checkpoint so far.
     stop_at_medium: Bool = False
+    # rl-zoo's `normalize: true`, which all its tuned MuJoCo PPO settings use: SB3's VecNormalize scales the
+    # learner's observations and rewards by running statistics. Each checkpoint's observation statistics are saved
+    # beside its policy as plain JSON (sdmb.data.observation_scaling) and applied whenever that policy acts.
+    normalize: Bool = False
 
     def __post_init__(self) -> None:
         if self.algorithm not in ALGORITHMS:
@@ -229,7 +234,9 @@ def train_behaviour(domain: str, behaviour_root: Path, generation: GenerationCon
 def _learn(task: Task, folder: Path, generation: GenerationConfig, target: float) -> _Checkpoints:
     """Run the SB3 learner on a recorded environment; the callback keeps checkpoints and the replay."""
     recorder = _Recorder(make_env(task), seed=generation.seed)
-    learner_env = DummyVecEnv([lambda: Monitor(recorder)])
+    learner_env = DummyVecEnv([lambda: Monitor(recorder)])  # the recorder sees raw observations and rewards
+    if generation.normalize:
+        learner_env = VecNormalize(learner_env, gamma=generation.hyperparameters.get("gamma", 0.99))
     evaluate = _Evaluator(task, generation, generation.eval_episodes, "evaluation")
     calibrate = _Evaluator(task, generation, generation.calibration_episodes, "calibration")
     checkpoints = _Checkpoints(folder, recorder, evaluate, calibrate, target, generation, task.domain)
@@ -344,7 +351,8 @@ class _Evaluator:
 
     def __call__(self, model: BaseAlgorithm, start: int = 0) -> list[float]:
         """The returns of `episodes` episodes from the `start`-th seed on (a later round measures new episodes)."""
-        act = lambda obs: model.predict(obs, deterministic=self.deterministic)[0]  # noqa: E731
+        scale = ObservationScaler.of(model) or (lambda obs: obs)
+        act = lambda obs: model.predict(scale(obs), deterministic=self.deterministic)[0]  # noqa: E731
         return _episode_returns(self.env, act, self.episodes, self.seed + start)
 
 
@@ -392,7 +400,7 @@ class _Checkpoints(BaseCallback):
         self.bar.set_postfix(ret=f"{mean:.0f}", best=f"{max(mean, self.best['return']):.0f}")
         if mean > self.best["return"]:
             self.best = {"step": self.num_timesteps, "return": mean}
-            self.model.save(self.folder / "expert.zip")
+            self._save("expert")
         if self.medium is None and mean >= self.target * (1 - self.generation.calibration_window):
             measured = self.calibrated()
             point |= {"calibration_return": float(np.mean(measured)), "calibration_std": float(np.std(measured))}
@@ -419,12 +427,13 @@ class _Checkpoints(BaseCallback):
             return
         gap = abs(measured["return"] - self.target)
         if gap <= self.generation.calibration_tolerance * abs(self.target):
-            self.model.save(self.folder / "medium.zip")
-            (self.folder / "candidate.zip").unlink(missing_ok=True)
+            self._save("medium")
+            for name in _policy_files("candidate"):
+                (self.folder / name).unlink(missing_ok=True)
             self._settle({**measured, "reached": True})
         elif self.candidate is None or gap < abs(self.candidate["return"] - self.target):
             self.candidate = measured
-            self.model.save(self.folder / "candidate.zip")
+            self._save("candidate")
 
     def finish(self) -> None:
         """Evaluate the final policy too; if no measured checkpoint came within tolerance, the closest one is medium."""
@@ -437,11 +446,22 @@ class _Checkpoints(BaseCallback):
     def settle_on_closest(self) -> None:
         """Medium = the measured checkpoint closest to the target (else the best one); the replay is the whole history."""
         if self.candidate is not None:
-            (self.folder / "candidate.zip").replace(self.folder / "medium.zip")
+            for source, target in zip(_policy_files("candidate"), _policy_files("medium")):
+                if (self.folder / source).exists():
+                    (self.folder / source).replace(self.folder / target)
             self._settle({**self.candidate, "reached": False})
         else:
-            shutil.copyfile(self.folder / "expert.zip", self.folder / "medium.zip")
+            for source, target in zip(_policy_files("expert"), _policy_files("medium")):
+                if (self.folder / source).exists():
+                    shutil.copyfile(self.folder / source, self.folder / target)
             self._settle({**self.best, "reached": False})
+
+    def _save(self, part: str) -> None:
+        """The policy as it is now, with the observation scaling it acts under where it learns normalised."""
+        self.model.save(self.folder / f"{part}.zip")
+        scaler = ObservationScaler.of(self.model)
+        if scaler is not None:
+            scaler.save(self.folder / scaling_file(part))
 
     def _settle(self, medium: dict[str, Any]) -> None:
         self.medium = medium
@@ -464,10 +484,11 @@ def _rollout(home: Path, part: str, training: dict[str, Any], folder: Path, gene
         model = load_policy(verified_policy(home, part, training), ALGORITHMS[generation.algorithm], task,
                             generation.hyperparameters, _restore(home, training["domain"]))
         recorder = _Recorder(make_env(task), seed=seed)
+        scale = _scaler(home, part, training, recorder.observation_space) if generation.normalize else (lambda obs: obs)
         try:
             obs, _ = recorder.reset()
             for _ in tqdm(range(generation.dataset_steps), desc=dataset_id, unit="step", mininterval=2.0):
-                obs, _, terminated, truncated, _ = recorder.step(model.predict(obs, deterministic=False)[0])
+                obs, _, terminated, truncated, _ = recorder.step(model.predict(scale(obs), deterministic=False)[0])
                 if terminated or truncated:
                     obs, _ = recorder.reset()
             algorithm = generation.algorithm.upper()
@@ -480,6 +501,17 @@ def _rollout(home: Path, part: str, training: dict[str, Any], folder: Path, gene
 def verified_policy(home: Path, part: str, training: dict[str, Any]) -> Path:
     """`home/<part>.zip`, once it matches its recorded hash (sdmb.data.policy_zip then loads it without unpickling)."""
     return verified_file(home, f"{part}.zip", training)
+
+
+def _scaler(home: Path, part: str, training: dict[str, Any], space: gym.Space) -> ObservationScaler:
+    """The observation scaling saved with the `part` policy, once it matches its recorded hash."""
+    path = verified_file(home, scaling_file(part), training)
+    return ObservationScaler.load(path, int(np.prod(space.shape)), _restore(home, training["domain"]))
+
+
+def _policy_files(part: str) -> tuple[str, str]:
+    """A checkpoint's files: the policy zip and, where it learned normalised, its observation scaling."""
+    return f"{part}.zip", scaling_file(part)
 
 
 def verified_replay(home: Path, dataset_id: str, training: dict[str, Any]) -> Path:
