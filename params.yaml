@@ -123,8 +123,22 @@ profiles:
            dataset_steps: 1000000, random_episodes: 20,
            hyperparameters: {target_kl: 0.015, policy_kwargs: {log_std_init: -1.0}},
            stop_at_medium: false}   # on to the expert: the best of the 1M steps (medium is the same checkpoint as quick's)
-        walker2d: {<<: *mujoco_ppo}
-        halfcheetah: {<<: *mujoco_ppo}
+        # walker2d and halfcheetah: rl-zoo's tuned PPO for Walker2d-v3 and HalfCheetah-v3, which both learn normalised
+        # (rl-baselines3-zoo hyperparams/ppo.yml @ 00128b5; its benchmark.md @ 0088472: 3479 and 5819 after 1M steps,
+        # deterministic, past D4RL's medium 2852 and 4770). HalfCheetah's ReLU is left out: an activation is a class,
+        # which SB3 can store only as a pickle, and policy zips carrying pickles are refused (sdmb/data/policy_zip.py).
+        walker2d:
+          <<: *mujoco_ppo
+          normalize: true
+          hyperparameters: {batch_size: 32, n_steps: 512, gamma: 0.99, learning_rate: 5.05041e-05, ent_coef: 0.000585045,
+                            clip_range: 0.1, n_epochs: 20, gae_lambda: 0.95, max_grad_norm: 1.0, vf_coef: 0.871923}
+        halfcheetah:
+          <<: *mujoco_ppo
+          normalize: true
+          hyperparameters: {batch_size: 64, n_steps: 512, gamma: 0.98, learning_rate: 2.0633e-05, ent_coef: 0.000401762,
+                            clip_range: 0.1, n_epochs: 20, gae_lambda: 0.92, max_grad_norm: 0.8, vf_coef: 0.58096,
+                            policy_kwargs: {log_std_init: -2.0, ortho_init: false,
+                                            net_arch: {pi: [256, 256], vf: [256, 256]}}}
     overrides:   # quick's CPU sizes; the spiking methods in float32, which reproduces on every x86 CPU (bf16 does not)
       dt: {model: {embed_dim: 64, n_layer: 2, context_length: 10}}
       pssa: {model: {<<: *quick_spiking}, train: &fp32 {bf16: false}}
