@@ -223,3 +223,14 @@ def test_a_report_without_a_plan_reads_a_variants_energy_as_its_base_methods():
     plan = Plan.discover(Paths(Path("nowhere")))
     assert expects_energy(plan, PlannedRun("hopper-medium", "sdmb@beta=0", 0))
     assert not expects_energy(plan, PlannedRun("hopper-medium", "bc", 0))
+
+
+def test_a_setting_without_its_default_run_is_described_without_a_comparison():
+    """The `readings` profile holds variants alone (sdmb@train_neurons=false, ...): its base runs are the mujoco tree's."""
+    from sdmb.reports.findings import Point, _setting_sentence
+
+    score = [Point("false", 68.7, 40.6, 96.8)]
+    energy = [Point("false", 0.999, 0.944, 1.054)]
+    sentence = _setting_sentence("train_neurons", score, energy, numeric=False)
+    assert sentence.startswith("- **train_neurons**: score (last) from 68.7 at false to 68.7 at false")
+    assert "no run of the default to compare with" in sentence

@@ -64,18 +64,21 @@ def _direction(points: list[Point], numeric: bool, noun: str, axis: str = "it", 
 
 
 def _setting_sentence(setting: str, score: list[Point], energy: list[Point], numeric: bool) -> str:
-    default = next(p for p in score if p.label.endswith("(default)"))
-    default_energy = next(p for p in energy if p.label.endswith("(default)"))
     best, worst = max(score, key=lambda p: p.mean), min(score, key=lambda p: p.mean)
     low, high = min(energy, key=lambda p: p.mean), max(energy, key=lambda p: p.mean)
-    moved = [p.label for p in score if p is not default and apart(p, default)]
-    moved_energy = [p.label for p in energy if p is not default_energy and apart(p, default_energy)]
     parts = [f"**{setting}**: score (last) from {worst.mean:.1f} at {worst.label} to {best.mean:.1f} at {best.label}, "
              f"energy from {low.mean:.3f} µJ at {low.label} to {high.mean:.3f} µJ at {high.label}"]
-    parts.append(f"the score differs from the default at {', '.join(moved)}" if moved
-                 else "no value's score interval is apart from the default's")
-    parts.append(f"the energy differs from the default at {', '.join(moved_energy)}" if moved_energy
-                 else "no value's energy interval is apart from the default's")
+    default = next((p for p in score if p.label.endswith("(default)")), None)
+    if default is None:  # a profile of variants alone (`readings`): the base method's runs are another tree's
+        parts.append("this profile has no run of the default to compare with")
+    else:
+        default_energy = next(p for p in energy if p.label.endswith("(default)"))
+        moved = [p.label for p in score if p is not default and apart(p, default)]
+        moved_energy = [p.label for p in energy if p is not default_energy and apart(p, default_energy)]
+        parts.append(f"the score differs from the default at {', '.join(moved)}" if moved
+                     else "no value's score interval is apart from the default's")
+        parts.append(f"the energy differs from the default at {', '.join(moved_energy)}" if moved_energy
+                     else "no value's energy interval is apart from the default's")
     trends = [t for t in (_direction(score, numeric, "the score"), _direction(energy, numeric, "the energy")) if t]
     return "- " + "; ".join(parts + trends) + "."
 
