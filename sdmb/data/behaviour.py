@@ -446,15 +446,18 @@ class _Checkpoints(BaseCallback):
     def settle_on_closest(self) -> None:
         """Medium = the measured checkpoint closest to the target (else the best one); the replay is the whole history."""
         if self.candidate is not None:
-            for source, target in zip(_policy_files("candidate"), _policy_files("medium")):
-                if (self.folder / source).exists():
-                    (self.folder / source).replace(self.folder / target)
+            for source, target in self._files_of("candidate", "medium"):
+                source.replace(target)
             self._settle({**self.candidate, "reached": False})
         else:
-            for source, target in zip(_policy_files("expert"), _policy_files("medium")):
-                if (self.folder / source).exists():
-                    shutil.copyfile(self.folder / source, self.folder / target)
+            for source, target in self._files_of("expert", "medium"):
+                shutil.copyfile(source, target)
             self._settle({**self.best, "reached": False})
+
+    def _files_of(self, source: str, target: str) -> list[tuple[Path, Path]]:
+        """(source file, target file) for each file the `source` checkpoint has (_policy_files)."""
+        pairs = zip(_policy_files(source), _policy_files(target))
+        return [(self.folder / s, self.folder / t) for s, t in pairs if (self.folder / s).exists()]
 
     def _save(self, part: str) -> None:
         """The policy as it is now, with the observation scaling it acts under where it learns normalised."""
@@ -484,8 +487,8 @@ def _rollout(home: Path, part: str, training: dict[str, Any], folder: Path, gene
         model = load_policy(verified_policy(home, part, training), ALGORITHMS[generation.algorithm], task,
                             generation.hyperparameters, _restore(home, training["domain"]))
         recorder = _Recorder(make_env(task), seed=seed)
-        scale = _scaler(home, part, training, recorder.observation_space) if generation.normalize else (lambda obs: obs)
         try:
+            scale = _scaler(home, part, training, recorder.observation_space) if generation.normalize else (lambda obs: obs)
             obs, _ = recorder.reset()
             for _ in tqdm(range(generation.dataset_steps), desc=dataset_id, unit="step", mininterval=2.0):
                 obs, _, terminated, truncated, _ = recorder.step(model.predict(scale(obs), deterministic=False)[0])

@@ -18,7 +18,6 @@ class Pipeline:
 
     def __init__(self, params_file: str, profile: str, root: str | Path | None, cores: int):
         root = None if root is None else str(root)
-        self.profile = profile
         self.command = ["snakemake", "--cores", str(cores)]
         self.config = ["--configfile", params_file, "--config", f"profile={profile}",
                        *([f"root={root}"] if root is not None else [])]

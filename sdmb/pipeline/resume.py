@@ -28,8 +28,8 @@ from pathlib import Path
 from sdmb.core.errors import UserError
 from sdmb.core.layout import Paths
 from sdmb.core.plan import Plan, PlannedRun
-from sdmb.pipeline.calls import Pipeline
 from sdmb.data.tasks import get_task
+from sdmb.pipeline.calls import Pipeline
 
 
 FAILED = ("a Snakemake call of `sdmb resume` failed: see its log above; after `snakemake --unlock` the same "
