@@ -155,11 +155,13 @@ def run(argv: list[str] | None = None) -> int:
         pipeline.stage_record(params, profile, paths)
     elif args.command == "publish-study":
         from sdmb.core.layout import Paths
+        from sdmb.pipeline.config import profile_bases
         from sdmb.reports.published import publish_study
 
         frozen = Paths.for_profile(params, params["paths"]["frozen_profile"])
         merged = {name: pipeline.resolve(params, name, None)[1] for name in args.merge}
-        written = publish_study(paths, profile.name, frozen, merged)
+        base = next(iter(profile_bases(params["profiles"], profile.name)), None)
+        written = publish_study(paths, profile.name, frozen, merged, base)
         print(f"wrote {len(written)} files to {frozen.study_dir(profile.name)}; rebuild the frozen tables "
               "to link them: snakemake --cores 1 --forcerun tables results/tables.md")
     elif args.command == "timings":

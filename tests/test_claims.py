@@ -55,3 +55,16 @@ def test_the_first_source_that_measures_a_reading_is_the_one_shown():
     found = ledger([own, study], DEFAULTS)
     assert {(m.source, m.reading.split(",")[0]) for m in found["mujoco-vs-pssa"]} == {
         ("own", "R_t = return-to-go"), ("study", "R_t = per-step reward r_t")}
+
+
+def test_a_study_is_read_with_the_settings_its_own_runs_had_not_the_trees():
+    """A study made on quick's data, where `sdmb` was R_t = return-to-go, keeps that reading after the frozen
+    profile's `sdmb` became the per-step reward one (its source.json records its runs' models)."""
+    tree = {"sdmb": {"reward_target": "reward", "train_neurons": True}}
+    study = Source("noise study", "n.md", _frame({"sdmb": [80, 81, 82], "pssa": [50, 51, 52]}),
+                   models={"sdmb": {"reward_target": "return_to_go"}})
+    found = ledger([study], tree)
+    assert {m.reading for m in found["mujoco-vs-pssa"]} == {"R_t = return-to-go, fixed neuron parameters"}
+    unrecorded = Source("old study", "o.md", study.frame)
+    assert {m.reading for m in ledger([unrecorded], tree)["mujoco-vs-pssa"]} == {
+        "R_t = per-step reward r_t, trained neuron parameters"}

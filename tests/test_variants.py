@@ -1,5 +1,6 @@
 """Method variants (sdmb/models/variants.py): parsing, settings, sweeps, stamps, DVC stage names, the Snakemake plan."""
 
+import json
 import re
 import subprocess
 from pathlib import Path
@@ -208,6 +209,12 @@ def test_a_published_study_is_copied_whole_and_linked_from_the_frozen_tables(tmp
         "sensitivity.md", "sensitivity.csv", "source.json", "figures/sensitivity-scatter.png"}
     assert not (dest / "figures/other-figure.png").exists()
     assert committed_studies(frozen) == ["studies/sensitivity/sensitivity"]
+    run = study.runs / "hopper-medium/sdmb@beta=0/seed0/metrics.json"  # each method's model as its runs recorded it
+    run.parent.mkdir(parents=True)
+    run.write_text(json.dumps({"config": {"model": {"beta": 0.0, "reward_target": "return_to_go"}}}))
+    publish_study(study, "sensitivity", frozen, base="quick")
+    source = json.loads((dest / "source.json").read_text())
+    assert source["base"] == "quick" and source["models"] == {"sdmb@beta=0": {"beta": 0.0, "reward_target": "return_to_go"}}
     (dest / "stale.txt").write_text("from an earlier copy")
     publish_study(study, "sensitivity", frozen)
     assert not (dest / "stale.txt").exists()  # replaced whole

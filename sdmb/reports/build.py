@@ -25,6 +25,7 @@ from sdmb.core.plan import Plan
 from sdmb.models.variants import parse as parse_variant
 from sdmb.reports.appendix import compile_pdf, render_appendix
 from sdmb.reports.claims import Source, write_claims
+from sdmb.reports.published import study_source
 from sdmb.reports.collect import runs_frame
 from sdmb.reports.figures import figure_plan, write_figures
 from sdmb.reports.manifest import update_manifest
@@ -56,27 +57,32 @@ def _write_csv(frame, path: Path) -> None:
 STUDY_TITLES = {"sensitivity": "SDMB's coefficients, one at a time", "robustness": "Robustness to noise"}
 
 
-def _study_title(name: str) -> str:
-    """'studies/noise/robustness' -> 'Robustness to noise (profile `noise`)'; a report of this tree has no profile."""
+def _study_title(name: str, base: str | None = None) -> str:
+    """'studies/noise/robustness' -> 'Robustness to noise (profile `noise`, on profile `quick`'s data and settings)';
+    a report of this tree has no profile."""
     *folders, report = name.split("/")
     title = STUDY_TITLES.get(report, report)
-    return f"{title} (profile `{folders[-1]}`)" if folders else title
+    made_on = f", on profile `{base}`'s data and settings" if base else ""
+    return f"{title} (profile `{folders[-1]}`{made_on})" if folders else title
 
 
-def _study_links(studies: Sequence[str]) -> str:
+def _study_links(studies: Sequence[str], paths: Paths) -> str:
     if not studies:
         return ""
-    return "\n## Studies\n\n" + "".join(f"- [{_study_title(name)}]({name}.md) (per-seed rows: [{name}.csv]({name}.csv))\n"
-                                         for name in studies)
+    return "\n## Studies\n\n" + "".join(
+        f"- [{_study_title(name, study_source(paths, name).get('base'))}]({name}.md) (per-seed rows: [{name}.csv]({name}.csv))\n"
+        for name in studies)
 
 
 def claim_sources(report, paths: Paths, studies: Sequence[str]) -> list[Source]:
-    """The runs the claims are measured on: this tree's, then every study's beside its tables."""
+    """The runs the claims are measured on: this tree's, then every study's beside its tables, each study read
+    with the model settings its own runs had (its source.json)."""
     sources = [Source(f"{report.profile_name} profile", "tables.md", study_frame(report.records))]
     for name in studies:
         csv = paths.results / f"{name}.csv"
         if csv.exists():
-            sources.append(Source(f"{Path(name).parent.name or Path(name).name} study", f"{name}.md", pd.read_csv(csv)))
+            sources.append(Source(f"{Path(name).parent.name or Path(name).name} study", f"{name}.md", pd.read_csv(csv),
+                                  study_source(paths, name).get("models")))
     return sources
 
 
@@ -97,7 +103,7 @@ def build_tables(paths: Paths, plan: Plan, settings: ReportSettings, studies: Se
                            [f.path(paths.figures, fmt) for f in figures for fmt in ("png", "pdf")], report)
     _write_csv(runs_frame(report.records), paths.runs_csv)
     _write_csv(tables_frame(report.tables, report.energy, report.aggregates), paths.tables_csv)
-    write_text(paths.tables_md, render_markdown(report, figures, paths.figures.name) + _study_links(studies))
+    write_text(paths.tables_md, render_markdown(report, figures, paths.figures.name) + _study_links(studies, paths))
     summary = write_summary(report, paths.summary)
     metrics = write_method_metrics(summary, paths, plan.methods)
     views = write_plot_views(report, paths.views)

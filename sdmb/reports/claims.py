@@ -43,6 +43,7 @@ class Source:
     name: str
     link: str  # from results/claims.md
     frame: pd.DataFrame
+    models: dict[str, dict] | None = None  # base method -> the model settings its runs had; None: the tree's own
 
 
 @dataclass(frozen=True)
@@ -93,6 +94,8 @@ CLAIMS = (
 
 # ------------------------------------------------------------------------------------ readings
 def _model(method: str, defaults: dict[str, dict]) -> dict:
+    if method in defaults:  # recorded as run (a published study's source.json)
+        return defaults[method]
     variant = parse_variant(method)
     return {**defaults.get(variant.base, {}), **dict(variant.changes)}
 
@@ -166,8 +169,10 @@ def measure(claim: Claim, source: Source, sdmb: str, reading: str) -> list[Measu
 
 def ledger(sources: Sequence[Source], defaults: dict[str, dict]) -> dict[str, list[Measurement]]:
     """Claim key -> its measurements, each SDMB reading apart, each on the first source that measures it
-    (the profile's own runs first, then the studies in order)."""
-    by_source = [(source, _readings(source.frame, defaults))
+    (the profile's own runs first, then the studies in order). A study's reading is read from the model
+    settings its own runs had where it recorded them (a study made on quick's `sdmb` is quick's reading), else
+    from `defaults`, the tree's."""
+    by_source = [(source, _readings(source.frame, source.models or defaults))
                  for source in sources if not source.frame.empty]  # a tree with no finished run yet measures nothing
     found: dict[str, list[Measurement]] = {c.key: [] for c in CLAIMS}
     for claim in CLAIMS:

@@ -14,7 +14,7 @@ import subprocess
 from pathlib import Path
 
 from sdmb.core.errors import UserError
-from sdmb.core.io import atomic_path, write_json
+from sdmb.core.io import atomic_path, read_json, write_json
 from sdmb.core.layout import Paths
 from sdmb.reports.sensitivity import robustness_across
 
@@ -32,12 +32,31 @@ def _commit() -> str | None:
     return done.stdout.strip() if done.returncode == 0 else None
 
 
-def publish_study(study: Paths, profile: str, frozen: Paths, merged: dict[str, Paths] | None = None) -> list[Path]:
+def recorded_models(trees: list[Paths]) -> dict[str, dict]:
+    """Method -> the model settings its runs recorded (metrics.json `config`): which reading of SDMB a study's
+    `sdmb` is, whatever the frozen profile's `sdmb` is today (sdmb/reports/claims.py)."""
+    models = {}
+    for tree in trees:
+        for task, method, seed in tree.finished_runs():
+            models.setdefault(method, (read_json(tree.metrics(task, method, seed)).get("config") or {}).get("model"))
+    return {method: model for method, model in models.items() if model is not None}
+
+
+def study_source(frozen: Paths, name: str) -> dict:
+    """A published study's source.json (`studies/<profile>/<report>` -> its folder's record); {} where it has none."""
+    record = frozen.results / Path(name).parent / "source.json"
+    return read_json(record) if record.exists() else {}
+
+
+def publish_study(study: Paths, profile: str, frozen: Paths, merged: dict[str, Paths] | None = None,
+                  base: str | None = None) -> list[Path]:
     """Copy `study`'s reports into `frozen.results/studies/<profile>/`, replacing an earlier copy whole.
 
     `merged` (profile -> tree) are other profiles' runs read into the same robustness report: the
     evaluation-noise levels are one profile each, the dataset-noise study another, and a reader
     wants them on one page. With them the robustness report is rebuilt over every tree, not copied.
+    `base`: the profile whose data and settings the study shares, named beside its link (the frozen
+    profile can change after a study is made on another's data).
     """
     merged = merged or {}
     if study.root.resolve() == frozen.root.resolve():
@@ -67,5 +86,6 @@ def publish_study(study: Paths, profile: str, frozen: Paths, merged: dict[str, P
             "profile": profile, "tree": study.root.as_posix(), "commit": _commit(),
             "published": dt.datetime.now(dt.timezone.utc).replace(microsecond=0).isoformat(),
             "reports": reports, "merged": {name: tree.root.as_posix() for name, tree in merged.items()},
+            "base": base, "models": recorded_models([study, *merged.values()]),
         })
     return sorted(dest.rglob("*"))
