@@ -1,6 +1,6 @@
 # sdmb-bench pipeline: dataset -> train -> evaluate -> energy -> tables / appendix.
 # Rules are thin: every job is one `sdmb` subcommand; the logic lives in the package.
-#   snakemake --cores 2 results/tables.md            # the frozen default profile (quick), at the repository root
+#   snakemake --cores 2 results/tables.md            # the frozen default profile (mujoco), at the repository root
 #   snakemake --cores 2 --config profile=smoke       # any other profile: its tables + appendix under out/<profile>/
 #   snakemake --cores 2 --config profile=quick root=reproductions/quick   # a profile into a tree of your choice
 #   snakemake --workflow-profile profiles/slurm --config profile=paper      # on a SLURM cluster (docs/CLUSTER.md)

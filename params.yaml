@@ -3,11 +3,11 @@
 # Reference hyperparameters live under `methods`; a profile picks tasks, seeds and methods and
 # overrides what a CPU cannot afford. Every table states the profile that produced it.
 
-profile: quick          # the default; `snakemake --config profile=smoke ...` or `sdmb --profile smoke ...`
+profile: mujoco         # the default; `snakemake --config profile=smoke ...` or `sdmb --profile smoke ...`
 device: auto            # cuda when present, else cpu
 
 paths:            # sdmb/core/layout.py decides the tree; profiles never share one
-  frozen_profile: quick   # its committed outputs live at the repository root: data/, checkpoints/, results/, paper/
+  frozen_profile: mujoco  # its committed outputs live at the repository root: data/, checkpoints/, results/, paper/
   profiles_root: out      # every other profile writes the same tree under out/<profile>/
 
 energy:           # paper eq. 14; docs/ENERGY.md
@@ -107,13 +107,13 @@ profiles:
       sdmb-noentropy: {model: {<<: *quick_spiking}}
     bootstrap_reps: 2000
 
-  mujoco:       # issues 23, 26, 27: table 1 whole at the CPU scale -- the nine MuJoCo tasks, every method and
-    # both readings of SDMB, D4RL-sized data; the successor of quick's frozen tree, built across sessions into
-    # out/mujoco/ (its records committed as they land: docs/MUJOCO.md has the plan, the order and the commands)
+  mujoco:       # default and frozen (issues 23, 26, 27): table 1 at the CPU scale -- every method, both readings of
+    # SDMB, D4RL-sized data, float32. Built across sessions (docs/MUJOCO.md: the plan, the order, the commands); a task
+    # joins `tasks` once its 21 runs are recorded, so that a fresh clone's `snakemake -n` plans nothing. Still to come,
+    # in this order: walker2d-medium, walker2d-medium-replay, halfcheetah-medium, halfcheetah-medium-replay,
+    # hopper-medium-expert, walker2d-medium-expert, halfcheetah-medium-expert (table 1 lists them as not yet run).
     base: quick
-    tasks: [hopper-medium, hopper-medium-replay, walker2d-medium, walker2d-medium-replay,
-            halfcheetah-medium, halfcheetah-medium-replay,
-            hopper-medium-expert, walker2d-medium-expert, halfcheetah-medium-expert]
+    tasks: [hopper-medium, hopper-medium-replay]
     methods: [bc, dt, pssa, sdmb, sdmb-rtg, sdmb-noentropy, sdmb-rtg-noentropy]
     generation:
       domains:   # PPO, as quick (docs/DECISIONS.md: PPO against SAC); D4RL's 1M transitions per medium / expert set
@@ -149,6 +149,13 @@ profiles:
       sdmb-rtg: {model: &rtg_trained {<<: *quick_spiking, train_neurons: true}, train: *fp32}
       sdmb-rtg-noentropy: {model: {<<: *rtg_trained}, train: *fp32}
 
+  mujoco-next:  # the frozen profile's next tasks, built across sessions into out/mujoco-next/ (its records committed as
+    # they land, docs/MUJOCO.md); a task moves to mujoco.tasks once its 21 runs are recorded. Its settings are mujoco's
+    # own (`base: mujoco`), so its stamps, and so its runs' records, are the ones the frozen tree would hold.
+    base: mujoco
+    tasks: [walker2d-medium, walker2d-medium-replay, halfcheetah-medium, halfcheetah-medium-replay,
+            hopper-medium-expert, walker2d-medium-expert, halfcheetah-medium-expert]
+
   # ---- studies (issue 11; docs/STUDIES.md has the commands and the CPU-time estimates) ----------------
   # Scale: the quick profile's CPU sizes (embed 64, 2 blocks, K 10; DT embed 64, 2 layers), 4000 steps,
   # batch 64 -- not the paper's (embed 256, 3 blocks, K 20, 100k steps).
@@ -168,7 +175,7 @@ profiles:
 
   readings:     # issue 23: each reading of R_t with constant neurons (DSFormer's LIF) beside the mujoco profile's
     # trained ones (Algorithm 1): the same data, sizes and seeds, so its runs pair with the mujoco tree's
-    # (docs/SDMB.md). PSSA keeps its constants there, as its reference does. Not yet run: 2 x 2 tasks x 3 seeds.
+    # (docs/SDMB.md). PSSA keeps its constants there, as its reference does. Its 12 runs: results/studies/readings/.
     base: mujoco
     tasks: [hopper-medium, hopper-medium-replay]
     methods: [sdmb@train_neurons=false, sdmb-rtg@train_neurons=false]

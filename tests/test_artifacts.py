@@ -95,7 +95,7 @@ def test_a_corrupted_cache_object_is_not_exported(origin, tmp_path):
 
 
 def test_artifacts_older_than_their_hash_records_are_checked_against_dvc_lock(origin, tmp_path, monkeypatch):
-    """Runs made before history.json / training.json recorded hashes (the frozen quick results) fall back to dvc.lock."""
+    """Runs made before history.json / training.json recorded hashes (quick's committed results) fall back to dvc.lock."""
     import json
 
     from sdmb.data.behaviour import verified_policy

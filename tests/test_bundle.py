@@ -20,6 +20,7 @@ import threading
 from pathlib import Path
 
 import pytest
+import yaml
 
 from sdmb.core.integrity import file_hash
 from sdmb.pipeline.artifacts import cached_outputs, object_path
@@ -27,6 +28,7 @@ from smoke_repo import ENV, ROOT, run, sdmb
 from test_integrity import one_sentence_error
 
 pytestmark = pytest.mark.slow
+FROZEN = yaml.safe_load((ROOT / "params.yaml").read_text())["paths"]["frozen_profile"]
 
 
 def refused(cmd: list[str], cwd: Path, *phrases: str) -> str:
@@ -39,7 +41,7 @@ def refused(cmd: list[str], cwd: Path, *phrases: str) -> str:
 # ------------------------------------------------------------------------- no tree of another profile
 @pytest.fixture(scope="module")
 def frozen_tree(tmp_path_factory) -> Path:
-    """The repository's workflow files and its committed frozen results (profile quick), no data."""
+    """The repository's workflow files and its committed frozen results (profile FROZEN), no data."""
     work = tmp_path_factory.mktemp("frozen")
     for name in ("Snakefile", "params.yaml"):
         shutil.copy(ROOT / name, work / name)
@@ -53,8 +55,8 @@ def _contents(tree: Path) -> dict[str, bytes]:
 
 
 @pytest.mark.parametrize("root, phrase", [
-    (".", "is the tree of the frozen profile 'quick'"),
-    ("results/elsewhere", "lies inside results/ of the frozen profile 'quick'"),
+    (".", f"is the tree of the frozen profile '{FROZEN}'"),
+    ("results/elsewhere", f"lies inside results/ of the frozen profile '{FROZEN}'"),
     ("out/paper", "lies in the tree of profile 'paper'"),
 ])
 def test_another_profile_cannot_write_the_frozen_tree_nor_another_profiles(frozen_tree, root, phrase):
@@ -66,15 +68,15 @@ def test_another_profile_cannot_write_the_frozen_tree_nor_another_profiles(froze
 def test_snakemake_refuses_another_profiles_tree_the_same_way(frozen_tree):
     before = _contents(frozen_tree)
     refused(["snakemake", "-n", "--cores", "1", "--config", "profile=smoke", "root=."], frozen_tree,
-            "is the tree of the frozen profile 'quick'")
+            f"is the tree of the frozen profile '{FROZEN}'")
     assert _contents(frozen_tree) == before
 
 
 def test_a_tree_whose_records_name_another_profile_is_refused(frozen_tree, tmp_path):
     tree = tmp_path / "reproduction"
     (tree / "results").mkdir(parents=True)
-    shutil.copy(frozen_tree / "results/manifest.json", tree / "results/manifest.json")  # "profile": "quick"
-    refused(sdmb("--root", str(tree), "tables"), frozen_tree, "holds the outputs of profile 'quick'")
+    shutil.copy(frozen_tree / "results/manifest.json", tree / "results/manifest.json")  # "profile": FROZEN
+    refused(sdmb("--root", str(tree), "tables"), frozen_tree, f"holds the outputs of profile '{FROZEN}'")
 
 
 # ------------------------------------------------------------------------- a bundle, imported

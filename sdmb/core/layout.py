@@ -1,6 +1,6 @@
 """Where every artifact of a profile lives: the one place that decides the layout.
 
-The frozen profile (params.yaml `paths.frozen_profile`, the default `quick`) owns the
+The frozen profile (params.yaml `paths.frozen_profile`, the default `mujoco`) owns the
 repository root, because its outputs are committed and DVC-tracked:
 
     data/<task>/                                    Minari datasets + dataset.json

@@ -36,7 +36,7 @@ def check_checkpoint(path: Path, payload: dict, method: str, task: str, seed: in
                      remake: str) -> None:
     """Refuse a checkpoint of another method, task, seed or training settings than the job's.
 
-    Checkpoints made before the settings digest was recorded (the frozen quick tree's, whose meta
+    Checkpoints made before the settings digest was recorded (quick's committed tree's, whose meta
     holds task, seed, profile, settings, dataset and device) are accepted when method, task and seed
     match: nothing else in them can be compared with params.yaml as it stands.
     """
