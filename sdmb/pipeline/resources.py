@@ -24,8 +24,8 @@ from sdmb.pipeline.config import generation_settings, run_settings
 
 # Each method's spec holds its seconds per training step (fp32, CPU, one torch thread) at the
 # smoke, quick and reference (paper) sizes, as (work, seconds) (`MethodSpec.step_seconds`).
-# Smoke and reference: `tools/gpu-check --threads 1`; quick: quick's committed runs (out/quick/)' wall time /
-# 4000 steps (results/runs/hopper-medium/*/seed0, which include their 3 evaluation points).
+# Smoke and reference: `tools/gpu-check --threads 1`; quick: quick's committed runs' wall time /
+# 4000 steps (out/quick/results/runs/hopper-medium/*/seed0, which include their 3 evaluation points).
 # Work = parameters (Hopper's dimensions) x batch x context length x time steps.
 WORK_DIMS = Dims(state_dim=11, action_dim=3, max_episode_steps=1000)
 

@@ -66,23 +66,23 @@ def _study_title(name: str, base: str | None = None) -> str:
     return f"{title} (profile `{folders[-1]}`{made_on})" if folders else title
 
 
-def _study_links(studies: Sequence[str], paths: Paths) -> str:
+def _study_links(studies: dict[str, dict]) -> str:
     if not studies:
         return ""
     return "\n## Studies\n\n" + "".join(
-        f"- [{_study_title(name, study_source(paths, name).get('base'))}]({name}.md) (per-seed rows: [{name}.csv]({name}.csv))\n"
-        for name in studies)
+        f"- [{_study_title(name, source.get('base'))}]({name}.md) (per-seed rows: [{name}.csv]({name}.csv))\n"
+        for name, source in studies.items())
 
 
-def claim_sources(report, paths: Paths, studies: Sequence[str]) -> list[Source]:
+def claim_sources(report, paths: Paths, studies: dict[str, dict]) -> list[Source]:
     """The runs the claims are measured on: this tree's, then every study's beside its tables, each study read
     with the model settings its own runs had (its source.json)."""
     sources = [Source(f"{report.profile_name} profile", "tables.md", study_frame(report.records))]
-    for name in studies:
+    for name, source in studies.items():
         csv = paths.results / f"{name}.csv"
         if csv.exists():
             sources.append(Source(f"{Path(name).parent.name or Path(name).name} study", f"{name}.md", pd.read_csv(csv),
-                                  study_source(paths, name).get("models")))
+                                  source.get("models")))
     return sources
 
 
@@ -98,16 +98,17 @@ def build_tables(paths: Paths, plan: Plan, settings: ReportSettings, studies: Se
     studies: the study reports written beside tables.md (sdmb/reports/sensitivity.py), which it links to.
     """
     report = assemble_report(paths, plan, settings)
+    sources = {name: study_source(paths, name) for name in studies}  # each published study's source.json, read once
     figures = write_figures(report, paths.figures)
     written = TablesOutput(paths.tables_md, paths.tables_csv, paths.runs_csv, paths.manifest,
                            [f.path(paths.figures, fmt) for f in figures for fmt in ("png", "pdf")], report)
     _write_csv(runs_frame(report.records), paths.runs_csv)
     _write_csv(tables_frame(report.tables, report.energy, report.aggregates), paths.tables_csv)
-    write_text(paths.tables_md, render_markdown(report, figures, paths.figures.name) + _study_links(studies, paths))
+    write_text(paths.tables_md, render_markdown(report, figures, paths.figures.name) + _study_links(sources))
     summary = write_summary(report, paths.summary)
     metrics = write_method_metrics(summary, paths, plan.methods)
     views = write_plot_views(report, paths.views)
-    claims = write_claims(claim_sources(report, paths, studies), reading_defaults(report), report.profile_name,
+    claims = write_claims(claim_sources(report, paths, sources), reading_defaults(report), report.profile_name,
                           paths.claims_md, paths.claims_csv)
     # The manifest last: it hashes the outputs above as well as the inputs.
     update_manifest(paths, report, outputs=[paths.tables_md, paths.tables_csv, paths.runs_csv, *written.figures,

@@ -43,7 +43,7 @@ class Source:
     name: str
     link: str  # from results/claims.md
     frame: pd.DataFrame
-    models: dict[str, dict] | None = None  # base method -> the model settings its runs had; None: the tree's own
+    models: dict[str, dict] | None = None  # method -> the model settings its runs had; None: the tree's own
 
 
 @dataclass(frozen=True)

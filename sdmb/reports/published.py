@@ -38,7 +38,8 @@ def recorded_models(trees: list[Paths]) -> dict[str, dict]:
     models = {}
     for tree in trees:
         for task, method, seed in tree.finished_runs():
-            models.setdefault(method, (read_json(tree.metrics(task, method, seed)).get("config") or {}).get("model"))
+            if method not in models:  # one run per method says its settings: its seeds share them
+                models[method] = (read_json(tree.metrics(task, method, seed)).get("config") or {}).get("model")
     return {method: model for method, model in models.items() if model is not None}
 
 
