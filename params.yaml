@@ -131,7 +131,9 @@ profiles:
           <<: *mujoco_ppo
           normalize: true
           hyperparameters: {batch_size: 32, n_steps: 512, gamma: 0.99, learning_rate: 5.05041e-05, ent_coef: 0.000585045,
-                            clip_range: 0.1, n_epochs: 20, gae_lambda: 0.95, max_grad_norm: 1.0, vf_coef: 0.871923}
+                            clip_range: 0.1, n_epochs: 20, gae_lambda: 0.95, max_grad_norm: 1.0, vf_coef: 0.871923,
+                            # hopper's exploration std 0.37: with SB3's 1.0 the sampled return was 1885 at 1M (docs/MUJOCO.md)
+                            policy_kwargs: {log_std_init: -1.0}}
         halfcheetah:
           <<: *mujoco_ppo
           normalize: true
