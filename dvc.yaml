@@ -1878,6 +1878,7 @@ stages:
     - paper/reported.csv
     params:
     - profiles.quick.bootstrap_reps
+    - profiles.mujoco-next.tasks
     outs:
     - results/tables.md:
         cache: false
@@ -1931,6 +1932,7 @@ stages:
     - profiles.quick
     - generation.defaults
     - profiles.quick.generation.domains.hopper
+    - profiles.mujoco-next.tasks
     outs:
     - paper/appendix.tex:
         cache: false
@@ -2137,6 +2139,7 @@ stages:
     - methods.sdmb-rtg-noentropy
     - profiles.mujoco.overrides.sdmb-rtg-noentropy
     - profiles.quick.bootstrap_reps
+    - profiles.mujoco-next.tasks
     - profiles.mujoco
     - profiles.quick
     outs:

@@ -183,3 +183,14 @@ def test_resolved_settings_are_unchanged_for_every_profile_and_method():
         for domain in sorted({get_task(t).domain for t in profile.tasks if get_task(t).generatable}):
             found[f"{name} {domain} generation"] = ordered(generation_settings(PARAMS, profile, domain))
     assert found == json.loads((ROOT / "tests" / "data" / "resolved_settings.json").read_text())
+
+
+def test_every_table_1_task_is_frozen_or_being_built_for_the_frozen_profile():
+    """Table 1 whole (issue 27): the frozen profile's tasks and those of the profiles growing it cover the paper's nine."""
+    from sdmb.data.tasks import TASKS
+    from sdmb.pipeline.config import growing_profiles
+
+    frozen = PARAMS["paths"]["frozen_profile"]
+    covered = set(get_profile(PARAMS, frozen).tasks) | {t for ts in growing_profiles(PARAMS, frozen).values() for t in ts}
+    table_1 = {name for name, task in TASKS.items() if task.paper_table == 1}
+    assert len(table_1) == 9 and table_1 <= covered

@@ -2,12 +2,13 @@
 
 import csv
 import shutil
+from dataclasses import replace
 from pathlib import Path
 
 from sdmb.core.layout import Paths
 from sdmb.pipeline.config import get_profile, load_params
-from sdmb.pipeline.stages import plan, stage_appendix
-from sdmb.reports import ReportSettings, build_tables
+from sdmb.pipeline.stages import plan, report_settings, stage_appendix
+from sdmb.reports import build_tables
 from sdmb.reports.published import committed_studies
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -21,8 +22,7 @@ def test_committed_tables_regenerate_from_the_committed_runs(tmp_path):
     scratch.results.mkdir()
     scratch.runs.symlink_to(frozen.runs)
     scratch.studies.symlink_to(frozen.studies)  # the claims read the published studies too
-    settings = ReportSettings(profile.name, profile.raw, ROOT / "paper/reported.csv",
-                              bootstrap_reps=int(profile.raw["bootstrap_reps"]))
+    settings = replace(report_settings(params, profile), reported_csv=ROOT / "paper/reported.csv")
     build_tables(scratch, plan(profile, frozen), settings, committed_studies(frozen))
     assert scratch.tables_md.read_text() == frozen.tables_md.read_text()
     assert scratch.tables_csv.read_text() == frozen.tables_csv.read_text()

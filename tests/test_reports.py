@@ -135,7 +135,8 @@ PARAMS = {
     "methods": {"sdmb": {"beta": 0.01, "alpha": 2, "entropy_lambda": 0.1}, "dt": {"model": {"embed_dim": 64}}},
     "note": "50% of 10 & more_things #1",
 }
-SETTINGS = ReportSettings("synthetic", PARAMS, REPORTED, bootstrap_reps=REPS)
+GROWING = {"walker2d-medium": ("synthetic-next", "out/synthetic-next/results/tables.md")}  # built by another profile
+SETTINGS = ReportSettings("synthetic", PARAMS, REPORTED, bootstrap_reps=REPS, growing=GROWING)
 
 
 def _metrics(task: str, method: str, seed: int, last: float) -> dict:
@@ -303,6 +304,14 @@ def test_dataset_averages_beside_d4rl_and_their_fallbacks(workspace):
     data = csv[(csv.method == "dataset average") & (csv.task == TASK_MR)].iloc[0]
     assert (data["mean"], data["paper_mean"]) == (pytest.approx(15.07), pytest.approx(15.0))
     assert "| hopper-medium-replay | generated |" in _section(md, "Setup")
+
+
+def test_table_1_names_the_profile_building_its_missing_tasks(workspace):
+    notes = _footnotes(workspace["md"], "1a")
+    assert "Paper tasks not in profile 'synthetic': " in notes and "walker2d-medium" in notes
+    assert ("Profile 'synthetic-next' is building walker2d-medium (docs/MUJOCO.md, \"Growing the frozen tree\")" in notes
+            and "the runs so far: out/synthetic-next/results/tables.md." in notes)
+    assert "is building" not in _footnotes(workspace["md"], "2a")  # no profile builds the Adroit tasks
 
 
 def test_episode_counts_are_stated_for_final_and_intermediate_evaluations(workspace):

@@ -126,6 +126,20 @@ def profile_bases(profiles: dict, name: str) -> list[str]:
     return chain
 
 
+def growing_profiles(params: dict, name: str) -> dict[str, list[str]]:
+    """The profiles built on `name` (`base: name`) that hold paper tasks it lacks, each with those tasks:
+    where the frozen profile's missing rows are being made (docs/MUJOCO.md, "Growing the frozen tree")."""
+    own = set(get_profile(params, name).tasks)
+    grown = {}
+    for child, raw in params["profiles"].items():
+        if isinstance(raw, dict) and raw.get("base") == name:
+            missing = [t for t in get_profile(params, child).tasks
+                       if t not in own and TASKS.get(t) is not None and TASKS[t].paper_table]
+            if missing:
+                grown[child] = missing
+    return grown
+
+
 def _swept_methods(params: dict, name: str, raw: dict) -> list[str]:
     """The variants a profile's `sweeps:` section expands into (sdmb/models/variants.py), after its listed methods."""
     probe = Profile(name, tuple(raw["tasks"]), (), tuple(raw["seeds"]), (), raw)

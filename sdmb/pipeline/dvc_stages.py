@@ -13,6 +13,7 @@ again, as any change to params.yaml does.
 
 from __future__ import annotations
 
+import json
 import subprocess
 import sys
 from pathlib import Path
@@ -80,14 +81,17 @@ def render(params: dict, profile: Profile, paths) -> str:
 
 
 def commit_for_dvc(params: dict, profile: Profile, paths, dvc_yaml: Path = Path("dvc.yaml")) -> list[str]:
-    """After a Snakemake run: `dvc commit` every stage whose files are all here, when dvc.yaml holds this
-    profile's stages as `sdmb dvc-yaml` writes them now, so that DVC sees the tree Snakemake made as up to
-    date, as Snakemake sees the one `dvc repro` made (its `record` stage). Returns the stages committed."""
+    """After a Snakemake run: `dvc commit` every changed stage whose files are all here, when dvc.yaml holds
+    this profile's stages as `sdmb dvc-yaml` writes them now, so that DVC sees the tree Snakemake made as up
+    to date, as Snakemake sees the one `dvc repro` made (its `record` stage). Returns the stages committed.
+    Only the stages `dvc status` reports are committed: re-committing all of them re-hashed every source
+    dependency of every stage (~10 min for the mujoco tree's 160 stages, where a status takes seconds)."""
     text = dvc_yaml.read_text() if Path(".dvc").is_dir() and dvc_yaml.is_file() else None
     if text != render(params, profile, paths):
         return []
     stages = yaml.safe_load(text)["stages"]
-    here = [name for name, stage in stages.items()
+    changed = _changed_stages()
+    here = [name for name, stage in stages.items() if changed is None or name in changed
             if all(Path(_path(f)).exists() for kind in ("deps", "outs", "metrics") for f in stage.get(kind, []))]
     if not here:
         return []
@@ -97,6 +101,15 @@ def commit_for_dvc(params: dict, profile: Profile, paths, dvc_yaml: Path = Path(
               "records this run.", file=sys.stderr)
         return []
     return here
+
+
+def _changed_stages() -> set[str] | None:
+    """The stages `dvc status` finds out of date (None when it cannot tell: then every stage is committed)."""
+    done = subprocess.run(["dvc", "status", "--json"], capture_output=True, text=True)
+    try:
+        return set(json.loads(done.stdout or "{}")) if done.returncode == 0 else None
+    except json.JSONDecodeError:
+        return None
 
 
 def _path(entry: str | dict) -> str:

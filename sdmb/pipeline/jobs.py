@@ -24,7 +24,7 @@ from sdmb.core.plan import Plan
 from sdmb.data.tasks import get_task
 from sdmb.models.methods import method_sources
 from sdmb.models.variants import parse as parse_variant
-from sdmb.pipeline.config import Profile, profile_bases
+from sdmb.pipeline.config import Profile, growing_profiles, profile_bases
 
 BOTH = ("snakemake", "dvc")
 NEVER = "(?!)"  # a pattern that matches nothing: a rule without jobs in this profile
@@ -213,14 +213,16 @@ def _jobs(params: dict, profile: Profile, paths: Paths, plan: Plan) -> list[Job]
     runs = [o for rule in ("evaluate", "energy") for j in jobs if j.rule == rule for o in j.outputs]
     jobs.append(Job("availability", (), f"plan --output {paths.availability}", (), (paths.availability,),
                     (paths.availability,), (), ("sdmb/pipeline/stages.py", "sdmb/core/plan.py"), cached=False))
+    # the footnote naming the profiles that build this one's missing paper tasks reads their task lists
+    growing = tuple(f"profiles.{child}.tasks" for child in growing_profiles(params, profile.name))
     jobs.append(Job("tables", (), "tables", (paths.availability, *runs), tuple(paths.tables_outputs()),
-                    tuple(paths.tables_written()), present(params, f"{prof}.bootstrap_reps"),
+                    tuple(paths.tables_written()), present(params, f"{prof}.bootstrap_reps") + growing,
                     ("sdmb/reports", str(REPORTED_CSV)), cached=False))
     generated = sorted({get_task(t).domain for t in profile.tasks if get_task(t).generatable})
     listed = dict.fromkeys(k for d in generated for k in generation_keys(params, profile, d) if not k.startswith(prof))
     jobs.append(Job("appendix", (), "appendix", (paths.tables_md,), (paths.appendix,), (paths.appendix,),
                     # it lists the profile, every method's settings, the generation and the energy settings
-                    device + present(params, "energy", *(f"methods.{m}" for m in dict.fromkeys(map(_base, profile.methods))), prof) + tuple(listed),
+                    device + present(params, "energy", *(f"methods.{m}" for m in dict.fromkeys(map(_base, profile.methods))), prof) + tuple(listed) + growing,
                     ("sdmb/reports",), cached=False))
     jobs.append(_record_job(jobs, paths))
     return jobs

@@ -19,7 +19,8 @@ from sdmb.core.validation import validate
 from sdmb.data.tasks import get_task
 from sdmb.models.methods import Dims, build_config, get_method
 from sdmb.models.variants import parse as parse_variant
-from sdmb.pipeline.config import Profile, generation_settings, get_profile, run_settings, training_settings
+from sdmb.pipeline.config import (Profile, generation_settings, get_profile, growing_profiles, run_settings,
+                                  training_settings)
 from sdmb.pipeline.identity import check_behaviour, check_checkpoint, check_dataset, checkpoint_meta
 from sdmb.pipeline.ownership import check_owner
 from sdmb.pipeline.resources import evaluate_resources, train_resources
@@ -322,10 +323,14 @@ def _base_methods_only(full: Plan) -> Plan:
     return replace(full, runs=keep(full.runs), energy_runs=frozenset(keep(full.energy_runs)))
 
 
-def _report_settings(profile: Profile) -> ReportSettings:
+def report_settings(params: dict, profile: Profile) -> ReportSettings:
+    """How the tables and the appendix of `profile` are made, the same for both."""
     from sdmb.reports import ReportSettings
 
-    return ReportSettings(profile.name, profile.raw, REPORTED_CSV, bootstrap_reps=profile.settings.bootstrap_reps)
+    growing = {task: (child, Paths.for_profile(params, child).tables_md.as_posix())
+               for child, tasks in growing_profiles(params, profile.name).items() for task in tasks}
+    return ReportSettings(profile.name, profile.raw, REPORTED_CSV, bootstrap_reps=profile.settings.bootstrap_reps,
+                          growing=growing)
 
 
 def stage_tables(params: dict, profile: Profile, paths: Paths):
@@ -336,7 +341,7 @@ def stage_tables(params: dict, profile: Profile, paths: Paths):
     full = _report_plan(profile, paths)
     studies = write_studies(paths, full)  # before tables.md links them
     studies += committed_studies(paths)  # study profiles' reports published into this tree (publish-study)
-    return build_tables(paths, _base_methods_only(full), _report_settings(profile), studies)
+    return build_tables(paths, _base_methods_only(full), report_settings(params, profile), studies)
 
 
 def _recorded_settings(paths: Paths, profile: Profile, method: str) -> dict | None:
@@ -362,7 +367,7 @@ def stage_appendix(params: dict, profile: Profile, paths: Paths):
                        for d in sorted({get_task(t).domain for t in profile.tasks if get_task(t).generatable})},
         "energy": params.get("energy", {}),
     }
-    return build_appendix(paths, _base_methods_only(_report_plan(profile, paths)), _report_settings(profile), used)
+    return build_appendix(paths, _base_methods_only(_report_plan(profile, paths)), report_settings(params, profile), used)
 
 
 def stage_record(params: dict, profile: Profile, paths: Paths) -> dict:

@@ -101,6 +101,8 @@ class ReportSettings:
     reported_csv: str | os.PathLike = "paper/reported.csv"
     bootstrap_reps: int = DEFAULT_REPS
     bootstrap_seed: int = DEFAULT_SEED
+    # paper tasks the profile lacks that another profile builds for it: task -> (that profile, its tables)
+    growing: Mapping[str, tuple[str, str]] = field(default_factory=dict)
 
 
 def assemble_report(paths: Paths, plan: Plan, settings: ReportSettings) -> Report:
@@ -120,7 +122,7 @@ def assemble_report(paths: Paths, plan: Plan, settings: ReportSettings) -> Repor
         datasets=datasets,
         warnings=warnings,
         scores=scores,
-        tables=score_tables(records, plan, reported, settings.profile_name, datasets),
+        tables=score_tables(records, plan, reported, settings.profile_name, datasets, settings.growing),
         energy=energy_tables(records, plan, reported),
         aggregates=aggregates,
         settings=run_settings(records),

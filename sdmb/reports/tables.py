@@ -6,6 +6,7 @@ same rows, so tables.md, tables.csv and the LaTeX appendix cannot disagree.
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -162,10 +163,11 @@ class EnergyTable:
 
 # ------------------------------------------------------------------------------ score tables
 def score_tables(records: list[RunRecord], plan: Plan, reported: Reported, profile: str,
-                 datasets: dict | None = None) -> list[ScoreTable]:
+                 datasets: dict | None = None, growing: Mapping[str, tuple[str, str]] | None = None) -> list[ScoreTable]:
     """Tables 1, 2 and 3 and the tasks the paper does not have.
 
     datasets: task -> report.DatasetInfo, for the dataset averages.
+    growing: task -> (the profile building it for this one, that profile's tables), named in the footnote.
     """
     by_run = _group(records)
     planned_tasks = plan.tasks
@@ -187,7 +189,7 @@ def score_tables(records: list[RunRecord], plan: Plan, reported: Reported, profi
         footnotes = []
         skipped = [t for t in paper_tasks if t not in planned_tasks]
         if skipped:
-            footnotes.append(f"Paper tasks not in profile '{profile}': {', '.join(skipped)}.")
+            footnotes.append(_skipped_note(profile, skipped, growing or {}))
         footnotes += _data_caveats(records, tasks) + (reading_notes(records, shown) if tasks else [])
         paper_only = {t: {m: reported.get(number, t, m) for m in PAPER_ONLY_METHODS} for t in tasks}
         tables.append(ScoreTable(str(number), title, caption, rows, footnotes, paper_only))
@@ -260,6 +262,20 @@ def ablation_methods(planned: list[str]) -> list[str]:
     where the plan runs no ablation)."""
     pairs = [(m, ablation) for m in readings(planned) if (ablation := ablation_of(m)) in planned]
     return [m for pair in pairs for m in pair] + ["pssa"] if pairs else list(ABLATION_METHODS)
+
+
+def _skipped_note(profile: str, skipped: list[str], growing: Mapping[str, tuple[str, str]]) -> str:
+    """The paper's tasks a table lacks, and which profile is building each (its tables so far)."""
+    builders = {}
+    for task in skipped:
+        if task in growing:
+            builders.setdefault(growing[task], []).append(task)
+    note = f"Paper tasks not in profile '{profile}': {', '.join(skipped)}."
+    for (builder, tables), tasks in builders.items():
+        which = "them" if len(tasks) == len(skipped) else ", ".join(tasks)
+        note += (f" Profile '{builder}' is building {which} (docs/MUJOCO.md, \"Growing the frozen tree\"): each task "
+                 f"joins this table once all its runs are recorded; the runs so far: {tables}.")
+    return note
 
 
 def _ablation_table(by_run, plan: Plan, reported: Reported, profile: str) -> ScoreTable:
