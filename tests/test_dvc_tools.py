@@ -20,7 +20,7 @@ from smoke_repo import ROOT, copied, run_in
 from sdmb.core.layout import Paths
 from sdmb.pipeline.config import load_params
 from sdmb.pipeline.dvc_plots import PLOTS
-from sdmb.pipeline.stages import _base_methods_only, _report_plan, _report_settings, resolve
+from sdmb.pipeline.stages import _base_methods_only, _report_plan, report_settings, resolve
 from sdmb.reports.plot_views import write_plot_views
 from sdmb.reports.report import assemble_report
 from sdmb.reports.summary import build_summary, method_metrics
@@ -38,7 +38,7 @@ def _resolve(root: Path, profile_name: str | None):
 
 def _report(root: Path, profile_name: str | None):
     params, profile, paths = _resolve(root, profile_name)
-    tree, settings = Paths(root / paths.root), _report_settings(profile)
+    tree, settings = Paths(root / paths.root), report_settings(params, profile)
     plan = _base_methods_only(_report_plan(profile, tree))
     report = assemble_report(tree, plan, replace(settings, reported_csv=root / settings.reported_csv))
     return report, profile, paths
