@@ -241,3 +241,12 @@ def test_a_setting_without_its_default_run_is_described_without_a_comparison():
     sentence = _setting_sentence("train_neurons", score, energy, numeric=False)
     assert sentence.startswith("- **train_neurons**: score (last) from 68.7 at false to 68.7 at false")
     assert "no run of the default to compare with" in sentence
+
+
+def test_a_published_study_is_linked_by_the_settings_its_variants_change_and_the_profile_it_was_made_on():
+    from sdmb.reports.build import _study_title
+
+    source = {"base": "mujoco", "models": {"pssa": {}, "sdmb@train_neurons=false": {}, "sdmb-rtg@train_neurons=false": {}}}
+    assert _study_title("studies/readings/sensitivity", source) == (
+        "SDMB's settings, one at a time: train_neurons (profile `readings`, on profile `mujoco`'s data and settings)")
+    assert _study_title("sensitivity") == "SDMB's settings, one at a time"  # a report of this tree itself

@@ -54,15 +54,18 @@ def _write_csv(frame, path: Path) -> None:
         frame.to_csv(tmp, index=False, float_format="%.6g")
 
 
-STUDY_TITLES = {"sensitivity": "SDMB's coefficients, one at a time", "robustness": "Robustness to noise"}
+STUDY_TITLES = {"sensitivity": "SDMB's settings, one at a time", "robustness": "Robustness to noise"}
 
 
-def _study_title(name: str, base: str | None = None) -> str:
+def _study_title(name: str, source: Mapping[str, Any] | None = None) -> str:
     """'studies/noise/robustness' -> 'Robustness to noise (profile `noise`, on profile `quick`'s data and settings)';
-    a report of this tree has no profile."""
+    a one-at-a-time study names the settings its variants change (its source.json's models); a report of this
+    tree has no profile."""
     *folders, report = name.split("/")
-    title = STUDY_TITLES.get(report, report)
-    made_on = f", on profile `{base}`'s data and settings" if base else ""
+    source = source or {}
+    varied = dict.fromkeys(key for method in source.get("models", {}) for key, _ in parse_variant(method).changes)
+    title = STUDY_TITLES.get(report, report) + (f": {', '.join(varied)}" if varied else "")
+    made_on = f", on profile `{source['base']}`'s data and settings" if source.get("base") else ""
     return f"{title} (profile `{folders[-1]}`{made_on})" if folders else title
 
 
@@ -70,7 +73,7 @@ def _study_links(studies: dict[str, dict]) -> str:
     if not studies:
         return ""
     return "\n## Studies\n\n" + "".join(
-        f"- [{_study_title(name, source.get('base'))}]({name}.md) (per-seed rows: [{name}.csv]({name}.csv))\n"
+        f"- [{_study_title(name, source)}]({name}.md) (per-seed rows: [{name}.csv]({name}.csv))\n"
         for name, source in studies.items())
 
 
