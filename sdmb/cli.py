@@ -76,6 +76,8 @@ def _parser() -> argparse.ArgumentParser:
                            "batches that each leave a record, then the tables (for profiles built across machines)")
     resume.add_argument("--cores", type=int, default=2)
     resume.add_argument("--batch", type=int, default=4, help="runs per Snakemake call, each recorded when it ends (default 4)")
+    resume.add_argument("--tasks", nargs="+", default=(), metavar="TASK",
+                        help="only these tasks' runs and data now, the others left for a later resume")
     resume.add_argument("--within", type=float, default=None, metavar="HOURS",
                         help="start no batch that would not end within this many hours, by the slowest batch so far")
     reproduce = add("reproduce", "rerun the profile from nothing into its own tree and compare it with the frozen results")
@@ -175,7 +177,7 @@ def run(argv: list[str] | None = None) -> int:
         if args.batch < 1 or args.cores < 1 or (args.within is not None and args.within <= 0):
             raise UserError("sdmb resume: --cores and --batch must be at least 1 and --within a positive number of hours.")
         resume(Pipeline(args.params, profile.name, args.root, args.cores), pipeline.plan(profile, paths), paths,
-               args.batch, args.within)
+               args.batch, args.within, tasks=args.tasks)
     elif args.command == "reproduce":
         from sdmb.pipeline.reproduce import reproduce
 

@@ -8,6 +8,8 @@ import shutil
 import subprocess
 from pathlib import Path
 
+import pytest
+
 from smoke_repo import ROOT, copied, run_in
 
 from sdmb.running.checkpoints import weights_digest
@@ -113,3 +115,19 @@ def test_without_a_limit_every_batch_runs_then_the_profile_s_own_target(tmp_path
     pipeline = _Pipeline(_Clock(), data_s=1, batch_s=1)
     assert resume(pipeline, plan, paths, batch_size=2, within_hours=None) == {"made": 3, "left": 0}
     assert pipeline.calls == [["data"], ["bc"], ["pssa"], []] and pipeline.partial_tables == 0
+
+
+def test_tasks_makes_only_their_runs_and_leaves_the_profile_s_target_for_when_all_are_in(tmp_path):
+    from sdmb.core.errors import UserError
+    from sdmb.core.layout import Paths
+    from sdmb.core.plan import Plan, PlannedRun
+    from sdmb.pipeline.resume import resume
+
+    runs = [PlannedRun(task, method, 0) for task in ("pendulum-medium", "pendulum-medium-replay") for method in ("bc", "dt")]
+    plan, paths = Plan(runs, frozenset(runs), profile="smoke"), Paths(tmp_path)
+    pipeline = _Pipeline(_Clock(), data_s=1, batch_s=1)
+    made = resume(pipeline, plan, paths, batch_size=1, within_hours=None, tasks=["pendulum-medium-replay"])
+    assert made == {"made": 2, "left": 2}  # the other task's two runs are still to come
+    assert pipeline.calls == [["data"], ["bc"], ["dt"]] and pipeline.partial_tables == 1  # not the profile's own target
+    with pytest.raises(UserError, match="hopper-medium is not a task of profile 'smoke'; name one of pendulum-medium, "):
+        resume(pipeline, plan, paths, batch_size=1, within_hours=None, tasks=["hopper-medium"])

@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import sys
 import time
+from collections.abc import Sequence
 from pathlib import Path
 
 from sdmb.core.errors import UserError
@@ -60,10 +61,17 @@ def batches(runs: list[PlannedRun], size: int) -> list[list[PlannedRun]]:
 
 
 def resume(pipeline: Pipeline, plan: Plan, paths: Paths, batch_size: int, within_hours: float | None,
-           clock=time.monotonic) -> dict:
-    """The data of the missing runs, then the runs in batches, then the tables; stops before a batch that would overrun."""
+           clock=time.monotonic, tasks: Sequence[str] = ()) -> dict:
+    """The data of the missing runs, then the runs in batches, then the tables; stops before a batch that would overrun.
+
+    tasks: only these tasks' runs now (a profile's cheaper rows first: docs/MUJOCO.md), the others left for later."""
+    unknown = [t for t in tasks if t not in plan.tasks]
+    if unknown:
+        raise UserError(f"sdmb resume --tasks: {unknown[0]} is not a task of profile '{plan.profile}'; "
+                        f"name one of {', '.join(plan.tasks)}.")
     deadline = None if within_hours is None else clock() + within_hours * 3600
-    missing = missing_runs(plan, paths)
+    every = missing_runs(plan, paths)
+    missing = [run for run in every if not tasks or run.task in tasks]
     done, slowest = 0, 0.0
     if missing:
         print(f"sdmb: {len(plan.runs) - len(missing)} of {len(plan.runs)} runs recorded; first the data of the "
@@ -79,7 +87,7 @@ def resume(pipeline: Pipeline, plan: Plan, paths: Paths, batch_size: int, within
         pipeline([path for run in batch for path in run_outputs(plan, paths, run)], on_failure=FAILED)
         slowest = max(slowest, clock() - started)
         done += len(batch)
-    left = len(missing) - done
+    left = len(every) - done
     if left == 0:
         pipeline(on_failure=FAILED)
     elif done:
