@@ -89,3 +89,12 @@ def test_gpu_check_agreement_path_runs_against_the_cpu():
                             capture_output=True, text=True, cwd=ROOT)
     assert result.returncode == 0, result.stdout[-2000:] + result.stderr[-2000:]
     assert "relative gap 0.00e+00 (ok" in result.stdout
+
+
+def test_a_behaviour_learner_asks_for_the_time_its_slowest_measured_domain_took(params):
+    """walker2d's PPO took 3627 s of one core for its 1M steps (docs/MUJOCO.md): a cluster job asking for
+    less would be killed at its limit."""
+    profile = get_profile(params, "mujoco-next")
+    planned = plan(profile, Paths(ROOT / "out" / "mujoco-next"))
+    jobs = resources.ProfileResources(params, profile, planned.generated_tasks)
+    assert jobs.behaviour("walker2d").runtime_min >= 3627 / 60

@@ -176,8 +176,10 @@ def dataset_resources(task_name: str, generation: dict | None) -> JobResources:
     return JobResources(threads=1, mem_mb=_memory(task_name, generation), runtime_min=_runtime_min(seconds))
 
 
-# Behaviour-policy environment steps per second with updates, one thread (DESIGN.md costs).
-BEHAVIOUR_STEPS_PER_S = {"sac": 55.0, "ppo": 1000.0}
+# Behaviour-policy environment steps per second with updates and calibration, one thread (DESIGN.md costs).
+# PPO measured on an AVX2 EPYC core: hopper ~500/s (SB3's 10 epochs of batch 64), walker2d ~275/s (rl-zoo's 20
+# epochs of batch 32: 3627 s of CPU for 1M); the slower one, so that a cluster job is not killed at its limit.
+BEHAVIOUR_STEPS_PER_S = {"sac": 55.0, "ppo": 250.0}
 
 
 def behaviour_resources(generation: dict) -> JobResources:
