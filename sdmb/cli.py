@@ -80,6 +80,10 @@ def _parser() -> argparse.ArgumentParser:
                         help="only these tasks' runs and data now, the others left for a later resume")
     resume.add_argument("--within", type=float, default=None, metavar="HOURS",
                         help="start no batch that would not end within this many hours, by the slowest batch so far")
+    adopt = add("adopt", "move tasks whose runs are all recorded in a profile built on this one (mujoco-next) into this "
+                         "profile's tree, with their records, once params.yaml lists them here (docs/MUJOCO.md)")
+    adopt.add_argument("--from", dest="source", required=True, metavar="PROFILE", help="the profile whose tree holds the runs")
+    adopt.add_argument("tasks", nargs="+", metavar="TASK")
     reproduce = add("reproduce", "rerun the profile from nothing into its own tree and compare it with the frozen results")
     reproduce.add_argument("--into", default=None, help="the rerun's tree (default: reproductions/<profile>)")
     reproduce.add_argument("--cores", type=int, default=2)
@@ -178,6 +182,15 @@ def run(argv: list[str] | None = None) -> int:
             raise UserError("sdmb resume: --cores and --batch must be at least 1 and --within a positive number of hours.")
         resume(Pipeline(args.params, profile.name, args.root, args.cores), pipeline.plan(profile, paths), paths,
                args.batch, args.within, tasks=args.tasks)
+    elif args.command == "adopt":
+        from sdmb.pipeline.adopt import adopt
+
+        source, source_paths = pipeline.resolve(params, args.source, None)
+        if params["profiles"][source.name].get("base") != profile.name:
+            raise UserError(f"sdmb adopt: profile '{args.source}' is not built on '{profile.name}' (its `base`): only a "
+                            "profile with the same settings can hand its runs over.")
+        moved = adopt(params, profile, paths, source.name, source_paths, args.tasks)
+        print(f"moved {len(moved)} folders into {paths.root}; now `sdmb dvc-yaml` and `snakemake --cores 2 results/tables.md`")
     elif args.command == "reproduce":
         from sdmb.pipeline.reproduce import reproduce
 

@@ -92,12 +92,20 @@ class _Hashes:
         return digest
 
 
-def _read_record(paths: Paths) -> dict:
+def read_record(paths: Paths) -> dict:
+    """The tree's record: output -> its hash, size and its inputs' hashes (empty where there is none)."""
     path = paths.record
     try:
         return read_json(path)["outputs"]
     except (FileNotFoundError, KeyError, ValueError, TypeError):
         return {}
+
+
+def write_record(paths: Paths, profile_name: str, outputs: dict[str, dict]) -> None:
+    write_json(paths.record, {
+        "about": "sdmb/pipeline/freshness.py: outputs and the input hashes they were made from; `settle` dates them from it",
+        "profile": profile_name, "outputs": outputs,
+    })
 
 
 def record(graph: Graph, vouched: bool = False) -> dict:
@@ -107,7 +115,7 @@ def record(graph: Graph, vouched: bool = False) -> dict:
     did. `vouched`: the last stage of `dvc repro`, which DVC runs only once every stage before it is up
     to date by its own record (dvc.lock), so every output whose inputs are all here is; the times of
     files DVC checked out or pulled say nothing."""
-    paths, steps, previous = graph.paths, dag(graph), _read_record(graph.paths)
+    paths, steps, previous = graph.paths, dag(graph), read_record(graph.paths)
     depth, hashes = _depths(steps), _Hashes(previous)
     kept: dict[str, dict] = {}
     for job in steps:
@@ -123,10 +131,7 @@ def record(graph: Graph, vouched: bool = False) -> dict:
                                      "inputs": {str(i): hashes(i, BASE + depth.get(i, 0)) for i in present}}
             elif (old := previous.get(str(output))) and old["sha256"] == digest:
                 kept[str(output)] = old  # made elsewhere (its inputs not here): keep what it was made from
-    write_json(paths.record, {
-        "about": "sdmb/pipeline/freshness.py: outputs and the input hashes they were made from; `settle` dates them from it",
-        "profile": graph.profile.name, "outputs": kept,
-    })
+    write_record(paths, graph.profile.name, kept)
     return kept
 
 
@@ -144,7 +149,7 @@ def settle(graph: Graph) -> dict:
     """
     paths = graph.paths
     changed = set(write_stamps(graph))
-    steps, rec = dag(graph), _read_record(paths)
+    steps, rec = dag(graph), read_record(paths)
     depth, hashes = _depths(steps), _Hashes(rec)
     stamps = {graph.stamp_path(name) for name in graph.stamps()}
     untrusted: set[Path] = set()  # lost or out-of-date outputs: nothing made from them is up to date
@@ -209,7 +214,7 @@ def restamp(graph: Graph) -> dict:
     ones, and records each checked output with its job's new inputs. Run once per tree, before the
     next Snakemake parse rewrites the stamps (`tools/restamp`).
     """
-    paths, rec = graph.paths, _read_record(graph.paths)
+    paths, rec = graph.paths, read_record(graph.paths)
     hashes = _Hashes({})
     kept = {out: entry for out, entry in rec.items()
             if hashes(Path(out)) in (None, entry["sha256"])
@@ -238,7 +243,7 @@ def rerecord(graph: Graph, rules: set[str]) -> list[str]:
     """Record anew the outputs of the jobs of `rules` that were just rerun by hand (`sdmb tables`, `sdmb appendix`)
     in a tree that lacks some of its other outputs (the frozen tree without its datasets and checkpoints, whose
     records Snakemake's own `record` would drop); every other entry is kept as it is. Returns what it recorded."""
-    rec, hashes, done = _read_record(graph.paths), _Hashes({}), []
+    rec, hashes, done = read_record(graph.paths), _Hashes({}), []
     for job in graph.jobs:
         if job.rule not in rules or "snakemake" not in job.engines:
             continue
