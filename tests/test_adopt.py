@@ -62,7 +62,7 @@ def test_adopt_refuses_a_task_with_runs_missing_or_made_with_other_settings(smok
     metrics.unlink()
     refused = subprocess.run(command, cwd=workdir, capture_output=True, text=True)
     assert refused.returncode == 2 and refused.stderr.strip() == (
-        f"sdmb: error: sdmb adopt: {TASK} has 4 of its 5 runs recorded in out/smoke-next: finish them there first "
+        f"sdmb: error: sdmb adopt: {TASK} has 4 of its 5 runs recorded, with their checkpoints, in out/smoke-next: finish them there first "
         f"(`sdmb --profile smoke-next resume --tasks {TASK}`, with the task still in profiles.smoke-next.tasks).")
     metrics.write_bytes(kept)
     params = workdir / "params.yaml"  # smoke's learning rate changed since smoke-next's runs were made

@@ -110,7 +110,8 @@ def _check_complete(planned, tasks: Sequence[str], source: str, source_paths: Pa
         done = [r for r in runs if all(str(p) in theirs and p.exists() for p in (
             *run_outputs(planned, source_paths, r), source_paths.model(r.task, r.method, r.seed)))]
         if len(done) < len(runs):
-            raise UserError(f"sdmb adopt: {task} has {len(done)} of its {len(runs)} runs recorded in {source_paths.root}: "
+            raise UserError(f"sdmb adopt: {task} has {len(done)} of its {len(runs)} runs recorded, with their checkpoints, in "
+                            f"{source_paths.root}: "
                             f"finish them there first (`sdmb --profile {source} resume --tasks {task}`, with the task "
                             f"still in profiles.{source}.tasks).")
 
