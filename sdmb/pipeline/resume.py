@@ -74,8 +74,9 @@ def resume(pipeline: Pipeline, plan: Plan, paths: Paths, batch_size: int, within
     missing = [run for run in every if not tasks or run.task in tasks]
     done, slowest = 0, 0.0
     if missing:
-        print(f"sdmb: {len(plan.runs) - len(missing)} of {len(plan.runs)} runs recorded; first the data of the "
-              f"other {len(missing)}", file=sys.stderr)
+        now = f"{len(missing)} of the other {len(every)}" if len(missing) < len(every) else f"the other {len(missing)}"
+        print(f"sdmb: {len(plan.runs) - len(every)} of {len(plan.runs)} runs recorded; first the data of {now}",
+              file=sys.stderr)
         pipeline(datasets_for(missing, paths), on_failure=FAILED)
     todo = batches(missing, batch_size)
     for number, batch in enumerate(todo, 1):
