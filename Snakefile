@@ -123,7 +123,7 @@ rule behaviour:
     log:
         PATHS.logs / "behaviour-{domain}.log",
     benchmark:
-        PATHS.logs / "behaviour-{domain}.benchmark.tsv"
+        PATHS.benchmark("behaviour-{domain}")
     threads: 1
     resources:
         mem_mb=lambda w: RES.behaviour(w.domain).mem_mb,
@@ -159,7 +159,7 @@ rule dataset:
     log:
         PATHS.logs / "dataset-{task}.log",
     benchmark:
-        PATHS.logs / "dataset-{task}.benchmark.tsv"
+        PATHS.benchmark("dataset-{task}")
     threads: 1
     resources:
         mem_mb=lambda w: RES.dataset(w.task).mem_mb,

@@ -43,7 +43,7 @@ LAYOUT_NAMES = {"runs", "data", "behaviour", "checkpoints", "results", "paper", 
                 "tables.md", "tables.csv", "runs.csv", "manifest.json", "summary.json", "availability.json", "appendix.tex"}
 # The modules that read or write a profile's tree through sdmb.core.layout.Paths, as docs/ARCHITECTURE.md's "Layout" says.
 LAYOUT_READERS = ("sdmb/reports/*.py", "sdmb/pipeline/stages.py", "sdmb/pipeline/reproduce.py", "sdmb/pipeline/timings.py", "sdmb/pipeline/jobs.py",
-                  "sdmb/pipeline/freshness.py", "sdmb/pipeline/dvc_stages.py")
+                  "sdmb/pipeline/freshness.py", "sdmb/pipeline/dvc_stages.py", "sdmb/pipeline/adopt.py")
 
 
 def _spelled_paths(path: Path) -> list[str]:

@@ -70,6 +70,10 @@ class Paths:
     def logs(self) -> Path:
         return self.results / "logs"
 
+    def benchmark(self, job: str) -> Path:
+        """A tree-wide job's Snakemake benchmark file (`behaviour-{domain}`, `dataset-{task}`); a run's are in its run_dir."""
+        return self.logs / f"{job}.benchmark.tsv"
+
     @property
     def stamps(self) -> Path:
         """Settings stamps: rewritten only when a job's settings change, so their mtime drives reruns."""

@@ -83,11 +83,11 @@ def _folders(planned, tasks: Sequence[str], frozen: Paths, source: Paths) -> tup
     task's dataset, checkpoints, runs and benchmark files)."""
     domains = dict.fromkeys(get_task(t).domain for t in tasks if get_task(t).domain in planned.behaviour_domains)
     copies = [(source.behaviour_dir(d), frozen.behaviour_dir(d)) for d in domains]
-    copies += [(source.logs / f"behaviour-{d}.benchmark.tsv", frozen.logs / f"behaviour-{d}.benchmark.tsv") for d in domains]
+    copies += [(source.benchmark(f"behaviour-{d}"), frozen.benchmark(f"behaviour-{d}")) for d in domains]
     moves = []
     for task in tasks:
         moves += [(source.dataset_dir(task), frozen.dataset_dir(task)),
-                  (source.logs / f"dataset-{task}.benchmark.tsv", frozen.logs / f"dataset-{task}.benchmark.tsv"),
+                  (source.benchmark(f"dataset-{task}"), frozen.benchmark(f"dataset-{task}")),
                   (source.checkpoints / task, frozen.checkpoints / task), (source.runs / task, frozen.runs / task)]
     return copies, moves
 
