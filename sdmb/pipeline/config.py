@@ -128,12 +128,17 @@ def profile_bases(profiles: dict, name: str) -> list[str]:
 
 def growing_profiles(params: dict, name: str) -> dict[str, list[str]]:
     """The profiles built on `name` (`base: name`) that hold paper tasks it lacks, each with those tasks:
-    where the frozen profile's missing rows are being made (docs/MUJOCO.md, "Growing the frozen tree")."""
-    own = set(get_profile(params, name).tasks)
+    where the frozen profile's missing rows are being made (docs/MUJOCO.md, "Growing the frozen tree").
+
+    It reads the task lists merged through `base` only: its callers hold a `Profile` of the same
+    params.yaml, so the whole file was validated already (each Snakefile parse asks this).
+    """
+    profiles = params["profiles"]
+    own = set(resolve_profile(profiles, name)["tasks"])
     grown = {}
-    for child, raw in params["profiles"].items():
+    for child, raw in profiles.items():
         if isinstance(raw, dict) and raw.get("base") == name:
-            missing = [t for t in get_profile(params, child).tasks
+            missing = [t for t in resolve_profile(profiles, child)["tasks"]
                        if t not in own and TASKS.get(t) is not None and TASKS[t].paper_table]
             if missing:
                 grown[child] = missing
