@@ -84,6 +84,9 @@ def _parser() -> argparse.ArgumentParser:
                          "profile's tree, with their records, once params.yaml lists them here (docs/MUJOCO.md)")
     adopt.add_argument("--from", dest="source", required=True, metavar="PROFILE", help="the profile whose tree holds the runs")
     adopt.add_argument("tasks", nargs="+", metavar="TASK")
+    borrow = add("borrow", "copy behaviour policies from the profile this one is built on (its `base`, e.g. mujoco for "
+                           "mujoco-next) into this profile's tree, with their records, instead of training them again")
+    borrow.add_argument("domains", nargs="+", metavar="DOMAIN")
     reproduce = add("reproduce", "rerun the profile from nothing into its own tree and compare it with the frozen results")
     reproduce.add_argument("--into", default=None, help="the rerun's tree (default: reproductions/<profile>)")
     reproduce.add_argument("--cores", type=int, default=2)
@@ -191,6 +194,16 @@ def run(argv: list[str] | None = None) -> int:
                             "profile with the same settings can hand its runs over.")
         moved = adopt(params, profile, paths, source.name, source_paths, args.tasks)
         print(f"moved {len(moved)} folders into {paths.root}; now `sdmb dvc-yaml` and `snakemake --cores 2 results/tables.md`")
+    elif args.command == "borrow":
+        from sdmb.pipeline.adopt import borrow
+
+        base = params["profiles"][profile.name].get("base")
+        if base is None:
+            raise UserError(f"sdmb borrow: profile '{profile.name}' has no `base` to borrow from: run it under a profile "
+                            "built on another one (mujoco-next).")
+        frozen, frozen_paths = pipeline.resolve(params, base, None)
+        copied = borrow(params, profile, paths, frozen.name, frozen_paths, args.domains)
+        print(f"copied {len(copied)} into {paths.root} from profile '{frozen.name}'")
     elif args.command == "reproduce":
         from sdmb.pipeline.reproduce import reproduce
 

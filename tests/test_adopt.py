@@ -1,4 +1,5 @@
-"""`sdmb adopt`: a task whose runs a profile built on another one made moves into that one's tree, up to date.
+"""`sdmb adopt`: a task whose runs a profile built on another one made moves into that one's tree, up to date;
+`sdmb borrow`: the other way, a behaviour policy the frozen tree has, so the growing tree does not train it again.
 
 The shared smoke tree plays the growing profile's (`smoke-next`, `base: smoke`, as mujoco-next is built on
 mujoco): its runs were made with smoke's own settings, so once moved, smoke's tree holds them as made there
@@ -32,7 +33,12 @@ def _growing_tree(smoke_made_by_snakemake, tmp_path):
 
 
 def _planned(workdir) -> set[str]:
-    out = run_in(["snakemake", "-n", "--config", "profile=smoke"], workdir)
+    return _planned_for(workdir, "smoke")
+
+
+def _planned_for(workdir, profile: str) -> set[str]:
+    """The rules `snakemake -n` would run for the profile's tree."""
+    out = run_in(["snakemake", "-n", "--config", f"profile={profile}"], workdir)
     text = out.stdout + out.stderr
     return set() if "Nothing to be done" in text else {
         m.group(1) for m in re.finditer(r"^(\w+)\s+\d+$", text.split("Job stats:", 1)[1], re.M)} - {"total"}
@@ -72,3 +78,20 @@ def test_adopt_refuses_a_task_with_runs_missing_or_made_with_other_settings(smok
     refused = subprocess.run(command, cwd=workdir, capture_output=True, text=True)
     assert refused.returncode == 2 and "was made with other settings than profile 'smoke'" in refused.stderr
     assert not (workdir / "out/smoke/results/runs").exists()  # nothing moved
+
+
+def test_a_borrowed_behaviour_policy_is_not_trained_again_in_the_growing_tree(smoke_made_by_snakemake, tmp_path):
+    workdir = copied(smoke_made_by_snakemake, tmp_path / "workflow")  # out/smoke: the frozen tree, with pendulum's policy
+    params = yaml.safe_load((workdir / "params.yaml").read_text())
+    params["profiles"]["smoke-next"] = {"base": "smoke", "tasks": [TASK]}
+    (workdir / "params.yaml").write_text(yaml.safe_dump(params, sort_keys=False))
+    planned = _planned_for(workdir, "smoke-next")
+    assert "behaviour" in planned
+    out = run_in(["sdmb", "--profile", "smoke-next", "borrow", "pendulum"], workdir)
+    assert out.stdout.strip() == "copied 2 into out/smoke-next from profile 'smoke'"  # the policy's folder and its benchmark
+    assert _planned_for(workdir, "smoke-next") == planned - {"behaviour"}  # its dataset rolls out from the borrowed policy
+    again = run_in(["sdmb", "--profile", "smoke-next", "borrow", "pendulum"], workdir)
+    assert again.stdout.strip() == "copied 0 into out/smoke-next from profile 'smoke'"
+    refused = subprocess.run(["sdmb", "--profile", "smoke-next", "borrow", "hopper"], cwd=workdir, capture_output=True, text=True)
+    assert refused.returncode == 2 and refused.stderr.strip() == (
+        "sdmb: error: sdmb borrow: profile 'smoke-next' trains no behaviour policy for hopper: name one of pendulum.")

@@ -13,6 +13,10 @@ runs were made with other settings than the frozen profile's.
 Safe to stop at any line: the frozen record is written first (an entry whose file is not there yet is
 a lost output, which plans its job), the folders are moved one `os.replace` each, and the growing
 tree's record drops the moved entries last, so the same command run again finishes the move.
+
+The other way, `borrow` copies a behaviour policy the frozen tree has into the growing tree, records
+and all: the growing profile's medium-expert task of a domain the frozen tree already holds (hopper)
+then rolls out from the same policy rather than training an identical one again (~34 min of a core).
 """
 
 from __future__ import annotations
@@ -75,6 +79,37 @@ def adopt(params: dict, frozen: Profile, frozen_paths: Paths, source: str, sourc
     return moved
 
 
+def borrow(params: dict, growing: Profile, growing_paths: Paths, frozen: str, frozen_paths: Paths,
+           domains: Sequence[str]) -> list[Path]:
+    """Copy the frozen tree's behaviour policies of `domains` into the growing tree; returns what was copied."""
+    planned = plan(growing, growing_paths)
+    unplanned = [d for d in domains if d not in planned.behaviour_domains]
+    if unplanned or not domains:
+        raise UserError(f"sdmb borrow: profile '{growing.name}' trains no behaviour policy for "
+                        f"{unplanned[0] if unplanned else 'no domain named'}: name one of "
+                        f"{', '.join(sorted(planned.behaviour_domains))}.")
+    write_stamps(Graph(params, growing, growing_paths, planned))
+    copies = [pair for d in domains for pair in ((frozen_paths.behaviour_dir(d), growing_paths.behaviour_dir(d)),
+                                                 (frozen_paths.benchmark(f"behaviour-{d}"), growing_paths.benchmark(f"behaviour-{d}")))]
+    missing = [src for src, _ in copies[::2] if not src.is_dir()]
+    if missing:
+        raise UserError(f"sdmb borrow: {missing[0]} is not there: the frozen tree has no such policy to lend "
+                        f"(`dvc pull` it, or let profile '{growing.name}' train its own).")
+    theirs = read_record(frozen_paths)
+    lent = {_moved(key, frozen_paths, growing_paths): _entry(entry, frozen_paths, growing_paths)
+            for key, entry in theirs.items() if _under(key, copies)}
+    _check_stamps(lent, frozen, growing.name)
+    write_record(growing_paths, growing.name, {**read_record(growing_paths), **lent})
+    copied = []
+    for src, dst in copies:
+        if dst.exists():
+            _check_same(src, dst)
+        elif src.exists():
+            _copy(src, dst)
+            copied.append(dst)
+    return copied
+
+
 Pairs = list[tuple[Path, Path]]
 
 
@@ -121,15 +156,15 @@ def _check_stamps(rewritten: dict[str, dict], source: str, frozen: str) -> None:
     for output, entry in rewritten.items():
         for path, digest in entry["inputs"].items():
             if "/stamps/" in path and (not Path(path).exists() or sha256_of(path) != digest):
-                raise UserError(f"sdmb adopt: {output} was made with other settings than profile '{frozen}' has "
+                raise UserError(f"sdmb: {output} was made with other settings than profile '{frozen}' has "
                                 f"({path} differs from what '{source}' recorded): rerun it under '{frozen}'.")
 
 
 def _check_same(src: Path, dst: Path) -> None:
     files = sorted(p.relative_to(src) for p in src.rglob("*") if p.is_file()) if src.is_dir() else [Path()]
     if any(not (dst / f).is_file() or sha256_of(dst / f) != sha256_of(src / f) for f in files):
-        raise UserError(f"sdmb adopt: {dst} is in the frozen tree already, with other contents than {src}: "
-                        "move one of them aside and run `sdmb adopt` again.")
+        raise UserError(f"sdmb: {dst} is there already, with other contents than {src}: "
+                        "move one of them aside and run the command again.")
 
 
 def _under(key: str, moves: Pairs) -> bool:
