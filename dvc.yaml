@@ -12,6 +12,15 @@ stages:
     - profiles.quick.generation.domains.hopper
     outs:
     - data/behaviour/hopper
+  behaviour-walker2d:
+    cmd: sdmb --profile mujoco behaviour walker2d
+    deps:
+    - sdmb/data/behaviour.py
+    params:
+    - generation.defaults
+    - profiles.mujoco.generation.domains.walker2d
+    outs:
+    - data/behaviour/walker2d
   dataset-hopper-medium:
     cmd: sdmb --profile mujoco dataset hopper-medium
     deps:
@@ -38,6 +47,30 @@ stages:
     - profiles.quick.generation.domains.hopper
     outs:
     - data/hopper-medium-replay
+  dataset-walker2d-medium:
+    cmd: sdmb --profile mujoco dataset walker2d-medium
+    deps:
+    - data/behaviour/walker2d
+    - sdmb/data/datasets.py
+    - sdmb/data/behaviour.py
+    params:
+    - profiles.quick.dataset_sources
+    - generation.defaults
+    - profiles.mujoco.generation.domains.walker2d
+    outs:
+    - data/walker2d-medium
+  dataset-walker2d-medium-replay:
+    cmd: sdmb --profile mujoco dataset walker2d-medium-replay
+    deps:
+    - data/behaviour/walker2d
+    - sdmb/data/datasets.py
+    - sdmb/data/behaviour.py
+    params:
+    - profiles.quick.dataset_sources
+    - generation.defaults
+    - profiles.mujoco.generation.domains.walker2d
+    outs:
+    - data/walker2d-medium-replay
   train-hopper-medium-bc-seed0:
     cmd: sdmb --profile mujoco train hopper-medium bc 0
     deps:
@@ -1784,6 +1817,1752 @@ stages:
     outs:
     - results/runs/hopper-medium-replay/sdmb-rtg-noentropy/seed2/energy.json:
         cache: false
+  train-walker2d-medium-bc-seed0:
+    cmd: sdmb --profile mujoco train walker2d-medium bc 0
+    deps:
+    - data/walker2d-medium
+    - sdmb/running/training.py
+    - sdmb/running/trajectories.py
+    - sdmb/running/evaluation.py
+    - sdmb/models/methods.py
+    - sdmb/data/datasets.py
+    - baselines/bc.py
+    params:
+    - device
+    - methods.bc
+    - profiles.quick.train
+    outs:
+    - checkpoints/walker2d-medium/bc/seed0/model.pt
+    - checkpoints/walker2d-medium/bc/seed0/history.json
+  evaluate-walker2d-medium-bc-seed0:
+    cmd: sdmb --profile mujoco evaluate walker2d-medium bc 0
+    deps:
+    - checkpoints/walker2d-medium/bc/seed0/model.pt
+    - checkpoints/walker2d-medium/bc/seed0/history.json
+    params:
+    - device
+    - profiles.quick.evaluation
+    outs:
+    - results/runs/walker2d-medium/bc/seed0/metrics.json:
+        cache: false
+  train-walker2d-medium-bc-seed1:
+    cmd: sdmb --profile mujoco train walker2d-medium bc 1
+    deps:
+    - data/walker2d-medium
+    - sdmb/running/training.py
+    - sdmb/running/trajectories.py
+    - sdmb/running/evaluation.py
+    - sdmb/models/methods.py
+    - sdmb/data/datasets.py
+    - baselines/bc.py
+    params:
+    - device
+    - methods.bc
+    - profiles.quick.train
+    outs:
+    - checkpoints/walker2d-medium/bc/seed1/model.pt
+    - checkpoints/walker2d-medium/bc/seed1/history.json
+  evaluate-walker2d-medium-bc-seed1:
+    cmd: sdmb --profile mujoco evaluate walker2d-medium bc 1
+    deps:
+    - checkpoints/walker2d-medium/bc/seed1/model.pt
+    - checkpoints/walker2d-medium/bc/seed1/history.json
+    params:
+    - device
+    - profiles.quick.evaluation
+    outs:
+    - results/runs/walker2d-medium/bc/seed1/metrics.json:
+        cache: false
+  train-walker2d-medium-bc-seed2:
+    cmd: sdmb --profile mujoco train walker2d-medium bc 2
+    deps:
+    - data/walker2d-medium
+    - sdmb/running/training.py
+    - sdmb/running/trajectories.py
+    - sdmb/running/evaluation.py
+    - sdmb/models/methods.py
+    - sdmb/data/datasets.py
+    - baselines/bc.py
+    params:
+    - device
+    - methods.bc
+    - profiles.quick.train
+    outs:
+    - checkpoints/walker2d-medium/bc/seed2/model.pt
+    - checkpoints/walker2d-medium/bc/seed2/history.json
+  evaluate-walker2d-medium-bc-seed2:
+    cmd: sdmb --profile mujoco evaluate walker2d-medium bc 2
+    deps:
+    - checkpoints/walker2d-medium/bc/seed2/model.pt
+    - checkpoints/walker2d-medium/bc/seed2/history.json
+    params:
+    - device
+    - profiles.quick.evaluation
+    outs:
+    - results/runs/walker2d-medium/bc/seed2/metrics.json:
+        cache: false
+  train-walker2d-medium-dt-seed0:
+    cmd: sdmb --profile mujoco train walker2d-medium dt 0
+    deps:
+    - data/walker2d-medium
+    - sdmb/running/training.py
+    - sdmb/running/trajectories.py
+    - sdmb/running/evaluation.py
+    - sdmb/models/methods.py
+    - sdmb/data/datasets.py
+    - baselines/dt.py
+    params:
+    - device
+    - methods.dt
+    - profiles.quick.train
+    - profiles.mujoco.overrides.dt
+    - profiles.quick.overrides.dt
+    outs:
+    - checkpoints/walker2d-medium/dt/seed0/model.pt
+    - checkpoints/walker2d-medium/dt/seed0/history.json
+  evaluate-walker2d-medium-dt-seed0:
+    cmd: sdmb --profile mujoco evaluate walker2d-medium dt 0
+    deps:
+    - checkpoints/walker2d-medium/dt/seed0/model.pt
+    - checkpoints/walker2d-medium/dt/seed0/history.json
+    params:
+    - device
+    - profiles.quick.evaluation
+    outs:
+    - results/runs/walker2d-medium/dt/seed0/metrics.json:
+        cache: false
+  energy-walker2d-medium-dt-seed0:
+    cmd: sdmb --profile mujoco energy walker2d-medium dt 0
+    deps:
+    - checkpoints/walker2d-medium/dt/seed0/model.pt
+    - results/runs/walker2d-medium/dt/seed0/metrics.json
+    - sdmb/running/energy.py
+    params:
+    - device
+    - energy
+    outs:
+    - results/runs/walker2d-medium/dt/seed0/energy.json:
+        cache: false
+  train-walker2d-medium-dt-seed1:
+    cmd: sdmb --profile mujoco train walker2d-medium dt 1
+    deps:
+    - data/walker2d-medium
+    - sdmb/running/training.py
+    - sdmb/running/trajectories.py
+    - sdmb/running/evaluation.py
+    - sdmb/models/methods.py
+    - sdmb/data/datasets.py
+    - baselines/dt.py
+    params:
+    - device
+    - methods.dt
+    - profiles.quick.train
+    - profiles.mujoco.overrides.dt
+    - profiles.quick.overrides.dt
+    outs:
+    - checkpoints/walker2d-medium/dt/seed1/model.pt
+    - checkpoints/walker2d-medium/dt/seed1/history.json
+  evaluate-walker2d-medium-dt-seed1:
+    cmd: sdmb --profile mujoco evaluate walker2d-medium dt 1
+    deps:
+    - checkpoints/walker2d-medium/dt/seed1/model.pt
+    - checkpoints/walker2d-medium/dt/seed1/history.json
+    params:
+    - device
+    - profiles.quick.evaluation
+    outs:
+    - results/runs/walker2d-medium/dt/seed1/metrics.json:
+        cache: false
+  energy-walker2d-medium-dt-seed1:
+    cmd: sdmb --profile mujoco energy walker2d-medium dt 1
+    deps:
+    - checkpoints/walker2d-medium/dt/seed1/model.pt
+    - results/runs/walker2d-medium/dt/seed1/metrics.json
+    - sdmb/running/energy.py
+    params:
+    - device
+    - energy
+    outs:
+    - results/runs/walker2d-medium/dt/seed1/energy.json:
+        cache: false
+  train-walker2d-medium-dt-seed2:
+    cmd: sdmb --profile mujoco train walker2d-medium dt 2
+    deps:
+    - data/walker2d-medium
+    - sdmb/running/training.py
+    - sdmb/running/trajectories.py
+    - sdmb/running/evaluation.py
+    - sdmb/models/methods.py
+    - sdmb/data/datasets.py
+    - baselines/dt.py
+    params:
+    - device
+    - methods.dt
+    - profiles.quick.train
+    - profiles.mujoco.overrides.dt
+    - profiles.quick.overrides.dt
+    outs:
+    - checkpoints/walker2d-medium/dt/seed2/model.pt
+    - checkpoints/walker2d-medium/dt/seed2/history.json
+  evaluate-walker2d-medium-dt-seed2:
+    cmd: sdmb --profile mujoco evaluate walker2d-medium dt 2
+    deps:
+    - checkpoints/walker2d-medium/dt/seed2/model.pt
+    - checkpoints/walker2d-medium/dt/seed2/history.json
+    params:
+    - device
+    - profiles.quick.evaluation
+    outs:
+    - results/runs/walker2d-medium/dt/seed2/metrics.json:
+        cache: false
+  energy-walker2d-medium-dt-seed2:
+    cmd: sdmb --profile mujoco energy walker2d-medium dt 2
+    deps:
+    - checkpoints/walker2d-medium/dt/seed2/model.pt
+    - results/runs/walker2d-medium/dt/seed2/metrics.json
+    - sdmb/running/energy.py
+    params:
+    - device
+    - energy
+    outs:
+    - results/runs/walker2d-medium/dt/seed2/energy.json:
+        cache: false
+  train-walker2d-medium-pssa-seed0:
+    cmd: sdmb --profile mujoco train walker2d-medium pssa 0
+    deps:
+    - data/walker2d-medium
+    - sdmb/running/training.py
+    - sdmb/running/trajectories.py
+    - sdmb/running/evaluation.py
+    - sdmb/models/methods.py
+    - sdmb/data/datasets.py
+    - baselines/pssa.py
+    - sdmb/models/spiking.py
+    params:
+    - device
+    - methods.pssa
+    - profiles.quick.train
+    - profiles.mujoco.overrides.pssa
+    - profiles.quick.overrides.pssa
+    outs:
+    - checkpoints/walker2d-medium/pssa/seed0/model.pt
+    - checkpoints/walker2d-medium/pssa/seed0/history.json
+  evaluate-walker2d-medium-pssa-seed0:
+    cmd: sdmb --profile mujoco evaluate walker2d-medium pssa 0
+    deps:
+    - checkpoints/walker2d-medium/pssa/seed0/model.pt
+    - checkpoints/walker2d-medium/pssa/seed0/history.json
+    params:
+    - device
+    - profiles.quick.evaluation
+    outs:
+    - results/runs/walker2d-medium/pssa/seed0/metrics.json:
+        cache: false
+  energy-walker2d-medium-pssa-seed0:
+    cmd: sdmb --profile mujoco energy walker2d-medium pssa 0
+    deps:
+    - checkpoints/walker2d-medium/pssa/seed0/model.pt
+    - results/runs/walker2d-medium/pssa/seed0/metrics.json
+    - sdmb/running/energy.py
+    params:
+    - device
+    - energy
+    outs:
+    - results/runs/walker2d-medium/pssa/seed0/energy.json:
+        cache: false
+  train-walker2d-medium-pssa-seed1:
+    cmd: sdmb --profile mujoco train walker2d-medium pssa 1
+    deps:
+    - data/walker2d-medium
+    - sdmb/running/training.py
+    - sdmb/running/trajectories.py
+    - sdmb/running/evaluation.py
+    - sdmb/models/methods.py
+    - sdmb/data/datasets.py
+    - baselines/pssa.py
+    - sdmb/models/spiking.py
+    params:
+    - device
+    - methods.pssa
+    - profiles.quick.train
+    - profiles.mujoco.overrides.pssa
+    - profiles.quick.overrides.pssa
+    outs:
+    - checkpoints/walker2d-medium/pssa/seed1/model.pt
+    - checkpoints/walker2d-medium/pssa/seed1/history.json
+  evaluate-walker2d-medium-pssa-seed1:
+    cmd: sdmb --profile mujoco evaluate walker2d-medium pssa 1
+    deps:
+    - checkpoints/walker2d-medium/pssa/seed1/model.pt
+    - checkpoints/walker2d-medium/pssa/seed1/history.json
+    params:
+    - device
+    - profiles.quick.evaluation
+    outs:
+    - results/runs/walker2d-medium/pssa/seed1/metrics.json:
+        cache: false
+  energy-walker2d-medium-pssa-seed1:
+    cmd: sdmb --profile mujoco energy walker2d-medium pssa 1
+    deps:
+    - checkpoints/walker2d-medium/pssa/seed1/model.pt
+    - results/runs/walker2d-medium/pssa/seed1/metrics.json
+    - sdmb/running/energy.py
+    params:
+    - device
+    - energy
+    outs:
+    - results/runs/walker2d-medium/pssa/seed1/energy.json:
+        cache: false
+  train-walker2d-medium-pssa-seed2:
+    cmd: sdmb --profile mujoco train walker2d-medium pssa 2
+    deps:
+    - data/walker2d-medium
+    - sdmb/running/training.py
+    - sdmb/running/trajectories.py
+    - sdmb/running/evaluation.py
+    - sdmb/models/methods.py
+    - sdmb/data/datasets.py
+    - baselines/pssa.py
+    - sdmb/models/spiking.py
+    params:
+    - device
+    - methods.pssa
+    - profiles.quick.train
+    - profiles.mujoco.overrides.pssa
+    - profiles.quick.overrides.pssa
+    outs:
+    - checkpoints/walker2d-medium/pssa/seed2/model.pt
+    - checkpoints/walker2d-medium/pssa/seed2/history.json
+  evaluate-walker2d-medium-pssa-seed2:
+    cmd: sdmb --profile mujoco evaluate walker2d-medium pssa 2
+    deps:
+    - checkpoints/walker2d-medium/pssa/seed2/model.pt
+    - checkpoints/walker2d-medium/pssa/seed2/history.json
+    params:
+    - device
+    - profiles.quick.evaluation
+    outs:
+    - results/runs/walker2d-medium/pssa/seed2/metrics.json:
+        cache: false
+  energy-walker2d-medium-pssa-seed2:
+    cmd: sdmb --profile mujoco energy walker2d-medium pssa 2
+    deps:
+    - checkpoints/walker2d-medium/pssa/seed2/model.pt
+    - results/runs/walker2d-medium/pssa/seed2/metrics.json
+    - sdmb/running/energy.py
+    params:
+    - device
+    - energy
+    outs:
+    - results/runs/walker2d-medium/pssa/seed2/energy.json:
+        cache: false
+  train-walker2d-medium-sdmb-seed0:
+    cmd: sdmb --profile mujoco train walker2d-medium sdmb 0
+    deps:
+    - data/walker2d-medium
+    - sdmb/running/training.py
+    - sdmb/running/trajectories.py
+    - sdmb/running/evaluation.py
+    - sdmb/models/methods.py
+    - sdmb/data/datasets.py
+    - baselines/pssa.py
+    - sdmb/models/spiking.py
+    - sdmb/method/bottleneck.py
+    - sdmb/method/information.py
+    params:
+    - device
+    - methods.sdmb
+    - profiles.quick.train
+    - profiles.mujoco.overrides.sdmb
+    - profiles.quick.overrides.sdmb
+    outs:
+    - checkpoints/walker2d-medium/sdmb/seed0/model.pt
+    - checkpoints/walker2d-medium/sdmb/seed0/history.json
+  evaluate-walker2d-medium-sdmb-seed0:
+    cmd: sdmb --profile mujoco evaluate walker2d-medium sdmb 0
+    deps:
+    - checkpoints/walker2d-medium/sdmb/seed0/model.pt
+    - checkpoints/walker2d-medium/sdmb/seed0/history.json
+    params:
+    - device
+    - profiles.quick.evaluation
+    outs:
+    - results/runs/walker2d-medium/sdmb/seed0/metrics.json:
+        cache: false
+  energy-walker2d-medium-sdmb-seed0:
+    cmd: sdmb --profile mujoco energy walker2d-medium sdmb 0
+    deps:
+    - checkpoints/walker2d-medium/sdmb/seed0/model.pt
+    - results/runs/walker2d-medium/sdmb/seed0/metrics.json
+    - sdmb/running/energy.py
+    params:
+    - device
+    - energy
+    outs:
+    - results/runs/walker2d-medium/sdmb/seed0/energy.json:
+        cache: false
+  train-walker2d-medium-sdmb-seed1:
+    cmd: sdmb --profile mujoco train walker2d-medium sdmb 1
+    deps:
+    - data/walker2d-medium
+    - sdmb/running/training.py
+    - sdmb/running/trajectories.py
+    - sdmb/running/evaluation.py
+    - sdmb/models/methods.py
+    - sdmb/data/datasets.py
+    - baselines/pssa.py
+    - sdmb/models/spiking.py
+    - sdmb/method/bottleneck.py
+    - sdmb/method/information.py
+    params:
+    - device
+    - methods.sdmb
+    - profiles.quick.train
+    - profiles.mujoco.overrides.sdmb
+    - profiles.quick.overrides.sdmb
+    outs:
+    - checkpoints/walker2d-medium/sdmb/seed1/model.pt
+    - checkpoints/walker2d-medium/sdmb/seed1/history.json
+  evaluate-walker2d-medium-sdmb-seed1:
+    cmd: sdmb --profile mujoco evaluate walker2d-medium sdmb 1
+    deps:
+    - checkpoints/walker2d-medium/sdmb/seed1/model.pt
+    - checkpoints/walker2d-medium/sdmb/seed1/history.json
+    params:
+    - device
+    - profiles.quick.evaluation
+    outs:
+    - results/runs/walker2d-medium/sdmb/seed1/metrics.json:
+        cache: false
+  energy-walker2d-medium-sdmb-seed1:
+    cmd: sdmb --profile mujoco energy walker2d-medium sdmb 1
+    deps:
+    - checkpoints/walker2d-medium/sdmb/seed1/model.pt
+    - results/runs/walker2d-medium/sdmb/seed1/metrics.json
+    - sdmb/running/energy.py
+    params:
+    - device
+    - energy
+    outs:
+    - results/runs/walker2d-medium/sdmb/seed1/energy.json:
+        cache: false
+  train-walker2d-medium-sdmb-seed2:
+    cmd: sdmb --profile mujoco train walker2d-medium sdmb 2
+    deps:
+    - data/walker2d-medium
+    - sdmb/running/training.py
+    - sdmb/running/trajectories.py
+    - sdmb/running/evaluation.py
+    - sdmb/models/methods.py
+    - sdmb/data/datasets.py
+    - baselines/pssa.py
+    - sdmb/models/spiking.py
+    - sdmb/method/bottleneck.py
+    - sdmb/method/information.py
+    params:
+    - device
+    - methods.sdmb
+    - profiles.quick.train
+    - profiles.mujoco.overrides.sdmb
+    - profiles.quick.overrides.sdmb
+    outs:
+    - checkpoints/walker2d-medium/sdmb/seed2/model.pt
+    - checkpoints/walker2d-medium/sdmb/seed2/history.json
+  evaluate-walker2d-medium-sdmb-seed2:
+    cmd: sdmb --profile mujoco evaluate walker2d-medium sdmb 2
+    deps:
+    - checkpoints/walker2d-medium/sdmb/seed2/model.pt
+    - checkpoints/walker2d-medium/sdmb/seed2/history.json
+    params:
+    - device
+    - profiles.quick.evaluation
+    outs:
+    - results/runs/walker2d-medium/sdmb/seed2/metrics.json:
+        cache: false
+  energy-walker2d-medium-sdmb-seed2:
+    cmd: sdmb --profile mujoco energy walker2d-medium sdmb 2
+    deps:
+    - checkpoints/walker2d-medium/sdmb/seed2/model.pt
+    - results/runs/walker2d-medium/sdmb/seed2/metrics.json
+    - sdmb/running/energy.py
+    params:
+    - device
+    - energy
+    outs:
+    - results/runs/walker2d-medium/sdmb/seed2/energy.json:
+        cache: false
+  train-walker2d-medium-sdmb-rtg-seed0:
+    cmd: sdmb --profile mujoco train walker2d-medium sdmb-rtg 0
+    deps:
+    - data/walker2d-medium
+    - sdmb/running/training.py
+    - sdmb/running/trajectories.py
+    - sdmb/running/evaluation.py
+    - sdmb/models/methods.py
+    - sdmb/data/datasets.py
+    - baselines/pssa.py
+    - sdmb/models/spiking.py
+    - sdmb/method/bottleneck.py
+    - sdmb/method/information.py
+    params:
+    - device
+    - methods.sdmb-rtg
+    - profiles.quick.train
+    - profiles.mujoco.overrides.sdmb-rtg
+    outs:
+    - checkpoints/walker2d-medium/sdmb-rtg/seed0/model.pt
+    - checkpoints/walker2d-medium/sdmb-rtg/seed0/history.json
+  evaluate-walker2d-medium-sdmb-rtg-seed0:
+    cmd: sdmb --profile mujoco evaluate walker2d-medium sdmb-rtg 0
+    deps:
+    - checkpoints/walker2d-medium/sdmb-rtg/seed0/model.pt
+    - checkpoints/walker2d-medium/sdmb-rtg/seed0/history.json
+    params:
+    - device
+    - profiles.quick.evaluation
+    outs:
+    - results/runs/walker2d-medium/sdmb-rtg/seed0/metrics.json:
+        cache: false
+  energy-walker2d-medium-sdmb-rtg-seed0:
+    cmd: sdmb --profile mujoco energy walker2d-medium sdmb-rtg 0
+    deps:
+    - checkpoints/walker2d-medium/sdmb-rtg/seed0/model.pt
+    - results/runs/walker2d-medium/sdmb-rtg/seed0/metrics.json
+    - sdmb/running/energy.py
+    params:
+    - device
+    - energy
+    outs:
+    - results/runs/walker2d-medium/sdmb-rtg/seed0/energy.json:
+        cache: false
+  train-walker2d-medium-sdmb-rtg-seed1:
+    cmd: sdmb --profile mujoco train walker2d-medium sdmb-rtg 1
+    deps:
+    - data/walker2d-medium
+    - sdmb/running/training.py
+    - sdmb/running/trajectories.py
+    - sdmb/running/evaluation.py
+    - sdmb/models/methods.py
+    - sdmb/data/datasets.py
+    - baselines/pssa.py
+    - sdmb/models/spiking.py
+    - sdmb/method/bottleneck.py
+    - sdmb/method/information.py
+    params:
+    - device
+    - methods.sdmb-rtg
+    - profiles.quick.train
+    - profiles.mujoco.overrides.sdmb-rtg
+    outs:
+    - checkpoints/walker2d-medium/sdmb-rtg/seed1/model.pt
+    - checkpoints/walker2d-medium/sdmb-rtg/seed1/history.json
+  evaluate-walker2d-medium-sdmb-rtg-seed1:
+    cmd: sdmb --profile mujoco evaluate walker2d-medium sdmb-rtg 1
+    deps:
+    - checkpoints/walker2d-medium/sdmb-rtg/seed1/model.pt
+    - checkpoints/walker2d-medium/sdmb-rtg/seed1/history.json
+    params:
+    - device
+    - profiles.quick.evaluation
+    outs:
+    - results/runs/walker2d-medium/sdmb-rtg/seed1/metrics.json:
+        cache: false
+  energy-walker2d-medium-sdmb-rtg-seed1:
+    cmd: sdmb --profile mujoco energy walker2d-medium sdmb-rtg 1
+    deps:
+    - checkpoints/walker2d-medium/sdmb-rtg/seed1/model.pt
+    - results/runs/walker2d-medium/sdmb-rtg/seed1/metrics.json
+    - sdmb/running/energy.py
+    params:
+    - device
+    - energy
+    outs:
+    - results/runs/walker2d-medium/sdmb-rtg/seed1/energy.json:
+        cache: false
+  train-walker2d-medium-sdmb-rtg-seed2:
+    cmd: sdmb --profile mujoco train walker2d-medium sdmb-rtg 2
+    deps:
+    - data/walker2d-medium
+    - sdmb/running/training.py
+    - sdmb/running/trajectories.py
+    - sdmb/running/evaluation.py
+    - sdmb/models/methods.py
+    - sdmb/data/datasets.py
+    - baselines/pssa.py
+    - sdmb/models/spiking.py
+    - sdmb/method/bottleneck.py
+    - sdmb/method/information.py
+    params:
+    - device
+    - methods.sdmb-rtg
+    - profiles.quick.train
+    - profiles.mujoco.overrides.sdmb-rtg
+    outs:
+    - checkpoints/walker2d-medium/sdmb-rtg/seed2/model.pt
+    - checkpoints/walker2d-medium/sdmb-rtg/seed2/history.json
+  evaluate-walker2d-medium-sdmb-rtg-seed2:
+    cmd: sdmb --profile mujoco evaluate walker2d-medium sdmb-rtg 2
+    deps:
+    - checkpoints/walker2d-medium/sdmb-rtg/seed2/model.pt
+    - checkpoints/walker2d-medium/sdmb-rtg/seed2/history.json
+    params:
+    - device
+    - profiles.quick.evaluation
+    outs:
+    - results/runs/walker2d-medium/sdmb-rtg/seed2/metrics.json:
+        cache: false
+  energy-walker2d-medium-sdmb-rtg-seed2:
+    cmd: sdmb --profile mujoco energy walker2d-medium sdmb-rtg 2
+    deps:
+    - checkpoints/walker2d-medium/sdmb-rtg/seed2/model.pt
+    - results/runs/walker2d-medium/sdmb-rtg/seed2/metrics.json
+    - sdmb/running/energy.py
+    params:
+    - device
+    - energy
+    outs:
+    - results/runs/walker2d-medium/sdmb-rtg/seed2/energy.json:
+        cache: false
+  train-walker2d-medium-sdmb-noentropy-seed0:
+    cmd: sdmb --profile mujoco train walker2d-medium sdmb-noentropy 0
+    deps:
+    - data/walker2d-medium
+    - sdmb/running/training.py
+    - sdmb/running/trajectories.py
+    - sdmb/running/evaluation.py
+    - sdmb/models/methods.py
+    - sdmb/data/datasets.py
+    - baselines/pssa.py
+    - sdmb/models/spiking.py
+    - sdmb/method/bottleneck.py
+    - sdmb/method/information.py
+    params:
+    - device
+    - methods.sdmb-noentropy
+    - profiles.quick.train
+    - profiles.mujoco.overrides.sdmb-noentropy
+    - profiles.quick.overrides.sdmb-noentropy
+    outs:
+    - checkpoints/walker2d-medium/sdmb-noentropy/seed0/model.pt
+    - checkpoints/walker2d-medium/sdmb-noentropy/seed0/history.json
+  evaluate-walker2d-medium-sdmb-noentropy-seed0:
+    cmd: sdmb --profile mujoco evaluate walker2d-medium sdmb-noentropy 0
+    deps:
+    - checkpoints/walker2d-medium/sdmb-noentropy/seed0/model.pt
+    - checkpoints/walker2d-medium/sdmb-noentropy/seed0/history.json
+    params:
+    - device
+    - profiles.quick.evaluation
+    outs:
+    - results/runs/walker2d-medium/sdmb-noentropy/seed0/metrics.json:
+        cache: false
+  energy-walker2d-medium-sdmb-noentropy-seed0:
+    cmd: sdmb --profile mujoco energy walker2d-medium sdmb-noentropy 0
+    deps:
+    - checkpoints/walker2d-medium/sdmb-noentropy/seed0/model.pt
+    - results/runs/walker2d-medium/sdmb-noentropy/seed0/metrics.json
+    - sdmb/running/energy.py
+    params:
+    - device
+    - energy
+    outs:
+    - results/runs/walker2d-medium/sdmb-noentropy/seed0/energy.json:
+        cache: false
+  train-walker2d-medium-sdmb-noentropy-seed1:
+    cmd: sdmb --profile mujoco train walker2d-medium sdmb-noentropy 1
+    deps:
+    - data/walker2d-medium
+    - sdmb/running/training.py
+    - sdmb/running/trajectories.py
+    - sdmb/running/evaluation.py
+    - sdmb/models/methods.py
+    - sdmb/data/datasets.py
+    - baselines/pssa.py
+    - sdmb/models/spiking.py
+    - sdmb/method/bottleneck.py
+    - sdmb/method/information.py
+    params:
+    - device
+    - methods.sdmb-noentropy
+    - profiles.quick.train
+    - profiles.mujoco.overrides.sdmb-noentropy
+    - profiles.quick.overrides.sdmb-noentropy
+    outs:
+    - checkpoints/walker2d-medium/sdmb-noentropy/seed1/model.pt
+    - checkpoints/walker2d-medium/sdmb-noentropy/seed1/history.json
+  evaluate-walker2d-medium-sdmb-noentropy-seed1:
+    cmd: sdmb --profile mujoco evaluate walker2d-medium sdmb-noentropy 1
+    deps:
+    - checkpoints/walker2d-medium/sdmb-noentropy/seed1/model.pt
+    - checkpoints/walker2d-medium/sdmb-noentropy/seed1/history.json
+    params:
+    - device
+    - profiles.quick.evaluation
+    outs:
+    - results/runs/walker2d-medium/sdmb-noentropy/seed1/metrics.json:
+        cache: false
+  energy-walker2d-medium-sdmb-noentropy-seed1:
+    cmd: sdmb --profile mujoco energy walker2d-medium sdmb-noentropy 1
+    deps:
+    - checkpoints/walker2d-medium/sdmb-noentropy/seed1/model.pt
+    - results/runs/walker2d-medium/sdmb-noentropy/seed1/metrics.json
+    - sdmb/running/energy.py
+    params:
+    - device
+    - energy
+    outs:
+    - results/runs/walker2d-medium/sdmb-noentropy/seed1/energy.json:
+        cache: false
+  train-walker2d-medium-sdmb-noentropy-seed2:
+    cmd: sdmb --profile mujoco train walker2d-medium sdmb-noentropy 2
+    deps:
+    - data/walker2d-medium
+    - sdmb/running/training.py
+    - sdmb/running/trajectories.py
+    - sdmb/running/evaluation.py
+    - sdmb/models/methods.py
+    - sdmb/data/datasets.py
+    - baselines/pssa.py
+    - sdmb/models/spiking.py
+    - sdmb/method/bottleneck.py
+    - sdmb/method/information.py
+    params:
+    - device
+    - methods.sdmb-noentropy
+    - profiles.quick.train
+    - profiles.mujoco.overrides.sdmb-noentropy
+    - profiles.quick.overrides.sdmb-noentropy
+    outs:
+    - checkpoints/walker2d-medium/sdmb-noentropy/seed2/model.pt
+    - checkpoints/walker2d-medium/sdmb-noentropy/seed2/history.json
+  evaluate-walker2d-medium-sdmb-noentropy-seed2:
+    cmd: sdmb --profile mujoco evaluate walker2d-medium sdmb-noentropy 2
+    deps:
+    - checkpoints/walker2d-medium/sdmb-noentropy/seed2/model.pt
+    - checkpoints/walker2d-medium/sdmb-noentropy/seed2/history.json
+    params:
+    - device
+    - profiles.quick.evaluation
+    outs:
+    - results/runs/walker2d-medium/sdmb-noentropy/seed2/metrics.json:
+        cache: false
+  energy-walker2d-medium-sdmb-noentropy-seed2:
+    cmd: sdmb --profile mujoco energy walker2d-medium sdmb-noentropy 2
+    deps:
+    - checkpoints/walker2d-medium/sdmb-noentropy/seed2/model.pt
+    - results/runs/walker2d-medium/sdmb-noentropy/seed2/metrics.json
+    - sdmb/running/energy.py
+    params:
+    - device
+    - energy
+    outs:
+    - results/runs/walker2d-medium/sdmb-noentropy/seed2/energy.json:
+        cache: false
+  train-walker2d-medium-sdmb-rtg-noentropy-seed0:
+    cmd: sdmb --profile mujoco train walker2d-medium sdmb-rtg-noentropy 0
+    deps:
+    - data/walker2d-medium
+    - sdmb/running/training.py
+    - sdmb/running/trajectories.py
+    - sdmb/running/evaluation.py
+    - sdmb/models/methods.py
+    - sdmb/data/datasets.py
+    - baselines/pssa.py
+    - sdmb/models/spiking.py
+    - sdmb/method/bottleneck.py
+    - sdmb/method/information.py
+    params:
+    - device
+    - methods.sdmb-rtg-noentropy
+    - profiles.quick.train
+    - profiles.mujoco.overrides.sdmb-rtg-noentropy
+    outs:
+    - checkpoints/walker2d-medium/sdmb-rtg-noentropy/seed0/model.pt
+    - checkpoints/walker2d-medium/sdmb-rtg-noentropy/seed0/history.json
+  evaluate-walker2d-medium-sdmb-rtg-noentropy-seed0:
+    cmd: sdmb --profile mujoco evaluate walker2d-medium sdmb-rtg-noentropy 0
+    deps:
+    - checkpoints/walker2d-medium/sdmb-rtg-noentropy/seed0/model.pt
+    - checkpoints/walker2d-medium/sdmb-rtg-noentropy/seed0/history.json
+    params:
+    - device
+    - profiles.quick.evaluation
+    outs:
+    - results/runs/walker2d-medium/sdmb-rtg-noentropy/seed0/metrics.json:
+        cache: false
+  energy-walker2d-medium-sdmb-rtg-noentropy-seed0:
+    cmd: sdmb --profile mujoco energy walker2d-medium sdmb-rtg-noentropy 0
+    deps:
+    - checkpoints/walker2d-medium/sdmb-rtg-noentropy/seed0/model.pt
+    - results/runs/walker2d-medium/sdmb-rtg-noentropy/seed0/metrics.json
+    - sdmb/running/energy.py
+    params:
+    - device
+    - energy
+    outs:
+    - results/runs/walker2d-medium/sdmb-rtg-noentropy/seed0/energy.json:
+        cache: false
+  train-walker2d-medium-sdmb-rtg-noentropy-seed1:
+    cmd: sdmb --profile mujoco train walker2d-medium sdmb-rtg-noentropy 1
+    deps:
+    - data/walker2d-medium
+    - sdmb/running/training.py
+    - sdmb/running/trajectories.py
+    - sdmb/running/evaluation.py
+    - sdmb/models/methods.py
+    - sdmb/data/datasets.py
+    - baselines/pssa.py
+    - sdmb/models/spiking.py
+    - sdmb/method/bottleneck.py
+    - sdmb/method/information.py
+    params:
+    - device
+    - methods.sdmb-rtg-noentropy
+    - profiles.quick.train
+    - profiles.mujoco.overrides.sdmb-rtg-noentropy
+    outs:
+    - checkpoints/walker2d-medium/sdmb-rtg-noentropy/seed1/model.pt
+    - checkpoints/walker2d-medium/sdmb-rtg-noentropy/seed1/history.json
+  evaluate-walker2d-medium-sdmb-rtg-noentropy-seed1:
+    cmd: sdmb --profile mujoco evaluate walker2d-medium sdmb-rtg-noentropy 1
+    deps:
+    - checkpoints/walker2d-medium/sdmb-rtg-noentropy/seed1/model.pt
+    - checkpoints/walker2d-medium/sdmb-rtg-noentropy/seed1/history.json
+    params:
+    - device
+    - profiles.quick.evaluation
+    outs:
+    - results/runs/walker2d-medium/sdmb-rtg-noentropy/seed1/metrics.json:
+        cache: false
+  energy-walker2d-medium-sdmb-rtg-noentropy-seed1:
+    cmd: sdmb --profile mujoco energy walker2d-medium sdmb-rtg-noentropy 1
+    deps:
+    - checkpoints/walker2d-medium/sdmb-rtg-noentropy/seed1/model.pt
+    - results/runs/walker2d-medium/sdmb-rtg-noentropy/seed1/metrics.json
+    - sdmb/running/energy.py
+    params:
+    - device
+    - energy
+    outs:
+    - results/runs/walker2d-medium/sdmb-rtg-noentropy/seed1/energy.json:
+        cache: false
+  train-walker2d-medium-sdmb-rtg-noentropy-seed2:
+    cmd: sdmb --profile mujoco train walker2d-medium sdmb-rtg-noentropy 2
+    deps:
+    - data/walker2d-medium
+    - sdmb/running/training.py
+    - sdmb/running/trajectories.py
+    - sdmb/running/evaluation.py
+    - sdmb/models/methods.py
+    - sdmb/data/datasets.py
+    - baselines/pssa.py
+    - sdmb/models/spiking.py
+    - sdmb/method/bottleneck.py
+    - sdmb/method/information.py
+    params:
+    - device
+    - methods.sdmb-rtg-noentropy
+    - profiles.quick.train
+    - profiles.mujoco.overrides.sdmb-rtg-noentropy
+    outs:
+    - checkpoints/walker2d-medium/sdmb-rtg-noentropy/seed2/model.pt
+    - checkpoints/walker2d-medium/sdmb-rtg-noentropy/seed2/history.json
+  evaluate-walker2d-medium-sdmb-rtg-noentropy-seed2:
+    cmd: sdmb --profile mujoco evaluate walker2d-medium sdmb-rtg-noentropy 2
+    deps:
+    - checkpoints/walker2d-medium/sdmb-rtg-noentropy/seed2/model.pt
+    - checkpoints/walker2d-medium/sdmb-rtg-noentropy/seed2/history.json
+    params:
+    - device
+    - profiles.quick.evaluation
+    outs:
+    - results/runs/walker2d-medium/sdmb-rtg-noentropy/seed2/metrics.json:
+        cache: false
+  energy-walker2d-medium-sdmb-rtg-noentropy-seed2:
+    cmd: sdmb --profile mujoco energy walker2d-medium sdmb-rtg-noentropy 2
+    deps:
+    - checkpoints/walker2d-medium/sdmb-rtg-noentropy/seed2/model.pt
+    - results/runs/walker2d-medium/sdmb-rtg-noentropy/seed2/metrics.json
+    - sdmb/running/energy.py
+    params:
+    - device
+    - energy
+    outs:
+    - results/runs/walker2d-medium/sdmb-rtg-noentropy/seed2/energy.json:
+        cache: false
+  train-walker2d-medium-replay-bc-seed0:
+    cmd: sdmb --profile mujoco train walker2d-medium-replay bc 0
+    deps:
+    - data/walker2d-medium-replay
+    - sdmb/running/training.py
+    - sdmb/running/trajectories.py
+    - sdmb/running/evaluation.py
+    - sdmb/models/methods.py
+    - sdmb/data/datasets.py
+    - baselines/bc.py
+    params:
+    - device
+    - methods.bc
+    - profiles.quick.train
+    outs:
+    - checkpoints/walker2d-medium-replay/bc/seed0/model.pt
+    - checkpoints/walker2d-medium-replay/bc/seed0/history.json
+  evaluate-walker2d-medium-replay-bc-seed0:
+    cmd: sdmb --profile mujoco evaluate walker2d-medium-replay bc 0
+    deps:
+    - checkpoints/walker2d-medium-replay/bc/seed0/model.pt
+    - checkpoints/walker2d-medium-replay/bc/seed0/history.json
+    params:
+    - device
+    - profiles.quick.evaluation
+    outs:
+    - results/runs/walker2d-medium-replay/bc/seed0/metrics.json:
+        cache: false
+  train-walker2d-medium-replay-bc-seed1:
+    cmd: sdmb --profile mujoco train walker2d-medium-replay bc 1
+    deps:
+    - data/walker2d-medium-replay
+    - sdmb/running/training.py
+    - sdmb/running/trajectories.py
+    - sdmb/running/evaluation.py
+    - sdmb/models/methods.py
+    - sdmb/data/datasets.py
+    - baselines/bc.py
+    params:
+    - device
+    - methods.bc
+    - profiles.quick.train
+    outs:
+    - checkpoints/walker2d-medium-replay/bc/seed1/model.pt
+    - checkpoints/walker2d-medium-replay/bc/seed1/history.json
+  evaluate-walker2d-medium-replay-bc-seed1:
+    cmd: sdmb --profile mujoco evaluate walker2d-medium-replay bc 1
+    deps:
+    - checkpoints/walker2d-medium-replay/bc/seed1/model.pt
+    - checkpoints/walker2d-medium-replay/bc/seed1/history.json
+    params:
+    - device
+    - profiles.quick.evaluation
+    outs:
+    - results/runs/walker2d-medium-replay/bc/seed1/metrics.json:
+        cache: false
+  train-walker2d-medium-replay-bc-seed2:
+    cmd: sdmb --profile mujoco train walker2d-medium-replay bc 2
+    deps:
+    - data/walker2d-medium-replay
+    - sdmb/running/training.py
+    - sdmb/running/trajectories.py
+    - sdmb/running/evaluation.py
+    - sdmb/models/methods.py
+    - sdmb/data/datasets.py
+    - baselines/bc.py
+    params:
+    - device
+    - methods.bc
+    - profiles.quick.train
+    outs:
+    - checkpoints/walker2d-medium-replay/bc/seed2/model.pt
+    - checkpoints/walker2d-medium-replay/bc/seed2/history.json
+  evaluate-walker2d-medium-replay-bc-seed2:
+    cmd: sdmb --profile mujoco evaluate walker2d-medium-replay bc 2
+    deps:
+    - checkpoints/walker2d-medium-replay/bc/seed2/model.pt
+    - checkpoints/walker2d-medium-replay/bc/seed2/history.json
+    params:
+    - device
+    - profiles.quick.evaluation
+    outs:
+    - results/runs/walker2d-medium-replay/bc/seed2/metrics.json:
+        cache: false
+  train-walker2d-medium-replay-dt-seed0:
+    cmd: sdmb --profile mujoco train walker2d-medium-replay dt 0
+    deps:
+    - data/walker2d-medium-replay
+    - sdmb/running/training.py
+    - sdmb/running/trajectories.py
+    - sdmb/running/evaluation.py
+    - sdmb/models/methods.py
+    - sdmb/data/datasets.py
+    - baselines/dt.py
+    params:
+    - device
+    - methods.dt
+    - profiles.quick.train
+    - profiles.mujoco.overrides.dt
+    - profiles.quick.overrides.dt
+    outs:
+    - checkpoints/walker2d-medium-replay/dt/seed0/model.pt
+    - checkpoints/walker2d-medium-replay/dt/seed0/history.json
+  evaluate-walker2d-medium-replay-dt-seed0:
+    cmd: sdmb --profile mujoco evaluate walker2d-medium-replay dt 0
+    deps:
+    - checkpoints/walker2d-medium-replay/dt/seed0/model.pt
+    - checkpoints/walker2d-medium-replay/dt/seed0/history.json
+    params:
+    - device
+    - profiles.quick.evaluation
+    outs:
+    - results/runs/walker2d-medium-replay/dt/seed0/metrics.json:
+        cache: false
+  energy-walker2d-medium-replay-dt-seed0:
+    cmd: sdmb --profile mujoco energy walker2d-medium-replay dt 0
+    deps:
+    - checkpoints/walker2d-medium-replay/dt/seed0/model.pt
+    - results/runs/walker2d-medium-replay/dt/seed0/metrics.json
+    - sdmb/running/energy.py
+    params:
+    - device
+    - energy
+    outs:
+    - results/runs/walker2d-medium-replay/dt/seed0/energy.json:
+        cache: false
+  train-walker2d-medium-replay-dt-seed1:
+    cmd: sdmb --profile mujoco train walker2d-medium-replay dt 1
+    deps:
+    - data/walker2d-medium-replay
+    - sdmb/running/training.py
+    - sdmb/running/trajectories.py
+    - sdmb/running/evaluation.py
+    - sdmb/models/methods.py
+    - sdmb/data/datasets.py
+    - baselines/dt.py
+    params:
+    - device
+    - methods.dt
+    - profiles.quick.train
+    - profiles.mujoco.overrides.dt
+    - profiles.quick.overrides.dt
+    outs:
+    - checkpoints/walker2d-medium-replay/dt/seed1/model.pt
+    - checkpoints/walker2d-medium-replay/dt/seed1/history.json
+  evaluate-walker2d-medium-replay-dt-seed1:
+    cmd: sdmb --profile mujoco evaluate walker2d-medium-replay dt 1
+    deps:
+    - checkpoints/walker2d-medium-replay/dt/seed1/model.pt
+    - checkpoints/walker2d-medium-replay/dt/seed1/history.json
+    params:
+    - device
+    - profiles.quick.evaluation
+    outs:
+    - results/runs/walker2d-medium-replay/dt/seed1/metrics.json:
+        cache: false
+  energy-walker2d-medium-replay-dt-seed1:
+    cmd: sdmb --profile mujoco energy walker2d-medium-replay dt 1
+    deps:
+    - checkpoints/walker2d-medium-replay/dt/seed1/model.pt
+    - results/runs/walker2d-medium-replay/dt/seed1/metrics.json
+    - sdmb/running/energy.py
+    params:
+    - device
+    - energy
+    outs:
+    - results/runs/walker2d-medium-replay/dt/seed1/energy.json:
+        cache: false
+  train-walker2d-medium-replay-dt-seed2:
+    cmd: sdmb --profile mujoco train walker2d-medium-replay dt 2
+    deps:
+    - data/walker2d-medium-replay
+    - sdmb/running/training.py
+    - sdmb/running/trajectories.py
+    - sdmb/running/evaluation.py
+    - sdmb/models/methods.py
+    - sdmb/data/datasets.py
+    - baselines/dt.py
+    params:
+    - device
+    - methods.dt
+    - profiles.quick.train
+    - profiles.mujoco.overrides.dt
+    - profiles.quick.overrides.dt
+    outs:
+    - checkpoints/walker2d-medium-replay/dt/seed2/model.pt
+    - checkpoints/walker2d-medium-replay/dt/seed2/history.json
+  evaluate-walker2d-medium-replay-dt-seed2:
+    cmd: sdmb --profile mujoco evaluate walker2d-medium-replay dt 2
+    deps:
+    - checkpoints/walker2d-medium-replay/dt/seed2/model.pt
+    - checkpoints/walker2d-medium-replay/dt/seed2/history.json
+    params:
+    - device
+    - profiles.quick.evaluation
+    outs:
+    - results/runs/walker2d-medium-replay/dt/seed2/metrics.json:
+        cache: false
+  energy-walker2d-medium-replay-dt-seed2:
+    cmd: sdmb --profile mujoco energy walker2d-medium-replay dt 2
+    deps:
+    - checkpoints/walker2d-medium-replay/dt/seed2/model.pt
+    - results/runs/walker2d-medium-replay/dt/seed2/metrics.json
+    - sdmb/running/energy.py
+    params:
+    - device
+    - energy
+    outs:
+    - results/runs/walker2d-medium-replay/dt/seed2/energy.json:
+        cache: false
+  train-walker2d-medium-replay-pssa-seed0:
+    cmd: sdmb --profile mujoco train walker2d-medium-replay pssa 0
+    deps:
+    - data/walker2d-medium-replay
+    - sdmb/running/training.py
+    - sdmb/running/trajectories.py
+    - sdmb/running/evaluation.py
+    - sdmb/models/methods.py
+    - sdmb/data/datasets.py
+    - baselines/pssa.py
+    - sdmb/models/spiking.py
+    params:
+    - device
+    - methods.pssa
+    - profiles.quick.train
+    - profiles.mujoco.overrides.pssa
+    - profiles.quick.overrides.pssa
+    outs:
+    - checkpoints/walker2d-medium-replay/pssa/seed0/model.pt
+    - checkpoints/walker2d-medium-replay/pssa/seed0/history.json
+  evaluate-walker2d-medium-replay-pssa-seed0:
+    cmd: sdmb --profile mujoco evaluate walker2d-medium-replay pssa 0
+    deps:
+    - checkpoints/walker2d-medium-replay/pssa/seed0/model.pt
+    - checkpoints/walker2d-medium-replay/pssa/seed0/history.json
+    params:
+    - device
+    - profiles.quick.evaluation
+    outs:
+    - results/runs/walker2d-medium-replay/pssa/seed0/metrics.json:
+        cache: false
+  energy-walker2d-medium-replay-pssa-seed0:
+    cmd: sdmb --profile mujoco energy walker2d-medium-replay pssa 0
+    deps:
+    - checkpoints/walker2d-medium-replay/pssa/seed0/model.pt
+    - results/runs/walker2d-medium-replay/pssa/seed0/metrics.json
+    - sdmb/running/energy.py
+    params:
+    - device
+    - energy
+    outs:
+    - results/runs/walker2d-medium-replay/pssa/seed0/energy.json:
+        cache: false
+  train-walker2d-medium-replay-pssa-seed1:
+    cmd: sdmb --profile mujoco train walker2d-medium-replay pssa 1
+    deps:
+    - data/walker2d-medium-replay
+    - sdmb/running/training.py
+    - sdmb/running/trajectories.py
+    - sdmb/running/evaluation.py
+    - sdmb/models/methods.py
+    - sdmb/data/datasets.py
+    - baselines/pssa.py
+    - sdmb/models/spiking.py
+    params:
+    - device
+    - methods.pssa
+    - profiles.quick.train
+    - profiles.mujoco.overrides.pssa
+    - profiles.quick.overrides.pssa
+    outs:
+    - checkpoints/walker2d-medium-replay/pssa/seed1/model.pt
+    - checkpoints/walker2d-medium-replay/pssa/seed1/history.json
+  evaluate-walker2d-medium-replay-pssa-seed1:
+    cmd: sdmb --profile mujoco evaluate walker2d-medium-replay pssa 1
+    deps:
+    - checkpoints/walker2d-medium-replay/pssa/seed1/model.pt
+    - checkpoints/walker2d-medium-replay/pssa/seed1/history.json
+    params:
+    - device
+    - profiles.quick.evaluation
+    outs:
+    - results/runs/walker2d-medium-replay/pssa/seed1/metrics.json:
+        cache: false
+  energy-walker2d-medium-replay-pssa-seed1:
+    cmd: sdmb --profile mujoco energy walker2d-medium-replay pssa 1
+    deps:
+    - checkpoints/walker2d-medium-replay/pssa/seed1/model.pt
+    - results/runs/walker2d-medium-replay/pssa/seed1/metrics.json
+    - sdmb/running/energy.py
+    params:
+    - device
+    - energy
+    outs:
+    - results/runs/walker2d-medium-replay/pssa/seed1/energy.json:
+        cache: false
+  train-walker2d-medium-replay-pssa-seed2:
+    cmd: sdmb --profile mujoco train walker2d-medium-replay pssa 2
+    deps:
+    - data/walker2d-medium-replay
+    - sdmb/running/training.py
+    - sdmb/running/trajectories.py
+    - sdmb/running/evaluation.py
+    - sdmb/models/methods.py
+    - sdmb/data/datasets.py
+    - baselines/pssa.py
+    - sdmb/models/spiking.py
+    params:
+    - device
+    - methods.pssa
+    - profiles.quick.train
+    - profiles.mujoco.overrides.pssa
+    - profiles.quick.overrides.pssa
+    outs:
+    - checkpoints/walker2d-medium-replay/pssa/seed2/model.pt
+    - checkpoints/walker2d-medium-replay/pssa/seed2/history.json
+  evaluate-walker2d-medium-replay-pssa-seed2:
+    cmd: sdmb --profile mujoco evaluate walker2d-medium-replay pssa 2
+    deps:
+    - checkpoints/walker2d-medium-replay/pssa/seed2/model.pt
+    - checkpoints/walker2d-medium-replay/pssa/seed2/history.json
+    params:
+    - device
+    - profiles.quick.evaluation
+    outs:
+    - results/runs/walker2d-medium-replay/pssa/seed2/metrics.json:
+        cache: false
+  energy-walker2d-medium-replay-pssa-seed2:
+    cmd: sdmb --profile mujoco energy walker2d-medium-replay pssa 2
+    deps:
+    - checkpoints/walker2d-medium-replay/pssa/seed2/model.pt
+    - results/runs/walker2d-medium-replay/pssa/seed2/metrics.json
+    - sdmb/running/energy.py
+    params:
+    - device
+    - energy
+    outs:
+    - results/runs/walker2d-medium-replay/pssa/seed2/energy.json:
+        cache: false
+  train-walker2d-medium-replay-sdmb-seed0:
+    cmd: sdmb --profile mujoco train walker2d-medium-replay sdmb 0
+    deps:
+    - data/walker2d-medium-replay
+    - sdmb/running/training.py
+    - sdmb/running/trajectories.py
+    - sdmb/running/evaluation.py
+    - sdmb/models/methods.py
+    - sdmb/data/datasets.py
+    - baselines/pssa.py
+    - sdmb/models/spiking.py
+    - sdmb/method/bottleneck.py
+    - sdmb/method/information.py
+    params:
+    - device
+    - methods.sdmb
+    - profiles.quick.train
+    - profiles.mujoco.overrides.sdmb
+    - profiles.quick.overrides.sdmb
+    outs:
+    - checkpoints/walker2d-medium-replay/sdmb/seed0/model.pt
+    - checkpoints/walker2d-medium-replay/sdmb/seed0/history.json
+  evaluate-walker2d-medium-replay-sdmb-seed0:
+    cmd: sdmb --profile mujoco evaluate walker2d-medium-replay sdmb 0
+    deps:
+    - checkpoints/walker2d-medium-replay/sdmb/seed0/model.pt
+    - checkpoints/walker2d-medium-replay/sdmb/seed0/history.json
+    params:
+    - device
+    - profiles.quick.evaluation
+    outs:
+    - results/runs/walker2d-medium-replay/sdmb/seed0/metrics.json:
+        cache: false
+  energy-walker2d-medium-replay-sdmb-seed0:
+    cmd: sdmb --profile mujoco energy walker2d-medium-replay sdmb 0
+    deps:
+    - checkpoints/walker2d-medium-replay/sdmb/seed0/model.pt
+    - results/runs/walker2d-medium-replay/sdmb/seed0/metrics.json
+    - sdmb/running/energy.py
+    params:
+    - device
+    - energy
+    outs:
+    - results/runs/walker2d-medium-replay/sdmb/seed0/energy.json:
+        cache: false
+  train-walker2d-medium-replay-sdmb-seed1:
+    cmd: sdmb --profile mujoco train walker2d-medium-replay sdmb 1
+    deps:
+    - data/walker2d-medium-replay
+    - sdmb/running/training.py
+    - sdmb/running/trajectories.py
+    - sdmb/running/evaluation.py
+    - sdmb/models/methods.py
+    - sdmb/data/datasets.py
+    - baselines/pssa.py
+    - sdmb/models/spiking.py
+    - sdmb/method/bottleneck.py
+    - sdmb/method/information.py
+    params:
+    - device
+    - methods.sdmb
+    - profiles.quick.train
+    - profiles.mujoco.overrides.sdmb
+    - profiles.quick.overrides.sdmb
+    outs:
+    - checkpoints/walker2d-medium-replay/sdmb/seed1/model.pt
+    - checkpoints/walker2d-medium-replay/sdmb/seed1/history.json
+  evaluate-walker2d-medium-replay-sdmb-seed1:
+    cmd: sdmb --profile mujoco evaluate walker2d-medium-replay sdmb 1
+    deps:
+    - checkpoints/walker2d-medium-replay/sdmb/seed1/model.pt
+    - checkpoints/walker2d-medium-replay/sdmb/seed1/history.json
+    params:
+    - device
+    - profiles.quick.evaluation
+    outs:
+    - results/runs/walker2d-medium-replay/sdmb/seed1/metrics.json:
+        cache: false
+  energy-walker2d-medium-replay-sdmb-seed1:
+    cmd: sdmb --profile mujoco energy walker2d-medium-replay sdmb 1
+    deps:
+    - checkpoints/walker2d-medium-replay/sdmb/seed1/model.pt
+    - results/runs/walker2d-medium-replay/sdmb/seed1/metrics.json
+    - sdmb/running/energy.py
+    params:
+    - device
+    - energy
+    outs:
+    - results/runs/walker2d-medium-replay/sdmb/seed1/energy.json:
+        cache: false
+  train-walker2d-medium-replay-sdmb-seed2:
+    cmd: sdmb --profile mujoco train walker2d-medium-replay sdmb 2
+    deps:
+    - data/walker2d-medium-replay
+    - sdmb/running/training.py
+    - sdmb/running/trajectories.py
+    - sdmb/running/evaluation.py
+    - sdmb/models/methods.py
+    - sdmb/data/datasets.py
+    - baselines/pssa.py
+    - sdmb/models/spiking.py
+    - sdmb/method/bottleneck.py
+    - sdmb/method/information.py
+    params:
+    - device
+    - methods.sdmb
+    - profiles.quick.train
+    - profiles.mujoco.overrides.sdmb
+    - profiles.quick.overrides.sdmb
+    outs:
+    - checkpoints/walker2d-medium-replay/sdmb/seed2/model.pt
+    - checkpoints/walker2d-medium-replay/sdmb/seed2/history.json
+  evaluate-walker2d-medium-replay-sdmb-seed2:
+    cmd: sdmb --profile mujoco evaluate walker2d-medium-replay sdmb 2
+    deps:
+    - checkpoints/walker2d-medium-replay/sdmb/seed2/model.pt
+    - checkpoints/walker2d-medium-replay/sdmb/seed2/history.json
+    params:
+    - device
+    - profiles.quick.evaluation
+    outs:
+    - results/runs/walker2d-medium-replay/sdmb/seed2/metrics.json:
+        cache: false
+  energy-walker2d-medium-replay-sdmb-seed2:
+    cmd: sdmb --profile mujoco energy walker2d-medium-replay sdmb 2
+    deps:
+    - checkpoints/walker2d-medium-replay/sdmb/seed2/model.pt
+    - results/runs/walker2d-medium-replay/sdmb/seed2/metrics.json
+    - sdmb/running/energy.py
+    params:
+    - device
+    - energy
+    outs:
+    - results/runs/walker2d-medium-replay/sdmb/seed2/energy.json:
+        cache: false
+  train-walker2d-medium-replay-sdmb-rtg-seed0:
+    cmd: sdmb --profile mujoco train walker2d-medium-replay sdmb-rtg 0
+    deps:
+    - data/walker2d-medium-replay
+    - sdmb/running/training.py
+    - sdmb/running/trajectories.py
+    - sdmb/running/evaluation.py
+    - sdmb/models/methods.py
+    - sdmb/data/datasets.py
+    - baselines/pssa.py
+    - sdmb/models/spiking.py
+    - sdmb/method/bottleneck.py
+    - sdmb/method/information.py
+    params:
+    - device
+    - methods.sdmb-rtg
+    - profiles.quick.train
+    - profiles.mujoco.overrides.sdmb-rtg
+    outs:
+    - checkpoints/walker2d-medium-replay/sdmb-rtg/seed0/model.pt
+    - checkpoints/walker2d-medium-replay/sdmb-rtg/seed0/history.json
+  evaluate-walker2d-medium-replay-sdmb-rtg-seed0:
+    cmd: sdmb --profile mujoco evaluate walker2d-medium-replay sdmb-rtg 0
+    deps:
+    - checkpoints/walker2d-medium-replay/sdmb-rtg/seed0/model.pt
+    - checkpoints/walker2d-medium-replay/sdmb-rtg/seed0/history.json
+    params:
+    - device
+    - profiles.quick.evaluation
+    outs:
+    - results/runs/walker2d-medium-replay/sdmb-rtg/seed0/metrics.json:
+        cache: false
+  energy-walker2d-medium-replay-sdmb-rtg-seed0:
+    cmd: sdmb --profile mujoco energy walker2d-medium-replay sdmb-rtg 0
+    deps:
+    - checkpoints/walker2d-medium-replay/sdmb-rtg/seed0/model.pt
+    - results/runs/walker2d-medium-replay/sdmb-rtg/seed0/metrics.json
+    - sdmb/running/energy.py
+    params:
+    - device
+    - energy
+    outs:
+    - results/runs/walker2d-medium-replay/sdmb-rtg/seed0/energy.json:
+        cache: false
+  train-walker2d-medium-replay-sdmb-rtg-seed1:
+    cmd: sdmb --profile mujoco train walker2d-medium-replay sdmb-rtg 1
+    deps:
+    - data/walker2d-medium-replay
+    - sdmb/running/training.py
+    - sdmb/running/trajectories.py
+    - sdmb/running/evaluation.py
+    - sdmb/models/methods.py
+    - sdmb/data/datasets.py
+    - baselines/pssa.py
+    - sdmb/models/spiking.py
+    - sdmb/method/bottleneck.py
+    - sdmb/method/information.py
+    params:
+    - device
+    - methods.sdmb-rtg
+    - profiles.quick.train
+    - profiles.mujoco.overrides.sdmb-rtg
+    outs:
+    - checkpoints/walker2d-medium-replay/sdmb-rtg/seed1/model.pt
+    - checkpoints/walker2d-medium-replay/sdmb-rtg/seed1/history.json
+  evaluate-walker2d-medium-replay-sdmb-rtg-seed1:
+    cmd: sdmb --profile mujoco evaluate walker2d-medium-replay sdmb-rtg 1
+    deps:
+    - checkpoints/walker2d-medium-replay/sdmb-rtg/seed1/model.pt
+    - checkpoints/walker2d-medium-replay/sdmb-rtg/seed1/history.json
+    params:
+    - device
+    - profiles.quick.evaluation
+    outs:
+    - results/runs/walker2d-medium-replay/sdmb-rtg/seed1/metrics.json:
+        cache: false
+  energy-walker2d-medium-replay-sdmb-rtg-seed1:
+    cmd: sdmb --profile mujoco energy walker2d-medium-replay sdmb-rtg 1
+    deps:
+    - checkpoints/walker2d-medium-replay/sdmb-rtg/seed1/model.pt
+    - results/runs/walker2d-medium-replay/sdmb-rtg/seed1/metrics.json
+    - sdmb/running/energy.py
+    params:
+    - device
+    - energy
+    outs:
+    - results/runs/walker2d-medium-replay/sdmb-rtg/seed1/energy.json:
+        cache: false
+  train-walker2d-medium-replay-sdmb-rtg-seed2:
+    cmd: sdmb --profile mujoco train walker2d-medium-replay sdmb-rtg 2
+    deps:
+    - data/walker2d-medium-replay
+    - sdmb/running/training.py
+    - sdmb/running/trajectories.py
+    - sdmb/running/evaluation.py
+    - sdmb/models/methods.py
+    - sdmb/data/datasets.py
+    - baselines/pssa.py
+    - sdmb/models/spiking.py
+    - sdmb/method/bottleneck.py
+    - sdmb/method/information.py
+    params:
+    - device
+    - methods.sdmb-rtg
+    - profiles.quick.train
+    - profiles.mujoco.overrides.sdmb-rtg
+    outs:
+    - checkpoints/walker2d-medium-replay/sdmb-rtg/seed2/model.pt
+    - checkpoints/walker2d-medium-replay/sdmb-rtg/seed2/history.json
+  evaluate-walker2d-medium-replay-sdmb-rtg-seed2:
+    cmd: sdmb --profile mujoco evaluate walker2d-medium-replay sdmb-rtg 2
+    deps:
+    - checkpoints/walker2d-medium-replay/sdmb-rtg/seed2/model.pt
+    - checkpoints/walker2d-medium-replay/sdmb-rtg/seed2/history.json
+    params:
+    - device
+    - profiles.quick.evaluation
+    outs:
+    - results/runs/walker2d-medium-replay/sdmb-rtg/seed2/metrics.json:
+        cache: false
+  energy-walker2d-medium-replay-sdmb-rtg-seed2:
+    cmd: sdmb --profile mujoco energy walker2d-medium-replay sdmb-rtg 2
+    deps:
+    - checkpoints/walker2d-medium-replay/sdmb-rtg/seed2/model.pt
+    - results/runs/walker2d-medium-replay/sdmb-rtg/seed2/metrics.json
+    - sdmb/running/energy.py
+    params:
+    - device
+    - energy
+    outs:
+    - results/runs/walker2d-medium-replay/sdmb-rtg/seed2/energy.json:
+        cache: false
+  train-walker2d-medium-replay-sdmb-noentropy-seed0:
+    cmd: sdmb --profile mujoco train walker2d-medium-replay sdmb-noentropy 0
+    deps:
+    - data/walker2d-medium-replay
+    - sdmb/running/training.py
+    - sdmb/running/trajectories.py
+    - sdmb/running/evaluation.py
+    - sdmb/models/methods.py
+    - sdmb/data/datasets.py
+    - baselines/pssa.py
+    - sdmb/models/spiking.py
+    - sdmb/method/bottleneck.py
+    - sdmb/method/information.py
+    params:
+    - device
+    - methods.sdmb-noentropy
+    - profiles.quick.train
+    - profiles.mujoco.overrides.sdmb-noentropy
+    - profiles.quick.overrides.sdmb-noentropy
+    outs:
+    - checkpoints/walker2d-medium-replay/sdmb-noentropy/seed0/model.pt
+    - checkpoints/walker2d-medium-replay/sdmb-noentropy/seed0/history.json
+  evaluate-walker2d-medium-replay-sdmb-noentropy-seed0:
+    cmd: sdmb --profile mujoco evaluate walker2d-medium-replay sdmb-noentropy 0
+    deps:
+    - checkpoints/walker2d-medium-replay/sdmb-noentropy/seed0/model.pt
+    - checkpoints/walker2d-medium-replay/sdmb-noentropy/seed0/history.json
+    params:
+    - device
+    - profiles.quick.evaluation
+    outs:
+    - results/runs/walker2d-medium-replay/sdmb-noentropy/seed0/metrics.json:
+        cache: false
+  energy-walker2d-medium-replay-sdmb-noentropy-seed0:
+    cmd: sdmb --profile mujoco energy walker2d-medium-replay sdmb-noentropy 0
+    deps:
+    - checkpoints/walker2d-medium-replay/sdmb-noentropy/seed0/model.pt
+    - results/runs/walker2d-medium-replay/sdmb-noentropy/seed0/metrics.json
+    - sdmb/running/energy.py
+    params:
+    - device
+    - energy
+    outs:
+    - results/runs/walker2d-medium-replay/sdmb-noentropy/seed0/energy.json:
+        cache: false
+  train-walker2d-medium-replay-sdmb-noentropy-seed1:
+    cmd: sdmb --profile mujoco train walker2d-medium-replay sdmb-noentropy 1
+    deps:
+    - data/walker2d-medium-replay
+    - sdmb/running/training.py
+    - sdmb/running/trajectories.py
+    - sdmb/running/evaluation.py
+    - sdmb/models/methods.py
+    - sdmb/data/datasets.py
+    - baselines/pssa.py
+    - sdmb/models/spiking.py
+    - sdmb/method/bottleneck.py
+    - sdmb/method/information.py
+    params:
+    - device
+    - methods.sdmb-noentropy
+    - profiles.quick.train
+    - profiles.mujoco.overrides.sdmb-noentropy
+    - profiles.quick.overrides.sdmb-noentropy
+    outs:
+    - checkpoints/walker2d-medium-replay/sdmb-noentropy/seed1/model.pt
+    - checkpoints/walker2d-medium-replay/sdmb-noentropy/seed1/history.json
+  evaluate-walker2d-medium-replay-sdmb-noentropy-seed1:
+    cmd: sdmb --profile mujoco evaluate walker2d-medium-replay sdmb-noentropy 1
+    deps:
+    - checkpoints/walker2d-medium-replay/sdmb-noentropy/seed1/model.pt
+    - checkpoints/walker2d-medium-replay/sdmb-noentropy/seed1/history.json
+    params:
+    - device
+    - profiles.quick.evaluation
+    outs:
+    - results/runs/walker2d-medium-replay/sdmb-noentropy/seed1/metrics.json:
+        cache: false
+  energy-walker2d-medium-replay-sdmb-noentropy-seed1:
+    cmd: sdmb --profile mujoco energy walker2d-medium-replay sdmb-noentropy 1
+    deps:
+    - checkpoints/walker2d-medium-replay/sdmb-noentropy/seed1/model.pt
+    - results/runs/walker2d-medium-replay/sdmb-noentropy/seed1/metrics.json
+    - sdmb/running/energy.py
+    params:
+    - device
+    - energy
+    outs:
+    - results/runs/walker2d-medium-replay/sdmb-noentropy/seed1/energy.json:
+        cache: false
+  train-walker2d-medium-replay-sdmb-noentropy-seed2:
+    cmd: sdmb --profile mujoco train walker2d-medium-replay sdmb-noentropy 2
+    deps:
+    - data/walker2d-medium-replay
+    - sdmb/running/training.py
+    - sdmb/running/trajectories.py
+    - sdmb/running/evaluation.py
+    - sdmb/models/methods.py
+    - sdmb/data/datasets.py
+    - baselines/pssa.py
+    - sdmb/models/spiking.py
+    - sdmb/method/bottleneck.py
+    - sdmb/method/information.py
+    params:
+    - device
+    - methods.sdmb-noentropy
+    - profiles.quick.train
+    - profiles.mujoco.overrides.sdmb-noentropy
+    - profiles.quick.overrides.sdmb-noentropy
+    outs:
+    - checkpoints/walker2d-medium-replay/sdmb-noentropy/seed2/model.pt
+    - checkpoints/walker2d-medium-replay/sdmb-noentropy/seed2/history.json
+  evaluate-walker2d-medium-replay-sdmb-noentropy-seed2:
+    cmd: sdmb --profile mujoco evaluate walker2d-medium-replay sdmb-noentropy 2
+    deps:
+    - checkpoints/walker2d-medium-replay/sdmb-noentropy/seed2/model.pt
+    - checkpoints/walker2d-medium-replay/sdmb-noentropy/seed2/history.json
+    params:
+    - device
+    - profiles.quick.evaluation
+    outs:
+    - results/runs/walker2d-medium-replay/sdmb-noentropy/seed2/metrics.json:
+        cache: false
+  energy-walker2d-medium-replay-sdmb-noentropy-seed2:
+    cmd: sdmb --profile mujoco energy walker2d-medium-replay sdmb-noentropy 2
+    deps:
+    - checkpoints/walker2d-medium-replay/sdmb-noentropy/seed2/model.pt
+    - results/runs/walker2d-medium-replay/sdmb-noentropy/seed2/metrics.json
+    - sdmb/running/energy.py
+    params:
+    - device
+    - energy
+    outs:
+    - results/runs/walker2d-medium-replay/sdmb-noentropy/seed2/energy.json:
+        cache: false
+  train-walker2d-medium-replay-sdmb-rtg-noentropy-seed0:
+    cmd: sdmb --profile mujoco train walker2d-medium-replay sdmb-rtg-noentropy 0
+    deps:
+    - data/walker2d-medium-replay
+    - sdmb/running/training.py
+    - sdmb/running/trajectories.py
+    - sdmb/running/evaluation.py
+    - sdmb/models/methods.py
+    - sdmb/data/datasets.py
+    - baselines/pssa.py
+    - sdmb/models/spiking.py
+    - sdmb/method/bottleneck.py
+    - sdmb/method/information.py
+    params:
+    - device
+    - methods.sdmb-rtg-noentropy
+    - profiles.quick.train
+    - profiles.mujoco.overrides.sdmb-rtg-noentropy
+    outs:
+    - checkpoints/walker2d-medium-replay/sdmb-rtg-noentropy/seed0/model.pt
+    - checkpoints/walker2d-medium-replay/sdmb-rtg-noentropy/seed0/history.json
+  evaluate-walker2d-medium-replay-sdmb-rtg-noentropy-seed0:
+    cmd: sdmb --profile mujoco evaluate walker2d-medium-replay sdmb-rtg-noentropy 0
+    deps:
+    - checkpoints/walker2d-medium-replay/sdmb-rtg-noentropy/seed0/model.pt
+    - checkpoints/walker2d-medium-replay/sdmb-rtg-noentropy/seed0/history.json
+    params:
+    - device
+    - profiles.quick.evaluation
+    outs:
+    - results/runs/walker2d-medium-replay/sdmb-rtg-noentropy/seed0/metrics.json:
+        cache: false
+  energy-walker2d-medium-replay-sdmb-rtg-noentropy-seed0:
+    cmd: sdmb --profile mujoco energy walker2d-medium-replay sdmb-rtg-noentropy 0
+    deps:
+    - checkpoints/walker2d-medium-replay/sdmb-rtg-noentropy/seed0/model.pt
+    - results/runs/walker2d-medium-replay/sdmb-rtg-noentropy/seed0/metrics.json
+    - sdmb/running/energy.py
+    params:
+    - device
+    - energy
+    outs:
+    - results/runs/walker2d-medium-replay/sdmb-rtg-noentropy/seed0/energy.json:
+        cache: false
+  train-walker2d-medium-replay-sdmb-rtg-noentropy-seed1:
+    cmd: sdmb --profile mujoco train walker2d-medium-replay sdmb-rtg-noentropy 1
+    deps:
+    - data/walker2d-medium-replay
+    - sdmb/running/training.py
+    - sdmb/running/trajectories.py
+    - sdmb/running/evaluation.py
+    - sdmb/models/methods.py
+    - sdmb/data/datasets.py
+    - baselines/pssa.py
+    - sdmb/models/spiking.py
+    - sdmb/method/bottleneck.py
+    - sdmb/method/information.py
+    params:
+    - device
+    - methods.sdmb-rtg-noentropy
+    - profiles.quick.train
+    - profiles.mujoco.overrides.sdmb-rtg-noentropy
+    outs:
+    - checkpoints/walker2d-medium-replay/sdmb-rtg-noentropy/seed1/model.pt
+    - checkpoints/walker2d-medium-replay/sdmb-rtg-noentropy/seed1/history.json
+  evaluate-walker2d-medium-replay-sdmb-rtg-noentropy-seed1:
+    cmd: sdmb --profile mujoco evaluate walker2d-medium-replay sdmb-rtg-noentropy 1
+    deps:
+    - checkpoints/walker2d-medium-replay/sdmb-rtg-noentropy/seed1/model.pt
+    - checkpoints/walker2d-medium-replay/sdmb-rtg-noentropy/seed1/history.json
+    params:
+    - device
+    - profiles.quick.evaluation
+    outs:
+    - results/runs/walker2d-medium-replay/sdmb-rtg-noentropy/seed1/metrics.json:
+        cache: false
+  energy-walker2d-medium-replay-sdmb-rtg-noentropy-seed1:
+    cmd: sdmb --profile mujoco energy walker2d-medium-replay sdmb-rtg-noentropy 1
+    deps:
+    - checkpoints/walker2d-medium-replay/sdmb-rtg-noentropy/seed1/model.pt
+    - results/runs/walker2d-medium-replay/sdmb-rtg-noentropy/seed1/metrics.json
+    - sdmb/running/energy.py
+    params:
+    - device
+    - energy
+    outs:
+    - results/runs/walker2d-medium-replay/sdmb-rtg-noentropy/seed1/energy.json:
+        cache: false
+  train-walker2d-medium-replay-sdmb-rtg-noentropy-seed2:
+    cmd: sdmb --profile mujoco train walker2d-medium-replay sdmb-rtg-noentropy 2
+    deps:
+    - data/walker2d-medium-replay
+    - sdmb/running/training.py
+    - sdmb/running/trajectories.py
+    - sdmb/running/evaluation.py
+    - sdmb/models/methods.py
+    - sdmb/data/datasets.py
+    - baselines/pssa.py
+    - sdmb/models/spiking.py
+    - sdmb/method/bottleneck.py
+    - sdmb/method/information.py
+    params:
+    - device
+    - methods.sdmb-rtg-noentropy
+    - profiles.quick.train
+    - profiles.mujoco.overrides.sdmb-rtg-noentropy
+    outs:
+    - checkpoints/walker2d-medium-replay/sdmb-rtg-noentropy/seed2/model.pt
+    - checkpoints/walker2d-medium-replay/sdmb-rtg-noentropy/seed2/history.json
+  evaluate-walker2d-medium-replay-sdmb-rtg-noentropy-seed2:
+    cmd: sdmb --profile mujoco evaluate walker2d-medium-replay sdmb-rtg-noentropy 2
+    deps:
+    - checkpoints/walker2d-medium-replay/sdmb-rtg-noentropy/seed2/model.pt
+    - checkpoints/walker2d-medium-replay/sdmb-rtg-noentropy/seed2/history.json
+    params:
+    - device
+    - profiles.quick.evaluation
+    outs:
+    - results/runs/walker2d-medium-replay/sdmb-rtg-noentropy/seed2/metrics.json:
+        cache: false
+  energy-walker2d-medium-replay-sdmb-rtg-noentropy-seed2:
+    cmd: sdmb --profile mujoco energy walker2d-medium-replay sdmb-rtg-noentropy 2
+    deps:
+    - checkpoints/walker2d-medium-replay/sdmb-rtg-noentropy/seed2/model.pt
+    - results/runs/walker2d-medium-replay/sdmb-rtg-noentropy/seed2/metrics.json
+    - sdmb/running/energy.py
+    params:
+    - device
+    - energy
+    outs:
+    - results/runs/walker2d-medium-replay/sdmb-rtg-noentropy/seed2/energy.json:
+        cache: false
   availability:
     cmd: sdmb --profile mujoco plan --output results/availability.json
     deps:
@@ -1838,6 +3617,48 @@ stages:
     - results/runs/hopper-medium-replay/sdmb-rtg-noentropy/seed0/metrics.json
     - results/runs/hopper-medium-replay/sdmb-rtg-noentropy/seed1/metrics.json
     - results/runs/hopper-medium-replay/sdmb-rtg-noentropy/seed2/metrics.json
+    - results/runs/walker2d-medium/bc/seed0/metrics.json
+    - results/runs/walker2d-medium/bc/seed1/metrics.json
+    - results/runs/walker2d-medium/bc/seed2/metrics.json
+    - results/runs/walker2d-medium/dt/seed0/metrics.json
+    - results/runs/walker2d-medium/dt/seed1/metrics.json
+    - results/runs/walker2d-medium/dt/seed2/metrics.json
+    - results/runs/walker2d-medium/pssa/seed0/metrics.json
+    - results/runs/walker2d-medium/pssa/seed1/metrics.json
+    - results/runs/walker2d-medium/pssa/seed2/metrics.json
+    - results/runs/walker2d-medium/sdmb/seed0/metrics.json
+    - results/runs/walker2d-medium/sdmb/seed1/metrics.json
+    - results/runs/walker2d-medium/sdmb/seed2/metrics.json
+    - results/runs/walker2d-medium/sdmb-rtg/seed0/metrics.json
+    - results/runs/walker2d-medium/sdmb-rtg/seed1/metrics.json
+    - results/runs/walker2d-medium/sdmb-rtg/seed2/metrics.json
+    - results/runs/walker2d-medium/sdmb-noentropy/seed0/metrics.json
+    - results/runs/walker2d-medium/sdmb-noentropy/seed1/metrics.json
+    - results/runs/walker2d-medium/sdmb-noentropy/seed2/metrics.json
+    - results/runs/walker2d-medium/sdmb-rtg-noentropy/seed0/metrics.json
+    - results/runs/walker2d-medium/sdmb-rtg-noentropy/seed1/metrics.json
+    - results/runs/walker2d-medium/sdmb-rtg-noentropy/seed2/metrics.json
+    - results/runs/walker2d-medium-replay/bc/seed0/metrics.json
+    - results/runs/walker2d-medium-replay/bc/seed1/metrics.json
+    - results/runs/walker2d-medium-replay/bc/seed2/metrics.json
+    - results/runs/walker2d-medium-replay/dt/seed0/metrics.json
+    - results/runs/walker2d-medium-replay/dt/seed1/metrics.json
+    - results/runs/walker2d-medium-replay/dt/seed2/metrics.json
+    - results/runs/walker2d-medium-replay/pssa/seed0/metrics.json
+    - results/runs/walker2d-medium-replay/pssa/seed1/metrics.json
+    - results/runs/walker2d-medium-replay/pssa/seed2/metrics.json
+    - results/runs/walker2d-medium-replay/sdmb/seed0/metrics.json
+    - results/runs/walker2d-medium-replay/sdmb/seed1/metrics.json
+    - results/runs/walker2d-medium-replay/sdmb/seed2/metrics.json
+    - results/runs/walker2d-medium-replay/sdmb-rtg/seed0/metrics.json
+    - results/runs/walker2d-medium-replay/sdmb-rtg/seed1/metrics.json
+    - results/runs/walker2d-medium-replay/sdmb-rtg/seed2/metrics.json
+    - results/runs/walker2d-medium-replay/sdmb-noentropy/seed0/metrics.json
+    - results/runs/walker2d-medium-replay/sdmb-noentropy/seed1/metrics.json
+    - results/runs/walker2d-medium-replay/sdmb-noentropy/seed2/metrics.json
+    - results/runs/walker2d-medium-replay/sdmb-rtg-noentropy/seed0/metrics.json
+    - results/runs/walker2d-medium-replay/sdmb-rtg-noentropy/seed1/metrics.json
+    - results/runs/walker2d-medium-replay/sdmb-rtg-noentropy/seed2/metrics.json
     - results/runs/hopper-medium/dt/seed0/energy.json
     - results/runs/hopper-medium/dt/seed1/energy.json
     - results/runs/hopper-medium/dt/seed2/energy.json
@@ -1874,6 +3695,42 @@ stages:
     - results/runs/hopper-medium-replay/sdmb-rtg-noentropy/seed0/energy.json
     - results/runs/hopper-medium-replay/sdmb-rtg-noentropy/seed1/energy.json
     - results/runs/hopper-medium-replay/sdmb-rtg-noentropy/seed2/energy.json
+    - results/runs/walker2d-medium/dt/seed0/energy.json
+    - results/runs/walker2d-medium/dt/seed1/energy.json
+    - results/runs/walker2d-medium/dt/seed2/energy.json
+    - results/runs/walker2d-medium/pssa/seed0/energy.json
+    - results/runs/walker2d-medium/pssa/seed1/energy.json
+    - results/runs/walker2d-medium/pssa/seed2/energy.json
+    - results/runs/walker2d-medium/sdmb/seed0/energy.json
+    - results/runs/walker2d-medium/sdmb/seed1/energy.json
+    - results/runs/walker2d-medium/sdmb/seed2/energy.json
+    - results/runs/walker2d-medium/sdmb-rtg/seed0/energy.json
+    - results/runs/walker2d-medium/sdmb-rtg/seed1/energy.json
+    - results/runs/walker2d-medium/sdmb-rtg/seed2/energy.json
+    - results/runs/walker2d-medium/sdmb-noentropy/seed0/energy.json
+    - results/runs/walker2d-medium/sdmb-noentropy/seed1/energy.json
+    - results/runs/walker2d-medium/sdmb-noentropy/seed2/energy.json
+    - results/runs/walker2d-medium/sdmb-rtg-noentropy/seed0/energy.json
+    - results/runs/walker2d-medium/sdmb-rtg-noentropy/seed1/energy.json
+    - results/runs/walker2d-medium/sdmb-rtg-noentropy/seed2/energy.json
+    - results/runs/walker2d-medium-replay/dt/seed0/energy.json
+    - results/runs/walker2d-medium-replay/dt/seed1/energy.json
+    - results/runs/walker2d-medium-replay/dt/seed2/energy.json
+    - results/runs/walker2d-medium-replay/pssa/seed0/energy.json
+    - results/runs/walker2d-medium-replay/pssa/seed1/energy.json
+    - results/runs/walker2d-medium-replay/pssa/seed2/energy.json
+    - results/runs/walker2d-medium-replay/sdmb/seed0/energy.json
+    - results/runs/walker2d-medium-replay/sdmb/seed1/energy.json
+    - results/runs/walker2d-medium-replay/sdmb/seed2/energy.json
+    - results/runs/walker2d-medium-replay/sdmb-rtg/seed0/energy.json
+    - results/runs/walker2d-medium-replay/sdmb-rtg/seed1/energy.json
+    - results/runs/walker2d-medium-replay/sdmb-rtg/seed2/energy.json
+    - results/runs/walker2d-medium-replay/sdmb-noentropy/seed0/energy.json
+    - results/runs/walker2d-medium-replay/sdmb-noentropy/seed1/energy.json
+    - results/runs/walker2d-medium-replay/sdmb-noentropy/seed2/energy.json
+    - results/runs/walker2d-medium-replay/sdmb-rtg-noentropy/seed0/energy.json
+    - results/runs/walker2d-medium-replay/sdmb-rtg-noentropy/seed1/energy.json
+    - results/runs/walker2d-medium-replay/sdmb-rtg-noentropy/seed2/energy.json
     - sdmb/reports
     - paper/reported.csv
     params:
@@ -1940,8 +3797,11 @@ stages:
     cmd: sdmb --profile mujoco record
     deps:
     - data/behaviour/hopper
+    - data/behaviour/walker2d
     - data/hopper-medium
     - data/hopper-medium-replay
+    - data/walker2d-medium
+    - data/walker2d-medium-replay
     - checkpoints/hopper-medium/bc/seed0/model.pt
     - checkpoints/hopper-medium/bc/seed0/history.json
     - results/runs/hopper-medium/bc/seed0/metrics.json
@@ -2104,6 +3964,168 @@ stages:
     - checkpoints/hopper-medium-replay/sdmb-rtg-noentropy/seed2/history.json
     - results/runs/hopper-medium-replay/sdmb-rtg-noentropy/seed2/metrics.json
     - results/runs/hopper-medium-replay/sdmb-rtg-noentropy/seed2/energy.json
+    - checkpoints/walker2d-medium/bc/seed0/model.pt
+    - checkpoints/walker2d-medium/bc/seed0/history.json
+    - results/runs/walker2d-medium/bc/seed0/metrics.json
+    - checkpoints/walker2d-medium/bc/seed1/model.pt
+    - checkpoints/walker2d-medium/bc/seed1/history.json
+    - results/runs/walker2d-medium/bc/seed1/metrics.json
+    - checkpoints/walker2d-medium/bc/seed2/model.pt
+    - checkpoints/walker2d-medium/bc/seed2/history.json
+    - results/runs/walker2d-medium/bc/seed2/metrics.json
+    - checkpoints/walker2d-medium/dt/seed0/model.pt
+    - checkpoints/walker2d-medium/dt/seed0/history.json
+    - results/runs/walker2d-medium/dt/seed0/metrics.json
+    - results/runs/walker2d-medium/dt/seed0/energy.json
+    - checkpoints/walker2d-medium/dt/seed1/model.pt
+    - checkpoints/walker2d-medium/dt/seed1/history.json
+    - results/runs/walker2d-medium/dt/seed1/metrics.json
+    - results/runs/walker2d-medium/dt/seed1/energy.json
+    - checkpoints/walker2d-medium/dt/seed2/model.pt
+    - checkpoints/walker2d-medium/dt/seed2/history.json
+    - results/runs/walker2d-medium/dt/seed2/metrics.json
+    - results/runs/walker2d-medium/dt/seed2/energy.json
+    - checkpoints/walker2d-medium/pssa/seed0/model.pt
+    - checkpoints/walker2d-medium/pssa/seed0/history.json
+    - results/runs/walker2d-medium/pssa/seed0/metrics.json
+    - results/runs/walker2d-medium/pssa/seed0/energy.json
+    - checkpoints/walker2d-medium/pssa/seed1/model.pt
+    - checkpoints/walker2d-medium/pssa/seed1/history.json
+    - results/runs/walker2d-medium/pssa/seed1/metrics.json
+    - results/runs/walker2d-medium/pssa/seed1/energy.json
+    - checkpoints/walker2d-medium/pssa/seed2/model.pt
+    - checkpoints/walker2d-medium/pssa/seed2/history.json
+    - results/runs/walker2d-medium/pssa/seed2/metrics.json
+    - results/runs/walker2d-medium/pssa/seed2/energy.json
+    - checkpoints/walker2d-medium/sdmb/seed0/model.pt
+    - checkpoints/walker2d-medium/sdmb/seed0/history.json
+    - results/runs/walker2d-medium/sdmb/seed0/metrics.json
+    - results/runs/walker2d-medium/sdmb/seed0/energy.json
+    - checkpoints/walker2d-medium/sdmb/seed1/model.pt
+    - checkpoints/walker2d-medium/sdmb/seed1/history.json
+    - results/runs/walker2d-medium/sdmb/seed1/metrics.json
+    - results/runs/walker2d-medium/sdmb/seed1/energy.json
+    - checkpoints/walker2d-medium/sdmb/seed2/model.pt
+    - checkpoints/walker2d-medium/sdmb/seed2/history.json
+    - results/runs/walker2d-medium/sdmb/seed2/metrics.json
+    - results/runs/walker2d-medium/sdmb/seed2/energy.json
+    - checkpoints/walker2d-medium/sdmb-rtg/seed0/model.pt
+    - checkpoints/walker2d-medium/sdmb-rtg/seed0/history.json
+    - results/runs/walker2d-medium/sdmb-rtg/seed0/metrics.json
+    - results/runs/walker2d-medium/sdmb-rtg/seed0/energy.json
+    - checkpoints/walker2d-medium/sdmb-rtg/seed1/model.pt
+    - checkpoints/walker2d-medium/sdmb-rtg/seed1/history.json
+    - results/runs/walker2d-medium/sdmb-rtg/seed1/metrics.json
+    - results/runs/walker2d-medium/sdmb-rtg/seed1/energy.json
+    - checkpoints/walker2d-medium/sdmb-rtg/seed2/model.pt
+    - checkpoints/walker2d-medium/sdmb-rtg/seed2/history.json
+    - results/runs/walker2d-medium/sdmb-rtg/seed2/metrics.json
+    - results/runs/walker2d-medium/sdmb-rtg/seed2/energy.json
+    - checkpoints/walker2d-medium/sdmb-noentropy/seed0/model.pt
+    - checkpoints/walker2d-medium/sdmb-noentropy/seed0/history.json
+    - results/runs/walker2d-medium/sdmb-noentropy/seed0/metrics.json
+    - results/runs/walker2d-medium/sdmb-noentropy/seed0/energy.json
+    - checkpoints/walker2d-medium/sdmb-noentropy/seed1/model.pt
+    - checkpoints/walker2d-medium/sdmb-noentropy/seed1/history.json
+    - results/runs/walker2d-medium/sdmb-noentropy/seed1/metrics.json
+    - results/runs/walker2d-medium/sdmb-noentropy/seed1/energy.json
+    - checkpoints/walker2d-medium/sdmb-noentropy/seed2/model.pt
+    - checkpoints/walker2d-medium/sdmb-noentropy/seed2/history.json
+    - results/runs/walker2d-medium/sdmb-noentropy/seed2/metrics.json
+    - results/runs/walker2d-medium/sdmb-noentropy/seed2/energy.json
+    - checkpoints/walker2d-medium/sdmb-rtg-noentropy/seed0/model.pt
+    - checkpoints/walker2d-medium/sdmb-rtg-noentropy/seed0/history.json
+    - results/runs/walker2d-medium/sdmb-rtg-noentropy/seed0/metrics.json
+    - results/runs/walker2d-medium/sdmb-rtg-noentropy/seed0/energy.json
+    - checkpoints/walker2d-medium/sdmb-rtg-noentropy/seed1/model.pt
+    - checkpoints/walker2d-medium/sdmb-rtg-noentropy/seed1/history.json
+    - results/runs/walker2d-medium/sdmb-rtg-noentropy/seed1/metrics.json
+    - results/runs/walker2d-medium/sdmb-rtg-noentropy/seed1/energy.json
+    - checkpoints/walker2d-medium/sdmb-rtg-noentropy/seed2/model.pt
+    - checkpoints/walker2d-medium/sdmb-rtg-noentropy/seed2/history.json
+    - results/runs/walker2d-medium/sdmb-rtg-noentropy/seed2/metrics.json
+    - results/runs/walker2d-medium/sdmb-rtg-noentropy/seed2/energy.json
+    - checkpoints/walker2d-medium-replay/bc/seed0/model.pt
+    - checkpoints/walker2d-medium-replay/bc/seed0/history.json
+    - results/runs/walker2d-medium-replay/bc/seed0/metrics.json
+    - checkpoints/walker2d-medium-replay/bc/seed1/model.pt
+    - checkpoints/walker2d-medium-replay/bc/seed1/history.json
+    - results/runs/walker2d-medium-replay/bc/seed1/metrics.json
+    - checkpoints/walker2d-medium-replay/bc/seed2/model.pt
+    - checkpoints/walker2d-medium-replay/bc/seed2/history.json
+    - results/runs/walker2d-medium-replay/bc/seed2/metrics.json
+    - checkpoints/walker2d-medium-replay/dt/seed0/model.pt
+    - checkpoints/walker2d-medium-replay/dt/seed0/history.json
+    - results/runs/walker2d-medium-replay/dt/seed0/metrics.json
+    - results/runs/walker2d-medium-replay/dt/seed0/energy.json
+    - checkpoints/walker2d-medium-replay/dt/seed1/model.pt
+    - checkpoints/walker2d-medium-replay/dt/seed1/history.json
+    - results/runs/walker2d-medium-replay/dt/seed1/metrics.json
+    - results/runs/walker2d-medium-replay/dt/seed1/energy.json
+    - checkpoints/walker2d-medium-replay/dt/seed2/model.pt
+    - checkpoints/walker2d-medium-replay/dt/seed2/history.json
+    - results/runs/walker2d-medium-replay/dt/seed2/metrics.json
+    - results/runs/walker2d-medium-replay/dt/seed2/energy.json
+    - checkpoints/walker2d-medium-replay/pssa/seed0/model.pt
+    - checkpoints/walker2d-medium-replay/pssa/seed0/history.json
+    - results/runs/walker2d-medium-replay/pssa/seed0/metrics.json
+    - results/runs/walker2d-medium-replay/pssa/seed0/energy.json
+    - checkpoints/walker2d-medium-replay/pssa/seed1/model.pt
+    - checkpoints/walker2d-medium-replay/pssa/seed1/history.json
+    - results/runs/walker2d-medium-replay/pssa/seed1/metrics.json
+    - results/runs/walker2d-medium-replay/pssa/seed1/energy.json
+    - checkpoints/walker2d-medium-replay/pssa/seed2/model.pt
+    - checkpoints/walker2d-medium-replay/pssa/seed2/history.json
+    - results/runs/walker2d-medium-replay/pssa/seed2/metrics.json
+    - results/runs/walker2d-medium-replay/pssa/seed2/energy.json
+    - checkpoints/walker2d-medium-replay/sdmb/seed0/model.pt
+    - checkpoints/walker2d-medium-replay/sdmb/seed0/history.json
+    - results/runs/walker2d-medium-replay/sdmb/seed0/metrics.json
+    - results/runs/walker2d-medium-replay/sdmb/seed0/energy.json
+    - checkpoints/walker2d-medium-replay/sdmb/seed1/model.pt
+    - checkpoints/walker2d-medium-replay/sdmb/seed1/history.json
+    - results/runs/walker2d-medium-replay/sdmb/seed1/metrics.json
+    - results/runs/walker2d-medium-replay/sdmb/seed1/energy.json
+    - checkpoints/walker2d-medium-replay/sdmb/seed2/model.pt
+    - checkpoints/walker2d-medium-replay/sdmb/seed2/history.json
+    - results/runs/walker2d-medium-replay/sdmb/seed2/metrics.json
+    - results/runs/walker2d-medium-replay/sdmb/seed2/energy.json
+    - checkpoints/walker2d-medium-replay/sdmb-rtg/seed0/model.pt
+    - checkpoints/walker2d-medium-replay/sdmb-rtg/seed0/history.json
+    - results/runs/walker2d-medium-replay/sdmb-rtg/seed0/metrics.json
+    - results/runs/walker2d-medium-replay/sdmb-rtg/seed0/energy.json
+    - checkpoints/walker2d-medium-replay/sdmb-rtg/seed1/model.pt
+    - checkpoints/walker2d-medium-replay/sdmb-rtg/seed1/history.json
+    - results/runs/walker2d-medium-replay/sdmb-rtg/seed1/metrics.json
+    - results/runs/walker2d-medium-replay/sdmb-rtg/seed1/energy.json
+    - checkpoints/walker2d-medium-replay/sdmb-rtg/seed2/model.pt
+    - checkpoints/walker2d-medium-replay/sdmb-rtg/seed2/history.json
+    - results/runs/walker2d-medium-replay/sdmb-rtg/seed2/metrics.json
+    - results/runs/walker2d-medium-replay/sdmb-rtg/seed2/energy.json
+    - checkpoints/walker2d-medium-replay/sdmb-noentropy/seed0/model.pt
+    - checkpoints/walker2d-medium-replay/sdmb-noentropy/seed0/history.json
+    - results/runs/walker2d-medium-replay/sdmb-noentropy/seed0/metrics.json
+    - results/runs/walker2d-medium-replay/sdmb-noentropy/seed0/energy.json
+    - checkpoints/walker2d-medium-replay/sdmb-noentropy/seed1/model.pt
+    - checkpoints/walker2d-medium-replay/sdmb-noentropy/seed1/history.json
+    - results/runs/walker2d-medium-replay/sdmb-noentropy/seed1/metrics.json
+    - results/runs/walker2d-medium-replay/sdmb-noentropy/seed1/energy.json
+    - checkpoints/walker2d-medium-replay/sdmb-noentropy/seed2/model.pt
+    - checkpoints/walker2d-medium-replay/sdmb-noentropy/seed2/history.json
+    - results/runs/walker2d-medium-replay/sdmb-noentropy/seed2/metrics.json
+    - results/runs/walker2d-medium-replay/sdmb-noentropy/seed2/energy.json
+    - checkpoints/walker2d-medium-replay/sdmb-rtg-noentropy/seed0/model.pt
+    - checkpoints/walker2d-medium-replay/sdmb-rtg-noentropy/seed0/history.json
+    - results/runs/walker2d-medium-replay/sdmb-rtg-noentropy/seed0/metrics.json
+    - results/runs/walker2d-medium-replay/sdmb-rtg-noentropy/seed0/energy.json
+    - checkpoints/walker2d-medium-replay/sdmb-rtg-noentropy/seed1/model.pt
+    - checkpoints/walker2d-medium-replay/sdmb-rtg-noentropy/seed1/history.json
+    - results/runs/walker2d-medium-replay/sdmb-rtg-noentropy/seed1/metrics.json
+    - results/runs/walker2d-medium-replay/sdmb-rtg-noentropy/seed1/energy.json
+    - checkpoints/walker2d-medium-replay/sdmb-rtg-noentropy/seed2/model.pt
+    - checkpoints/walker2d-medium-replay/sdmb-rtg-noentropy/seed2/history.json
+    - results/runs/walker2d-medium-replay/sdmb-rtg-noentropy/seed2/metrics.json
+    - results/runs/walker2d-medium-replay/sdmb-rtg-noentropy/seed2/energy.json
     - results/availability.json
     - results/tables.md
     - results/tables.csv
@@ -2116,6 +4138,7 @@ stages:
     - generation.defaults
     - profiles.mujoco.generation.domains.hopper
     - profiles.quick.generation.domains.hopper
+    - profiles.mujoco.generation.domains.walker2d
     - profiles.quick.dataset_sources
     - device
     - methods.bc

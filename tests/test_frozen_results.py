@@ -49,6 +49,8 @@ def test_committed_runs_are_the_default_profile_and_complete():
     params = load_params(ROOT / "params.yaml")
     profile = get_profile(params)
     runs = list(csv.DictReader((ROOT / "results/runs.csv").open()))
-    assert {r["profile"] for r in runs if r["status"] == "ok"} == {profile.name}
+    # a run adopted from the profile growing this one (docs/MUJOCO.md) says it was made there, with this one's settings
+    built_on = {name for name, raw in params["profiles"].items() if isinstance(raw, dict) and raw.get("base") == profile.name}
+    assert {r["profile"] for r in runs if r["status"] == "ok"} <= {profile.name, *built_on}
     done = {(r["task"], r["method"], int(r["seed"])) for r in runs if r["status"] == "ok"}
     assert done == {(t, m, s) for t in profile.tasks for m in profile.methods for s in profile.seeds}
