@@ -6,7 +6,7 @@ from dataclasses import replace
 from pathlib import Path
 
 from sdmb.core.layout import Paths
-from sdmb.pipeline.config import get_profile, load_params
+from sdmb.pipeline.config import get_profile, load_params, profiles_built_on
 from sdmb.pipeline.stages import plan, report_settings, stage_appendix
 from sdmb.reports import build_tables
 from sdmb.reports.published import committed_studies
@@ -50,7 +50,6 @@ def test_committed_runs_are_the_default_profile_and_complete():
     profile = get_profile(params)
     runs = list(csv.DictReader((ROOT / "results/runs.csv").open()))
     # a run adopted from the profile growing this one (docs/MUJOCO.md) says it was made there, with this one's settings
-    built_on = {name for name, raw in params["profiles"].items() if isinstance(raw, dict) and raw.get("base") == profile.name}
-    assert {r["profile"] for r in runs if r["status"] == "ok"} <= {profile.name, *built_on}
+    assert {r["profile"] for r in runs if r["status"] == "ok"} <= {profile.name, *profiles_built_on(params["profiles"], profile.name)}
     done = {(r["task"], r["method"], int(r["seed"])) for r in runs if r["status"] == "ok"}
     assert done == {(t, m, s) for t in profile.tasks for m in profile.methods for s in profile.seeds}

@@ -62,13 +62,7 @@ def adopt(params: dict, frozen: Profile, frozen_paths: Paths, source: str, sourc
         raise UserError(f"sdmb adopt: {clashes[0]} is in the frozen tree already, with other contents: "
                         "move it aside (or delete it) and run `sdmb adopt` again.")
     write_record(frozen_paths, frozen.name, {**ours, **rewritten})
-    moved = []
-    for src, dst in copies:
-        if dst.exists():
-            _check_same(src, dst)  # the frozen tree has this domain's policy already (hopper's, for hopper-medium-expert)
-        elif src.exists():
-            _copy(src, dst)
-            moved.append(dst)
+    moved = _copy_missing(copies)  # the frozen tree may have a domain's policy already (hopper's, for hopper-medium-expert)
     for src, dst in moves:
         if src.exists() and not dst.exists():
             dst.parent.mkdir(parents=True, exist_ok=True)
@@ -84,30 +78,20 @@ def borrow(params: dict, growing: Profile, growing_paths: Paths, frozen: str, fr
     """Copy the frozen tree's behaviour policies of `domains` into the growing tree; returns what was copied."""
     planned = plan(growing, growing_paths)
     unplanned = [d for d in domains if d not in planned.behaviour_domains]
-    if unplanned or not domains:
-        raise UserError(f"sdmb borrow: profile '{growing.name}' trains no behaviour policy for "
-                        f"{unplanned[0] if unplanned else 'no domain named'}: name one of "
-                        f"{', '.join(sorted(planned.behaviour_domains))}.")
-    write_stamps(Graph(params, growing, growing_paths, planned))
-    copies = [pair for d in domains for pair in ((frozen_paths.behaviour_dir(d), growing_paths.behaviour_dir(d)),
-                                                 (frozen_paths.benchmark(f"behaviour-{d}"), growing_paths.benchmark(f"behaviour-{d}")))]
-    missing = [src for src, _ in copies[::2] if not src.is_dir()]
+    if unplanned:
+        raise UserError(f"sdmb borrow: profile '{growing.name}' trains no behaviour policy for {unplanned[0]}: "
+                        f"name one of {', '.join(sorted(planned.behaviour_domains))}.")
+    missing = [frozen_paths.behaviour_dir(d) for d in domains if not frozen_paths.behaviour_dir(d).is_dir()]
     if missing:
         raise UserError(f"sdmb borrow: {missing[0]} is not there: the frozen tree has no such policy to lend "
                         f"(`dvc pull` it, or let profile '{growing.name}' train its own).")
-    theirs = read_record(frozen_paths)
+    write_stamps(Graph(params, growing, growing_paths, planned))
+    copies = _behaviour_pairs(domains, frozen_paths, growing_paths)
     lent = {_moved(key, frozen_paths, growing_paths): _entry(entry, frozen_paths, growing_paths)
-            for key, entry in theirs.items() if _under(key, copies)}
+            for key, entry in read_record(frozen_paths).items() if _under(key, copies)}
     _check_stamps(lent, frozen, growing.name)
     write_record(growing_paths, growing.name, {**read_record(growing_paths), **lent})
-    copied = []
-    for src, dst in copies:
-        if dst.exists():
-            _check_same(src, dst)
-        elif src.exists():
-            _copy(src, dst)
-            copied.append(dst)
-    return copied
+    return _copy_missing(copies)
 
 
 Pairs = list[tuple[Path, Path]]
@@ -117,14 +101,31 @@ def _folders(planned, tasks: Sequence[str], frozen: Paths, source: Paths) -> tup
     """(source, destination) of what is copied (the domains' behaviour policies) and of what is moved (each
     task's dataset, checkpoints, runs and benchmark files)."""
     domains = dict.fromkeys(get_task(t).domain for t in tasks if get_task(t).domain in planned.behaviour_domains)
-    copies = [(source.behaviour_dir(d), frozen.behaviour_dir(d)) for d in domains]
-    copies += [(source.benchmark(f"behaviour-{d}"), frozen.benchmark(f"behaviour-{d}")) for d in domains]
+    copies = _behaviour_pairs(domains, source, frozen)
     moves = []
     for task in tasks:
         moves += [(source.dataset_dir(task), frozen.dataset_dir(task)),
                   (source.benchmark(f"dataset-{task}"), frozen.benchmark(f"dataset-{task}")),
                   (source.checkpoints / task, frozen.checkpoints / task), (source.runs / task, frozen.runs / task)]
     return copies, moves
+
+
+def _behaviour_pairs(domains, source: Paths, destination: Paths) -> Pairs:
+    """(source, destination) of each domain's behaviour policy folder and of its benchmark file."""
+    return [pair for d in domains for pair in ((source.behaviour_dir(d), destination.behaviour_dir(d)),
+                                               (source.benchmark(f"behaviour-{d}"), destination.benchmark(f"behaviour-{d}")))]
+
+
+def _copy_missing(copies: Pairs) -> list[Path]:
+    """Copy each source whose destination is not there yet (one already there must be the same); returns those copied."""
+    copied = []
+    for src, dst in copies:
+        if dst.exists():
+            _check_same(src, dst)
+        elif src.exists():
+            _copy(src, dst)
+            copied.append(dst)
+    return copied
 
 
 def _copy(src: Path, dst: Path) -> None:

@@ -136,13 +136,17 @@ def growing_profiles(params: dict, name: str) -> dict[str, list[str]]:
     profiles = params["profiles"]
     own = set(resolve_profile(profiles, name)["tasks"])
     grown = {}
-    for child, raw in profiles.items():
-        if isinstance(raw, dict) and raw.get("base") == name:
-            missing = [t for t in resolve_profile(profiles, child)["tasks"]
-                       if t not in own and TASKS.get(t) is not None and TASKS[t].paper_table]
-            if missing:
-                grown[child] = missing
+    for child in profiles_built_on(profiles, name):
+        missing = [t for t in resolve_profile(profiles, child)["tasks"]
+                   if t not in own and TASKS.get(t) is not None and TASKS[t].paper_table]
+        if missing:
+            grown[child] = missing
     return grown
+
+
+def profiles_built_on(profiles: dict, name: str) -> list[str]:
+    """The profiles whose `base` is `name` (their own settings are its, but for what they set)."""
+    return [child for child, raw in profiles.items() if isinstance(raw, dict) and raw.get("base") == name]
 
 
 def _swept_methods(params: dict, name: str, raw: dict) -> list[str]:
