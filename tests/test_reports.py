@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import re
 import shutil
 from pathlib import Path
@@ -16,7 +17,8 @@ from sdmb.core.layout import Paths
 from sdmb.reports import Plan, PlannedRun, ReportSettings, build_appendix, build_tables
 from sdmb.reports.appendix import compile_pdf, escape
 from sdmb.reports.collect import collect_runs, expects_energy, mean_of_last
-from sdmb.reports.grids import Section, hyperparameter_grid
+from sdmb.reports.grids import Section, energy_totals_grid, hyperparameter_grid
+from sdmb.reports.report import assemble_report
 from sdmb.reports.statistics import (
                                      AGGREGATES,
                                      compute_aggregates,
@@ -353,6 +355,22 @@ def test_energy_table_has_components_in_rows_and_methods_in_columns(workspace):
     assert "Total energy below PSSA's: SDMB 50.0% ± 0.0 (n=3), Δ +0.3 points (paper: SDMB 49.7%; 49.7% from its table 4)." in long
     assert "| total | 400.0 ± 0.0 | 410.5 | -10.5 |" in long
 
+
+
+def test_energy_totals_have_a_row_per_task_and_the_papers_row_last(workspace):
+    """Table 4b, the appendix's energy for every task: one total per method and task, the paper's row last."""
+    report = assemble_report(workspace["paths"], workspace["plan"], SETTINGS)
+    first = report.energy[0]
+    other = dataclasses.replace(first, task="walker2d-medium")
+    grid = energy_totals_grid([first, other])
+    labels = [f"{c.group} {c.label}".strip() for c in grid.columns]
+    assert labels[:4] == ["Task", "total (µJ) DT", "total (µJ) PSSA", "total (µJ) SDMB"]
+    assert "SDMB below PSSA (%) SDMB" in labels
+    rows = {r[0].text: [c.text for c in r[1:]] for r in grid.rows}
+    assert list(rows) == [TASK_MR, "walker2d-medium", f"paper ({TASK_MR})"]
+    assert rows[TASK_MR][:3] == ["400.0 ± 0.0", "100.0 ± 0.0", "50.0 ± 0.0"] == rows["walker2d-medium"][:3]
+    assert rows[f"paper ({TASK_MR})"][:3] == ["410.5", "96.1", "48.3"] and rows[f"paper ({TASK_MR})"][-1] == "49.7"
+    assert grid.rules == {2} and any("SDMB w/o entropy" in f for f in grid.footnotes)
 
 def test_aggregates_in_tables_md(workspace):
     section = _section(workspace["md"], "Aggregate statistics")

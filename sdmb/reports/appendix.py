@@ -34,6 +34,7 @@ from sdmb.reports.grids import (
                                 aggregate_grid,
                                 dataset_grid,
                                 energy_grid,
+                                energy_totals_grid,
                                 hyperparameter_grid,
                                 score_grids,
                                 )
@@ -230,8 +231,17 @@ def _energy(report: Report, params: Mapping[str, Any]) -> str:
         r"A layer whose input is spikes performs $\#\mathrm{SOP} = \text{firing rate} \times T \times$ its dense "
         "operations accumulates; a layer whose input is real-valued (the embedding, the prediction head and every "
         "DT layer) performs multiply-accumulates. Firing rates are measured on evaluation rollouts, not assumed.",
-        render_grid(energy_grid(report.energy)),
+        *_energy_grids(report.energy),
     ])
+
+
+def _energy_grids(tables) -> list[str]:
+    """Table 4's components for the paper's task (else the first), and 4b's totals when there are more tasks."""
+    shown = [t for t in tables if t.comparable] or tables[:1]
+    grids = [render_grid(energy_grid(shown))]
+    if len(tables) > len(shown):
+        grids.append(render_grid(energy_totals_grid(tables)))
+    return grids
 
 
 def _figures(figures: list[Figure], figures_dir: str | os.PathLike, out_path: str | os.PathLike) -> str:
@@ -241,7 +251,7 @@ def _figures(figures: list[Figure], figures_dir: str | os.PathLike, out_path: st
         pdf = figure.path(figures_dir, "pdf")
         if pdf.exists():
             rel = Path(os.path.relpath(pdf.resolve(), base)).as_posix()
-            graphic = rf"\includegraphics[width=\linewidth,height=0.27\textheight,keepaspectratio]{{{rel}}}"
+            graphic = rf"\includegraphics[width=\linewidth,height=0.2\textheight,keepaspectratio]{{{rel}}}"
         else:
             graphic = rf"\fbox{{figure {escape(pdf.name)} not built: run \texttt{{sdmb tables}}}}"
         caption = rf"{{{escape(figure.title)}. {escape(figure.caption)}}}\label{{fig:{_label(figure.stem)}}}"

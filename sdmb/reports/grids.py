@@ -327,6 +327,45 @@ def energy_grid(tables: list[EnergyTable]) -> Grid:
     return Grid("4", "Table 4: energy per component", caption, columns, rows, rules, footnotes, key="table4")
 
 
+def energy_totals_grid(tables: list[EnergyTable]) -> Grid:
+    """Table 4b: one row per task, each method's total and each SDMB reading's saving vs PSSA.
+
+    The appendix shows table 4's component rows for the paper's own task only and this for every
+    task, so that it stays within its pages at nine tasks; tables.md keeps every task's components.
+    """
+    methods = list(dict.fromkeys(m for t in tables for m in t.methods))
+    savings = list(dict.fromkeys(m for t in tables for m in t.reductions))
+    columns = [Column("Task", align="l")] + [Column(display_name(m), "total (µJ)") for m in methods]
+    columns += [Column(display_name(m), "SDMB below PSSA (%)") for m in savings]
+    rows: list[list[Cell] | Section] = []
+    empty = _Empty()
+    for table in tables:
+        cells = [Cell(table.task)]
+        for method in methods:
+            cell = table.cells.get(("total", method))
+            if cell is None or cell.summary is None:
+                empty.add(_energy_reason(table, method), table.task, display_name(method))
+            cells.append(Cell("" if cell is None or cell.summary is None else fmt_energy(cell.summary)))
+        for method in savings:
+            mine = table.reductions.get(method)
+            cells.append(Cell("" if mine is None else fmt_summary(mine)))
+        rows.append(cells)
+    paper = [Cell(f"paper ({ENERGY_TASK})")]
+    for method in methods:
+        value = next((c.paper for t in tables if (c := t.cells.get(("total", method))) is not None), None)
+        paper.append(Cell(_paper(value) if value is not None else ""))
+    paper += [Cell(fmt(PAPER_ENERGY_REDUCTION_PCT)) for _ in savings]
+    rows.append(paper)
+    footnote = empty.footnote([t.task for t in tables], [display_name(m) for m in methods])
+    footnotes = [footnote] if footnote else []
+    footnotes.append("Every task's components are in tables.md and in the energy figure; the paper's row is its "
+                     f"table 4 ({ENERGY_TASK} only) and its abstract's {PAPER_ENERGY_REDUCTION_PCT}%.")
+    caption = ("Theoretical inference energy per task: total µJ per inference and each SDMB reading's saving vs PSSA "
+               "(paired by seed), mean ± std over seeds.")
+    return Grid("4b", "Table 4b: energy per task", caption, columns, rows, {len(rows) - 1}, footnotes,
+                key="table4b")
+
+
 def _energy_reason(table: EnergyTable, method: str) -> str:
     return MISSING_ENERGY if method in table.files_missing else table.notes.get(method) or "no energy measured"
 
