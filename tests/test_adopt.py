@@ -60,7 +60,7 @@ def test_an_adopted_task_is_up_to_date_in_its_new_tree_and_a_second_call_moves_n
         "moved 0 folders into out/smoke; now `sdmb dvc-yaml` and `snakemake --cores 2 results/tables.md`")
 
 
-def test_adopt_refuses_a_task_with_runs_missing_or_made_with_other_settings(smoke_made_by_snakemake, tmp_path):
+def test_adopt_refuses_a_task_with_runs_missing_made_with_other_settings_or_held_by_a_run(smoke_made_by_snakemake, tmp_path):
     workdir = _growing_tree(smoke_made_by_snakemake, tmp_path)
     command = ["sdmb", "--profile", "smoke", "adopt", "--from", "smoke-next", TASK]
     metrics = workdir / f"out/smoke-next/results/runs/{TASK}/dt/seed0/metrics.json"
@@ -72,12 +72,23 @@ def test_adopt_refuses_a_task_with_runs_missing_or_made_with_other_settings(smok
         f"(`sdmb --profile smoke-next resume --tasks {TASK}`, with the task still in profiles.smoke-next.tasks).")
     metrics.write_bytes(kept)
     params = workdir / "params.yaml"  # smoke's learning rate changed since smoke-next's runs were made
-    edited = yaml.safe_load(params.read_text())
+    original = params.read_text()
+    edited = yaml.safe_load(original)
     edited["profiles"]["smoke"]["train"]["lr"] = 2.0e-3
     params.write_text(yaml.safe_dump(edited, sort_keys=False))
     refused = subprocess.run(command, cwd=workdir, capture_output=True, text=True)
     assert refused.returncode == 2 and "was made with other settings than profile 'smoke'" in refused.stderr
     assert not (workdir / "out/smoke/results/runs").exists()  # nothing moved
+    params.write_text(original)
+    lock = workdir / ".snakemake/locks/0.output.lock"  # a resume of smoke-next still running: it writes the same record
+    lock.parent.mkdir(parents=True, exist_ok=True)
+    lock.write_text(f"out/smoke-next/results/runs/{TASK}/dt/seed0/metrics.json\n")
+    refused = subprocess.run(command, cwd=workdir, capture_output=True, text=True)
+    assert refused.returncode == 2 and refused.stderr.strip() == (
+        "sdmb: error: sdmb adopt: a Snakemake run holds out/smoke-next (.snakemake/locks/0.output.lock): let it end, or if "
+        "none is running (a killed one leaves its locks), `snakemake --unlock`, then run `sdmb adopt` again.")
+    lock.unlink()
+    assert run_in(command, workdir).stdout.startswith("moved 6 folders into out/smoke")
 
 
 def test_a_borrowed_behaviour_policy_is_not_trained_again_in_the_growing_tree(smoke_made_by_snakemake, tmp_path):

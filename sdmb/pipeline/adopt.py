@@ -10,6 +10,9 @@ that the frozen tree's next Snakemake parse finds them up to date (sdmb/pipeline
 runs only its tables. A record whose settings stamp differs from the frozen tree's is refused: those
 runs were made with other settings than the frozen profile's.
 
+Neither runs while a Snakemake run holds the growing tree (its locks, .snakemake/locks/): that run
+writes the same record when each job ends, and one of the two writes would be lost.
+
 Safe to stop at any line: the frozen record is written first (an entry whose file is not there yet is
 a lost output, which plans its job), the folders are moved one `os.replace` each, and the growing
 tree's record drops the moved entries last, so the same command run again finishes the move.
@@ -45,6 +48,7 @@ def adopt(params: dict, frozen: Profile, frozen_paths: Paths, source: str, sourc
     if outside:
         raise UserError(f"sdmb adopt: {outside[0]} is not a task of profile '{frozen.name}': move it in params.yaml from "
                         f"profiles.{source}.tasks to profiles.{frozen.name}.tasks first.")
+    _check_no_run(source_paths, "adopt")
     planned = plan(frozen, frozen_paths)
     write_stamps(Graph(params, frozen, frozen_paths, planned))  # the frozen tree's stamps for the new tasks' jobs
     theirs = read_record(source_paths)
@@ -76,6 +80,7 @@ def adopt(params: dict, frozen: Profile, frozen_paths: Paths, source: str, sourc
 def borrow(params: dict, growing: Profile, growing_paths: Paths, frozen: str, frozen_paths: Paths,
            domains: Sequence[str]) -> list[Path]:
     """Copy the frozen tree's behaviour policies of `domains` into the growing tree; returns what was copied."""
+    _check_no_run(growing_paths, "borrow")
     planned = plan(growing, growing_paths)
     unplanned = [d for d in domains if d not in planned.behaviour_domains]
     if unplanned:
@@ -137,6 +142,15 @@ def _copy(src: Path, dst: Path) -> None:
     partial.parent.mkdir(parents=True, exist_ok=True)
     shutil.copytree(src, partial) if src.is_dir() else shutil.copy2(src, partial)
     os.replace(partial, dst)
+
+
+def _check_no_run(tree: Paths, command: str) -> None:
+    """No Snakemake run in this folder holds a file of the tree (its lock files name each job's inputs and outputs)."""
+    root = f"{tree.root.as_posix().rstrip('/')}/"
+    for lock in sorted(Path(".snakemake/locks").glob("*.lock")):
+        if any(line.startswith(root) for line in lock.read_text(errors="replace").splitlines()):
+            raise UserError(f"sdmb {command}: a Snakemake run holds {tree.root} ({lock}): let it end, or if none is "
+                            f"running (a killed one leaves its locks), `snakemake --unlock`, then run `sdmb {command}` again.")
 
 
 def _check_complete(planned, tasks: Sequence[str], source: str, source_paths: Paths, theirs: dict) -> None:
