@@ -92,6 +92,16 @@ def test_medium_and_expert_are_stochastic_rollouts_and_medium_expert_joins_them(
         assert data.info["reference"] == training["reference"]
         assert data.info["generation"]["algorithm"] == "ppo"
         assert data.info["generation"]["config"] == TINY.as_dict()
+    assert "expert_level" not in medium.info  # only data with an expert half say how expert it is
+    level = both.info["expert_level"]
+    expert_returns = [float(np.sum(t["rewards"])) for t in both.trajectories[len(medium.trajectories):]]
+    low, high = training["reference"]
+    assert level["return_mean"] == pytest.approx(np.mean(expert_returns)) and level["episodes"] == len(expert_returns)
+    assert level["normalized_mean"] == pytest.approx(100 * (np.mean(expert_returns) - low) / (high - low))
+    assert level["target_return"] == TINY.expert_return and level["target_source"] == "the domain's expert return"
+    assert level["reached"] == (np.mean(expert_returns) >= (1 - TINY.calibration_tolerance) * TINY.expert_return)
+    assert level["policy"] == {"step": training["expert"]["step"], "return": training["expert"]["return"],
+                               "learner_steps": training["steps"], "algorithm": "ppo"}
 
 
 def test_minari_normalises_with_the_same_reference(generated):

@@ -6,6 +6,7 @@ import dataclasses
 import re
 import shutil
 from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 import pandas as pd
@@ -16,9 +17,9 @@ from sdmb.core.io import read_json, sha256_of, write_json
 from sdmb.core.layout import Paths
 from sdmb.reports import Plan, PlannedRun, ReportSettings, build_appendix, build_tables
 from sdmb.reports.appendix import compile_pdf, escape
-from sdmb.reports.collect import collect_runs, expects_energy, mean_of_last
-from sdmb.reports.grids import Section, energy_totals_grid, hyperparameter_grid
-from sdmb.reports.report import assemble_report
+from sdmb.reports.collect import RunRecord, collect_runs, expects_energy, mean_of_last
+from sdmb.reports.grids import Section, dataset_grid, energy_totals_grid, expert_levels_note, hyperparameter_grid
+from sdmb.reports.report import DatasetInfo, assemble_report
 from sdmb.reports.statistics import (
                                      AGGREGATES,
                                      compute_aggregates,
@@ -26,6 +27,7 @@ from sdmb.reports.statistics import (
                                      interval_estimates,
                                      probability_of_improvement,
                                      )
+from sdmb.reports.tables import data_caveats
 
 REPORTED = Path(__file__).resolve().parents[1] / "paper" / "reported.csv"
 REPS = 200  # bootstrap replicates in tests: enough for the known bounds below, fast
@@ -371,6 +373,25 @@ def test_energy_totals_have_a_row_per_task_and_the_papers_row_last(workspace):
     assert rows[TASK_MR][:3] == ["400.0 ± 0.0", "100.0 ± 0.0", "50.0 ± 0.0"] == rows["walker2d-medium"][:3]
     assert rows[f"paper ({TASK_MR})"][:3] == ["410.5", "96.1", "48.3"] and rows[f"paper ({TASK_MR})"][-1] == "49.7"
     assert grid.rules == {2} and any("SDMB w/o entropy" in f for f in grid.footnotes)
+
+
+def test_an_expert_half_below_d4rls_is_named_in_the_dataset_table_and_the_score_tables():
+    """Issue 27: where a 2-core budget stops short of D4RL's expert, no table passes the data for D4RL's."""
+    level = {"return_mean": 5500.2, "normalized_mean": 46.9, "episodes": 1000, "target_return": 10656.43,
+             "target_normalized": 88.1, "target_source": "D4RL's expert data", "reached": False,
+             "policy": {"step": 980000, "return": 5567.9, "learner_steps": 1000448, "algorithm": "ppo"}}
+    task = "halfcheetah-medium-expert"
+    report = SimpleNamespace(datasets={task: DatasetInfo(task, "generated", expert_level=level)},
+                             plan=Plan([], frozenset(), {}))
+    notes = " ".join(dataset_grid(report).footnotes)
+    assert (f"Expert level: {task}, expert half 5500.2 (norm. 46.9) against D4RL's expert data 10656.4 (norm. 88.1), "
+            "not reached: the best policy of 1000448 PPO learner steps (its step 980000) stands in for D4RL's expert.") in notes
+    assert expert_levels_note(report.datasets) in notes and expert_levels_note({"hopper-medium": DatasetInfo("hopper-medium")}) == ""
+    run = RunRecord(task, "bc", 0, Path("m.json"), Path("e.json"), metrics={"dataset": {"expert_level": level}, "protocol": {}})
+    assert any(n.startswith(f"{task}: the expert half of the data is below D4RL's expert level") for n in data_caveats([run], [task]))
+    reached = RunRecord(task, "bc", 0, Path("m.json"), Path("e.json"),
+                        metrics={"dataset": {"expert_level": {**level, "reached": True}}, "protocol": {}})
+    assert data_caveats([reached], [task]) == []
 
 def test_aggregates_in_tables_md(workspace):
     section = _section(workspace["md"], "Aggregate statistics")

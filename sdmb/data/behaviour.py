@@ -288,7 +288,35 @@ def generate_task_datasets(task: Task, folder: Path, behaviour_root: Path, gener
         "curve": training["curve"],
         "config": generation.as_dict(),
     }
-    return {"ids": ids, "reference": tuple(training["reference"]), "generation": details}
+    made = {"ids": ids, "reference": tuple(training["reference"]), "generation": details}
+    if "expert" in QUALITY_PARTS[task.quality]:
+        made["expert_level"] = expert_level(task, folder, training, generation)
+    return made
+
+
+def expert_level(task: Task, folder: Path, training: dict[str, Any], generation: GenerationConfig) -> dict[str, Any]:
+    """The expert half's level beside D4RL's expert data: a 2-core budget may stop short of D4RL's expert
+    (HalfCheetah's 10,656), and then the tables say whose expert it is rather than pass it for D4RL's.
+
+    `reached`: the expert rollouts' mean return is within calibration_tolerance below the target (D4RL's
+    expert data mean where D4RL has one, else the domain's expert return).
+    """
+    with minari_root(folder):
+        data = minari.load_dataset(generated_id(task.domain, "expert"))
+        returns = [float(np.sum(e.rewards)) for e in data.iterate_episodes()]
+    low, high = training["reference"]
+    normalize = lambda r: 100.0 * (r - low) / (high - low)  # noqa: E731
+    d4rl = D4RL_DATASETS.get((task.domain, "expert"))
+    target = d4rl.return_mean if d4rl is not None else float(training["expert_target"])
+    mean = float(np.mean(returns))
+    return {
+        "return_mean": mean, "normalized_mean": normalize(mean), "episodes": len(returns),
+        "policy": {"step": training["expert"]["step"], "return": training["expert"]["return"],
+                   "learner_steps": training["steps"], "algorithm": generation.algorithm},
+        "target_return": target, "target_normalized": normalize(target),
+        "target_source": "D4RL's expert data" if d4rl is not None else "the domain's expert return",
+        "reached": bool(mean >= (1.0 - generation.calibration_tolerance) * target),
+    }
 
 
 def reference_returns(domain: str, random_return: float, best_return: float) -> tuple[float, float]:

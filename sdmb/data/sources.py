@@ -141,7 +141,8 @@ def _from_generation(task: Task, folder: Path, generation: GenerationConfig, beh
         raise _Unavailable(f"{task.quality} data derive from human demonstrations and cannot be generated")
     with atomic_path(folder) as tmp:
         made = generate_task_datasets(task, tmp, behaviour_root, generation)
-        info = record_dataset(task, tmp, made["ids"], "generated", made["reference"], made["generation"])
+        extra = {"expert_level": made["expert_level"]} if "expert_level" in made else None
+        info = record_dataset(task, tmp, made["ids"], "generated", made["reference"], made["generation"], extra)
     return info
 
 

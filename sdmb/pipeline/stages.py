@@ -167,8 +167,9 @@ def stage_evaluate(params: dict, profile: Profile, task_name: str, method: str, 
     summary = lambda e: {k: e[k] for k in ("step", "target", "normalized_mean", "return_mean")}  # noqa: E731
     metrics = {
         "task": task.name, "method": method, "seed": seed, "profile": profile.name,
-        "dataset": {k: dataset.get(k) for k in ("ids", "source", "sha256", "reference", "reference_source", "episodes", "steps",
-                                                "returns", "lengths", "action_bound_fraction", "d4rl")},
+        "dataset": {**{k: dataset.get(k) for k in ("ids", "source", "sha256", "reference", "reference_source", "episodes",
+                                                   "steps", "returns", "lengths", "action_bound_fraction", "d4rl")},
+                    **{k: dataset[k] for k in ("expert_level",) if k in dataset}},  # only where the data have an expert half
         "protocol": {
             "eval_episodes": episodes, "train_eval_episodes": history["config"]["eval_episodes"],
             "obs_noise": evaluation.obs_noise,

@@ -504,6 +504,9 @@ def dataset_grid(report) -> Grid:
                      Cell(f"{reference} {info.reference_source or ''}".strip())])
     footnotes = ["Reference d4rl: D4RL's random / expert returns (d4rl/infos.py); dataset: the dataset's own random "
                  "policy / best behaviour policy. Return (norm.): the mean normalised episode return of the data."]
+    levels = expert_levels_note(report.datasets)
+    if levels:
+        footnotes.append(levels)
     versions = env_versions_note(report.datasets)
     if versions:
         footnotes.append(versions)
@@ -514,6 +517,23 @@ def dataset_grid(report) -> Grid:
         footnotes.append("Unavailable: " + "; ".join(unavailable) + ".")
     return Grid("A1", "Datasets", "The datasets the runs trained on.", columns, rows, footnotes=footnotes,
                 key="datasets")
+
+
+def expert_levels_note(datasets: Mapping[str, Any]) -> str:
+    """'Expert level: ...' for each dataset with an expert half; "" where none has one."""
+    levels = [expert_level_note(task, info.expert_level) for task, info in datasets.items() if info.expert_level]
+    return "Expert level: " + "; ".join(levels) + "." if levels else ""
+
+
+def expert_level_note(task: str, level: Mapping[str, Any]) -> str:
+    """Whose expert a medium-expert task's expert half is: D4RL's level, or the best its learner's budget reached."""
+    policy = level.get("policy") or {}
+    verdict = "reached" if level.get("reached") else (
+        f"not reached: the best policy of {policy.get('learner_steps', '?')} {str(policy.get('algorithm', '')).upper()} "
+        f"learner steps (its step {policy.get('step', '?')}) stands in for D4RL's expert")
+    return (f"{task}, expert half {fmt(float(level['return_mean']))} (norm. {fmt(float(level['normalized_mean']))}) "
+            f"against {level['target_source']} {fmt(float(level['target_return']))} "
+            f"(norm. {fmt(float(level['target_normalized']))}), {verdict}")
 
 
 def aggregate_grid(report, interval_text, improvement_text) -> Grid:

@@ -13,6 +13,7 @@ from sdmb.reports.grids import (
                                 Section,
                                 energy_grid,
                                 env_versions_note,
+                                expert_levels_note,
                                 fmt,
                                 fmt_energy,
                                 fmt_paper,
@@ -122,6 +123,9 @@ def _setup(report: Report) -> str:
     lines += ["", "Reference source `d4rl`: D4RL's random / expert returns (d4rl/infos.py); `dataset`: the dataset's "
               "own random policy / best behaviour policy (locally generated data). — : not recorded (runs evaluated "
               "before the data's return statistics were kept)."]
+    levels = expert_levels_note(report.datasets)
+    if levels:
+        lines += ["", levels]
     beside = _beside_d4rl(report)
     if beside:
         lines += ["", "#### The data beside D4RL's", "", beside]

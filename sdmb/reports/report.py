@@ -44,6 +44,7 @@ class DatasetInfo:
     d4rl_data: bool | None = None  # whether the data are D4RL's own (dataset.json); None: not recorded
     lengths: dict | None = None  # episode-length quartiles {q25, median, q75}; None: not recorded (earlier data)
     action_bound_fraction: float | None = None  # action components at a bound (sdmb/data/datasets.py); None: not recorded
+    expert_level: dict | None = None  # a generated expert half beside D4RL's expert data (sdmb.data.behaviour.expert_level)
 
     @property
     def source_label(self) -> str:
@@ -155,7 +156,7 @@ def dataset_infos(records: list[RunRecord], files: dict[str, dict | None], tasks
             info = DatasetInfo(task, origin="no dataset.json and no run")
         # Return statistics from the first record that has them: runs evaluated before they were
         # recorded have none, and then a dataset.json that has them still fills the cells.
-        for key in ("returns", "lengths", "d4rl"):
+        for key in ("returns", "lengths", "d4rl", "expert_level"):
             found = next((d[key] for d in [*copied, data or {}] if isinstance(d.get(key), Mapping)), None)
             setattr(info, key, dict(found) if found is not None else None)
         info.action_bound_fraction = next((d["action_bound_fraction"] for d in [*copied, data or {}]

@@ -190,7 +190,7 @@ def score_tables(records: list[RunRecord], plan: Plan, reported: Reported, profi
         skipped = [t for t in paper_tasks if t not in planned_tasks]
         if skipped:
             footnotes.append(_skipped_note(profile, skipped, growing or {}))
-        footnotes += _data_caveats(records, tasks) + (reading_notes(records, shown) if tasks else [])
+        footnotes += data_caveats(records, tasks) + (reading_notes(records, shown) if tasks else [])
         paper_only = {t: {m: reported.get(number, t, m) for m in PAPER_ONLY_METHODS} for t in tasks}
         tables.append(ScoreTable(str(number), title, caption, rows, footnotes, paper_only))
     tables.append(_ablation_table(by_run, plan, reported, profile))
@@ -242,7 +242,7 @@ def reading_notes(records: list[RunRecord], methods: list[str]) -> list[str]:
             "Each is set beside the paper's one SDMB number."]
 
 
-def _data_caveats(records: list[RunRecord], tasks: list[str]) -> list[str]:
+def data_caveats(records: list[RunRecord], tasks: list[str]) -> list[str]:
     """Footnotes for rows that cannot be set beside the paper's: stand-in data, capped evaluation episodes."""
     mine = [r for r in records if r.ok and r.task in tasks]
     notes = []
@@ -250,6 +250,10 @@ def _data_caveats(records: list[RunRecord], tasks: list[str]) -> list[str]:
     if standins:
         notes.append(f"{', '.join(standins)}: trained on a {STANDIN_SOURCE} (random-policy rollouts in the published "
                      "Minari format, sdmb/data/standins.py), not on the published data; not comparable with the paper.")
+    below = sorted({r.task for r in mine if ((r.metrics.get("dataset") or {}).get("expert_level") or {}).get("reached") is False})
+    if below:
+        notes.append(f"{', '.join(below)}: the expert half of the data is below D4RL's expert level (the best policy the "
+                     "learner's budget reached; the dataset table gives its level): not the paper's data.")
     caps = sorted({r.metrics["protocol"]["max_episode_steps"] for r in mine if "max_episode_steps" in r.metrics.get("protocol", {})})
     if caps:
         notes.append(f"Evaluation episodes capped at {', '.join(map(str, caps))} steps (the profile's evaluation.max_episode_steps): "
