@@ -2,6 +2,15 @@
 # `dvc repro` runs these stages; dvc.lock records what produced what.
 # `dvc metrics show` prints a row per method (results/metrics/); `dvc plots show` draws the plots below.
 stages:
+  behaviour-halfcheetah:
+    cmd: sdmb --profile mujoco behaviour halfcheetah
+    deps:
+    - sdmb/data/behaviour.py
+    params:
+    - generation.defaults
+    - profiles.mujoco.generation.domains.halfcheetah
+    outs:
+    - data/behaviour/halfcheetah
   behaviour-hopper:
     cmd: sdmb --profile mujoco behaviour hopper
     deps:
@@ -71,6 +80,30 @@ stages:
     - profiles.mujoco.generation.domains.walker2d
     outs:
     - data/walker2d-medium-replay
+  dataset-halfcheetah-medium:
+    cmd: sdmb --profile mujoco dataset halfcheetah-medium
+    deps:
+    - data/behaviour/halfcheetah
+    - sdmb/data/datasets.py
+    - sdmb/data/behaviour.py
+    params:
+    - profiles.quick.dataset_sources
+    - generation.defaults
+    - profiles.mujoco.generation.domains.halfcheetah
+    outs:
+    - data/halfcheetah-medium
+  dataset-halfcheetah-medium-replay:
+    cmd: sdmb --profile mujoco dataset halfcheetah-medium-replay
+    deps:
+    - data/behaviour/halfcheetah
+    - sdmb/data/datasets.py
+    - sdmb/data/behaviour.py
+    params:
+    - profiles.quick.dataset_sources
+    - generation.defaults
+    - profiles.mujoco.generation.domains.halfcheetah
+    outs:
+    - data/halfcheetah-medium-replay
   train-hopper-medium-bc-seed0:
     cmd: sdmb --profile mujoco train hopper-medium bc 0
     deps:
@@ -3563,6 +3596,1752 @@ stages:
     outs:
     - results/runs/walker2d-medium-replay/sdmb-rtg-noentropy/seed2/energy.json:
         cache: false
+  train-halfcheetah-medium-bc-seed0:
+    cmd: sdmb --profile mujoco train halfcheetah-medium bc 0
+    deps:
+    - data/halfcheetah-medium
+    - sdmb/running/training.py
+    - sdmb/running/trajectories.py
+    - sdmb/running/evaluation.py
+    - sdmb/models/methods.py
+    - sdmb/data/datasets.py
+    - baselines/bc.py
+    params:
+    - device
+    - methods.bc
+    - profiles.quick.train
+    outs:
+    - checkpoints/halfcheetah-medium/bc/seed0/model.pt
+    - checkpoints/halfcheetah-medium/bc/seed0/history.json
+  evaluate-halfcheetah-medium-bc-seed0:
+    cmd: sdmb --profile mujoco evaluate halfcheetah-medium bc 0
+    deps:
+    - checkpoints/halfcheetah-medium/bc/seed0/model.pt
+    - checkpoints/halfcheetah-medium/bc/seed0/history.json
+    params:
+    - device
+    - profiles.quick.evaluation
+    outs:
+    - results/runs/halfcheetah-medium/bc/seed0/metrics.json:
+        cache: false
+  train-halfcheetah-medium-bc-seed1:
+    cmd: sdmb --profile mujoco train halfcheetah-medium bc 1
+    deps:
+    - data/halfcheetah-medium
+    - sdmb/running/training.py
+    - sdmb/running/trajectories.py
+    - sdmb/running/evaluation.py
+    - sdmb/models/methods.py
+    - sdmb/data/datasets.py
+    - baselines/bc.py
+    params:
+    - device
+    - methods.bc
+    - profiles.quick.train
+    outs:
+    - checkpoints/halfcheetah-medium/bc/seed1/model.pt
+    - checkpoints/halfcheetah-medium/bc/seed1/history.json
+  evaluate-halfcheetah-medium-bc-seed1:
+    cmd: sdmb --profile mujoco evaluate halfcheetah-medium bc 1
+    deps:
+    - checkpoints/halfcheetah-medium/bc/seed1/model.pt
+    - checkpoints/halfcheetah-medium/bc/seed1/history.json
+    params:
+    - device
+    - profiles.quick.evaluation
+    outs:
+    - results/runs/halfcheetah-medium/bc/seed1/metrics.json:
+        cache: false
+  train-halfcheetah-medium-bc-seed2:
+    cmd: sdmb --profile mujoco train halfcheetah-medium bc 2
+    deps:
+    - data/halfcheetah-medium
+    - sdmb/running/training.py
+    - sdmb/running/trajectories.py
+    - sdmb/running/evaluation.py
+    - sdmb/models/methods.py
+    - sdmb/data/datasets.py
+    - baselines/bc.py
+    params:
+    - device
+    - methods.bc
+    - profiles.quick.train
+    outs:
+    - checkpoints/halfcheetah-medium/bc/seed2/model.pt
+    - checkpoints/halfcheetah-medium/bc/seed2/history.json
+  evaluate-halfcheetah-medium-bc-seed2:
+    cmd: sdmb --profile mujoco evaluate halfcheetah-medium bc 2
+    deps:
+    - checkpoints/halfcheetah-medium/bc/seed2/model.pt
+    - checkpoints/halfcheetah-medium/bc/seed2/history.json
+    params:
+    - device
+    - profiles.quick.evaluation
+    outs:
+    - results/runs/halfcheetah-medium/bc/seed2/metrics.json:
+        cache: false
+  train-halfcheetah-medium-dt-seed0:
+    cmd: sdmb --profile mujoco train halfcheetah-medium dt 0
+    deps:
+    - data/halfcheetah-medium
+    - sdmb/running/training.py
+    - sdmb/running/trajectories.py
+    - sdmb/running/evaluation.py
+    - sdmb/models/methods.py
+    - sdmb/data/datasets.py
+    - baselines/dt.py
+    params:
+    - device
+    - methods.dt
+    - profiles.quick.train
+    - profiles.mujoco.overrides.dt
+    - profiles.quick.overrides.dt
+    outs:
+    - checkpoints/halfcheetah-medium/dt/seed0/model.pt
+    - checkpoints/halfcheetah-medium/dt/seed0/history.json
+  evaluate-halfcheetah-medium-dt-seed0:
+    cmd: sdmb --profile mujoco evaluate halfcheetah-medium dt 0
+    deps:
+    - checkpoints/halfcheetah-medium/dt/seed0/model.pt
+    - checkpoints/halfcheetah-medium/dt/seed0/history.json
+    params:
+    - device
+    - profiles.quick.evaluation
+    outs:
+    - results/runs/halfcheetah-medium/dt/seed0/metrics.json:
+        cache: false
+  energy-halfcheetah-medium-dt-seed0:
+    cmd: sdmb --profile mujoco energy halfcheetah-medium dt 0
+    deps:
+    - checkpoints/halfcheetah-medium/dt/seed0/model.pt
+    - results/runs/halfcheetah-medium/dt/seed0/metrics.json
+    - sdmb/running/energy.py
+    params:
+    - device
+    - energy
+    outs:
+    - results/runs/halfcheetah-medium/dt/seed0/energy.json:
+        cache: false
+  train-halfcheetah-medium-dt-seed1:
+    cmd: sdmb --profile mujoco train halfcheetah-medium dt 1
+    deps:
+    - data/halfcheetah-medium
+    - sdmb/running/training.py
+    - sdmb/running/trajectories.py
+    - sdmb/running/evaluation.py
+    - sdmb/models/methods.py
+    - sdmb/data/datasets.py
+    - baselines/dt.py
+    params:
+    - device
+    - methods.dt
+    - profiles.quick.train
+    - profiles.mujoco.overrides.dt
+    - profiles.quick.overrides.dt
+    outs:
+    - checkpoints/halfcheetah-medium/dt/seed1/model.pt
+    - checkpoints/halfcheetah-medium/dt/seed1/history.json
+  evaluate-halfcheetah-medium-dt-seed1:
+    cmd: sdmb --profile mujoco evaluate halfcheetah-medium dt 1
+    deps:
+    - checkpoints/halfcheetah-medium/dt/seed1/model.pt
+    - checkpoints/halfcheetah-medium/dt/seed1/history.json
+    params:
+    - device
+    - profiles.quick.evaluation
+    outs:
+    - results/runs/halfcheetah-medium/dt/seed1/metrics.json:
+        cache: false
+  energy-halfcheetah-medium-dt-seed1:
+    cmd: sdmb --profile mujoco energy halfcheetah-medium dt 1
+    deps:
+    - checkpoints/halfcheetah-medium/dt/seed1/model.pt
+    - results/runs/halfcheetah-medium/dt/seed1/metrics.json
+    - sdmb/running/energy.py
+    params:
+    - device
+    - energy
+    outs:
+    - results/runs/halfcheetah-medium/dt/seed1/energy.json:
+        cache: false
+  train-halfcheetah-medium-dt-seed2:
+    cmd: sdmb --profile mujoco train halfcheetah-medium dt 2
+    deps:
+    - data/halfcheetah-medium
+    - sdmb/running/training.py
+    - sdmb/running/trajectories.py
+    - sdmb/running/evaluation.py
+    - sdmb/models/methods.py
+    - sdmb/data/datasets.py
+    - baselines/dt.py
+    params:
+    - device
+    - methods.dt
+    - profiles.quick.train
+    - profiles.mujoco.overrides.dt
+    - profiles.quick.overrides.dt
+    outs:
+    - checkpoints/halfcheetah-medium/dt/seed2/model.pt
+    - checkpoints/halfcheetah-medium/dt/seed2/history.json
+  evaluate-halfcheetah-medium-dt-seed2:
+    cmd: sdmb --profile mujoco evaluate halfcheetah-medium dt 2
+    deps:
+    - checkpoints/halfcheetah-medium/dt/seed2/model.pt
+    - checkpoints/halfcheetah-medium/dt/seed2/history.json
+    params:
+    - device
+    - profiles.quick.evaluation
+    outs:
+    - results/runs/halfcheetah-medium/dt/seed2/metrics.json:
+        cache: false
+  energy-halfcheetah-medium-dt-seed2:
+    cmd: sdmb --profile mujoco energy halfcheetah-medium dt 2
+    deps:
+    - checkpoints/halfcheetah-medium/dt/seed2/model.pt
+    - results/runs/halfcheetah-medium/dt/seed2/metrics.json
+    - sdmb/running/energy.py
+    params:
+    - device
+    - energy
+    outs:
+    - results/runs/halfcheetah-medium/dt/seed2/energy.json:
+        cache: false
+  train-halfcheetah-medium-pssa-seed0:
+    cmd: sdmb --profile mujoco train halfcheetah-medium pssa 0
+    deps:
+    - data/halfcheetah-medium
+    - sdmb/running/training.py
+    - sdmb/running/trajectories.py
+    - sdmb/running/evaluation.py
+    - sdmb/models/methods.py
+    - sdmb/data/datasets.py
+    - baselines/pssa.py
+    - sdmb/models/spiking.py
+    params:
+    - device
+    - methods.pssa
+    - profiles.quick.train
+    - profiles.mujoco.overrides.pssa
+    - profiles.quick.overrides.pssa
+    outs:
+    - checkpoints/halfcheetah-medium/pssa/seed0/model.pt
+    - checkpoints/halfcheetah-medium/pssa/seed0/history.json
+  evaluate-halfcheetah-medium-pssa-seed0:
+    cmd: sdmb --profile mujoco evaluate halfcheetah-medium pssa 0
+    deps:
+    - checkpoints/halfcheetah-medium/pssa/seed0/model.pt
+    - checkpoints/halfcheetah-medium/pssa/seed0/history.json
+    params:
+    - device
+    - profiles.quick.evaluation
+    outs:
+    - results/runs/halfcheetah-medium/pssa/seed0/metrics.json:
+        cache: false
+  energy-halfcheetah-medium-pssa-seed0:
+    cmd: sdmb --profile mujoco energy halfcheetah-medium pssa 0
+    deps:
+    - checkpoints/halfcheetah-medium/pssa/seed0/model.pt
+    - results/runs/halfcheetah-medium/pssa/seed0/metrics.json
+    - sdmb/running/energy.py
+    params:
+    - device
+    - energy
+    outs:
+    - results/runs/halfcheetah-medium/pssa/seed0/energy.json:
+        cache: false
+  train-halfcheetah-medium-pssa-seed1:
+    cmd: sdmb --profile mujoco train halfcheetah-medium pssa 1
+    deps:
+    - data/halfcheetah-medium
+    - sdmb/running/training.py
+    - sdmb/running/trajectories.py
+    - sdmb/running/evaluation.py
+    - sdmb/models/methods.py
+    - sdmb/data/datasets.py
+    - baselines/pssa.py
+    - sdmb/models/spiking.py
+    params:
+    - device
+    - methods.pssa
+    - profiles.quick.train
+    - profiles.mujoco.overrides.pssa
+    - profiles.quick.overrides.pssa
+    outs:
+    - checkpoints/halfcheetah-medium/pssa/seed1/model.pt
+    - checkpoints/halfcheetah-medium/pssa/seed1/history.json
+  evaluate-halfcheetah-medium-pssa-seed1:
+    cmd: sdmb --profile mujoco evaluate halfcheetah-medium pssa 1
+    deps:
+    - checkpoints/halfcheetah-medium/pssa/seed1/model.pt
+    - checkpoints/halfcheetah-medium/pssa/seed1/history.json
+    params:
+    - device
+    - profiles.quick.evaluation
+    outs:
+    - results/runs/halfcheetah-medium/pssa/seed1/metrics.json:
+        cache: false
+  energy-halfcheetah-medium-pssa-seed1:
+    cmd: sdmb --profile mujoco energy halfcheetah-medium pssa 1
+    deps:
+    - checkpoints/halfcheetah-medium/pssa/seed1/model.pt
+    - results/runs/halfcheetah-medium/pssa/seed1/metrics.json
+    - sdmb/running/energy.py
+    params:
+    - device
+    - energy
+    outs:
+    - results/runs/halfcheetah-medium/pssa/seed1/energy.json:
+        cache: false
+  train-halfcheetah-medium-pssa-seed2:
+    cmd: sdmb --profile mujoco train halfcheetah-medium pssa 2
+    deps:
+    - data/halfcheetah-medium
+    - sdmb/running/training.py
+    - sdmb/running/trajectories.py
+    - sdmb/running/evaluation.py
+    - sdmb/models/methods.py
+    - sdmb/data/datasets.py
+    - baselines/pssa.py
+    - sdmb/models/spiking.py
+    params:
+    - device
+    - methods.pssa
+    - profiles.quick.train
+    - profiles.mujoco.overrides.pssa
+    - profiles.quick.overrides.pssa
+    outs:
+    - checkpoints/halfcheetah-medium/pssa/seed2/model.pt
+    - checkpoints/halfcheetah-medium/pssa/seed2/history.json
+  evaluate-halfcheetah-medium-pssa-seed2:
+    cmd: sdmb --profile mujoco evaluate halfcheetah-medium pssa 2
+    deps:
+    - checkpoints/halfcheetah-medium/pssa/seed2/model.pt
+    - checkpoints/halfcheetah-medium/pssa/seed2/history.json
+    params:
+    - device
+    - profiles.quick.evaluation
+    outs:
+    - results/runs/halfcheetah-medium/pssa/seed2/metrics.json:
+        cache: false
+  energy-halfcheetah-medium-pssa-seed2:
+    cmd: sdmb --profile mujoco energy halfcheetah-medium pssa 2
+    deps:
+    - checkpoints/halfcheetah-medium/pssa/seed2/model.pt
+    - results/runs/halfcheetah-medium/pssa/seed2/metrics.json
+    - sdmb/running/energy.py
+    params:
+    - device
+    - energy
+    outs:
+    - results/runs/halfcheetah-medium/pssa/seed2/energy.json:
+        cache: false
+  train-halfcheetah-medium-sdmb-seed0:
+    cmd: sdmb --profile mujoco train halfcheetah-medium sdmb 0
+    deps:
+    - data/halfcheetah-medium
+    - sdmb/running/training.py
+    - sdmb/running/trajectories.py
+    - sdmb/running/evaluation.py
+    - sdmb/models/methods.py
+    - sdmb/data/datasets.py
+    - baselines/pssa.py
+    - sdmb/models/spiking.py
+    - sdmb/method/bottleneck.py
+    - sdmb/method/information.py
+    params:
+    - device
+    - methods.sdmb
+    - profiles.quick.train
+    - profiles.mujoco.overrides.sdmb
+    - profiles.quick.overrides.sdmb
+    outs:
+    - checkpoints/halfcheetah-medium/sdmb/seed0/model.pt
+    - checkpoints/halfcheetah-medium/sdmb/seed0/history.json
+  evaluate-halfcheetah-medium-sdmb-seed0:
+    cmd: sdmb --profile mujoco evaluate halfcheetah-medium sdmb 0
+    deps:
+    - checkpoints/halfcheetah-medium/sdmb/seed0/model.pt
+    - checkpoints/halfcheetah-medium/sdmb/seed0/history.json
+    params:
+    - device
+    - profiles.quick.evaluation
+    outs:
+    - results/runs/halfcheetah-medium/sdmb/seed0/metrics.json:
+        cache: false
+  energy-halfcheetah-medium-sdmb-seed0:
+    cmd: sdmb --profile mujoco energy halfcheetah-medium sdmb 0
+    deps:
+    - checkpoints/halfcheetah-medium/sdmb/seed0/model.pt
+    - results/runs/halfcheetah-medium/sdmb/seed0/metrics.json
+    - sdmb/running/energy.py
+    params:
+    - device
+    - energy
+    outs:
+    - results/runs/halfcheetah-medium/sdmb/seed0/energy.json:
+        cache: false
+  train-halfcheetah-medium-sdmb-seed1:
+    cmd: sdmb --profile mujoco train halfcheetah-medium sdmb 1
+    deps:
+    - data/halfcheetah-medium
+    - sdmb/running/training.py
+    - sdmb/running/trajectories.py
+    - sdmb/running/evaluation.py
+    - sdmb/models/methods.py
+    - sdmb/data/datasets.py
+    - baselines/pssa.py
+    - sdmb/models/spiking.py
+    - sdmb/method/bottleneck.py
+    - sdmb/method/information.py
+    params:
+    - device
+    - methods.sdmb
+    - profiles.quick.train
+    - profiles.mujoco.overrides.sdmb
+    - profiles.quick.overrides.sdmb
+    outs:
+    - checkpoints/halfcheetah-medium/sdmb/seed1/model.pt
+    - checkpoints/halfcheetah-medium/sdmb/seed1/history.json
+  evaluate-halfcheetah-medium-sdmb-seed1:
+    cmd: sdmb --profile mujoco evaluate halfcheetah-medium sdmb 1
+    deps:
+    - checkpoints/halfcheetah-medium/sdmb/seed1/model.pt
+    - checkpoints/halfcheetah-medium/sdmb/seed1/history.json
+    params:
+    - device
+    - profiles.quick.evaluation
+    outs:
+    - results/runs/halfcheetah-medium/sdmb/seed1/metrics.json:
+        cache: false
+  energy-halfcheetah-medium-sdmb-seed1:
+    cmd: sdmb --profile mujoco energy halfcheetah-medium sdmb 1
+    deps:
+    - checkpoints/halfcheetah-medium/sdmb/seed1/model.pt
+    - results/runs/halfcheetah-medium/sdmb/seed1/metrics.json
+    - sdmb/running/energy.py
+    params:
+    - device
+    - energy
+    outs:
+    - results/runs/halfcheetah-medium/sdmb/seed1/energy.json:
+        cache: false
+  train-halfcheetah-medium-sdmb-seed2:
+    cmd: sdmb --profile mujoco train halfcheetah-medium sdmb 2
+    deps:
+    - data/halfcheetah-medium
+    - sdmb/running/training.py
+    - sdmb/running/trajectories.py
+    - sdmb/running/evaluation.py
+    - sdmb/models/methods.py
+    - sdmb/data/datasets.py
+    - baselines/pssa.py
+    - sdmb/models/spiking.py
+    - sdmb/method/bottleneck.py
+    - sdmb/method/information.py
+    params:
+    - device
+    - methods.sdmb
+    - profiles.quick.train
+    - profiles.mujoco.overrides.sdmb
+    - profiles.quick.overrides.sdmb
+    outs:
+    - checkpoints/halfcheetah-medium/sdmb/seed2/model.pt
+    - checkpoints/halfcheetah-medium/sdmb/seed2/history.json
+  evaluate-halfcheetah-medium-sdmb-seed2:
+    cmd: sdmb --profile mujoco evaluate halfcheetah-medium sdmb 2
+    deps:
+    - checkpoints/halfcheetah-medium/sdmb/seed2/model.pt
+    - checkpoints/halfcheetah-medium/sdmb/seed2/history.json
+    params:
+    - device
+    - profiles.quick.evaluation
+    outs:
+    - results/runs/halfcheetah-medium/sdmb/seed2/metrics.json:
+        cache: false
+  energy-halfcheetah-medium-sdmb-seed2:
+    cmd: sdmb --profile mujoco energy halfcheetah-medium sdmb 2
+    deps:
+    - checkpoints/halfcheetah-medium/sdmb/seed2/model.pt
+    - results/runs/halfcheetah-medium/sdmb/seed2/metrics.json
+    - sdmb/running/energy.py
+    params:
+    - device
+    - energy
+    outs:
+    - results/runs/halfcheetah-medium/sdmb/seed2/energy.json:
+        cache: false
+  train-halfcheetah-medium-sdmb-rtg-seed0:
+    cmd: sdmb --profile mujoco train halfcheetah-medium sdmb-rtg 0
+    deps:
+    - data/halfcheetah-medium
+    - sdmb/running/training.py
+    - sdmb/running/trajectories.py
+    - sdmb/running/evaluation.py
+    - sdmb/models/methods.py
+    - sdmb/data/datasets.py
+    - baselines/pssa.py
+    - sdmb/models/spiking.py
+    - sdmb/method/bottleneck.py
+    - sdmb/method/information.py
+    params:
+    - device
+    - methods.sdmb-rtg
+    - profiles.quick.train
+    - profiles.mujoco.overrides.sdmb-rtg
+    outs:
+    - checkpoints/halfcheetah-medium/sdmb-rtg/seed0/model.pt
+    - checkpoints/halfcheetah-medium/sdmb-rtg/seed0/history.json
+  evaluate-halfcheetah-medium-sdmb-rtg-seed0:
+    cmd: sdmb --profile mujoco evaluate halfcheetah-medium sdmb-rtg 0
+    deps:
+    - checkpoints/halfcheetah-medium/sdmb-rtg/seed0/model.pt
+    - checkpoints/halfcheetah-medium/sdmb-rtg/seed0/history.json
+    params:
+    - device
+    - profiles.quick.evaluation
+    outs:
+    - results/runs/halfcheetah-medium/sdmb-rtg/seed0/metrics.json:
+        cache: false
+  energy-halfcheetah-medium-sdmb-rtg-seed0:
+    cmd: sdmb --profile mujoco energy halfcheetah-medium sdmb-rtg 0
+    deps:
+    - checkpoints/halfcheetah-medium/sdmb-rtg/seed0/model.pt
+    - results/runs/halfcheetah-medium/sdmb-rtg/seed0/metrics.json
+    - sdmb/running/energy.py
+    params:
+    - device
+    - energy
+    outs:
+    - results/runs/halfcheetah-medium/sdmb-rtg/seed0/energy.json:
+        cache: false
+  train-halfcheetah-medium-sdmb-rtg-seed1:
+    cmd: sdmb --profile mujoco train halfcheetah-medium sdmb-rtg 1
+    deps:
+    - data/halfcheetah-medium
+    - sdmb/running/training.py
+    - sdmb/running/trajectories.py
+    - sdmb/running/evaluation.py
+    - sdmb/models/methods.py
+    - sdmb/data/datasets.py
+    - baselines/pssa.py
+    - sdmb/models/spiking.py
+    - sdmb/method/bottleneck.py
+    - sdmb/method/information.py
+    params:
+    - device
+    - methods.sdmb-rtg
+    - profiles.quick.train
+    - profiles.mujoco.overrides.sdmb-rtg
+    outs:
+    - checkpoints/halfcheetah-medium/sdmb-rtg/seed1/model.pt
+    - checkpoints/halfcheetah-medium/sdmb-rtg/seed1/history.json
+  evaluate-halfcheetah-medium-sdmb-rtg-seed1:
+    cmd: sdmb --profile mujoco evaluate halfcheetah-medium sdmb-rtg 1
+    deps:
+    - checkpoints/halfcheetah-medium/sdmb-rtg/seed1/model.pt
+    - checkpoints/halfcheetah-medium/sdmb-rtg/seed1/history.json
+    params:
+    - device
+    - profiles.quick.evaluation
+    outs:
+    - results/runs/halfcheetah-medium/sdmb-rtg/seed1/metrics.json:
+        cache: false
+  energy-halfcheetah-medium-sdmb-rtg-seed1:
+    cmd: sdmb --profile mujoco energy halfcheetah-medium sdmb-rtg 1
+    deps:
+    - checkpoints/halfcheetah-medium/sdmb-rtg/seed1/model.pt
+    - results/runs/halfcheetah-medium/sdmb-rtg/seed1/metrics.json
+    - sdmb/running/energy.py
+    params:
+    - device
+    - energy
+    outs:
+    - results/runs/halfcheetah-medium/sdmb-rtg/seed1/energy.json:
+        cache: false
+  train-halfcheetah-medium-sdmb-rtg-seed2:
+    cmd: sdmb --profile mujoco train halfcheetah-medium sdmb-rtg 2
+    deps:
+    - data/halfcheetah-medium
+    - sdmb/running/training.py
+    - sdmb/running/trajectories.py
+    - sdmb/running/evaluation.py
+    - sdmb/models/methods.py
+    - sdmb/data/datasets.py
+    - baselines/pssa.py
+    - sdmb/models/spiking.py
+    - sdmb/method/bottleneck.py
+    - sdmb/method/information.py
+    params:
+    - device
+    - methods.sdmb-rtg
+    - profiles.quick.train
+    - profiles.mujoco.overrides.sdmb-rtg
+    outs:
+    - checkpoints/halfcheetah-medium/sdmb-rtg/seed2/model.pt
+    - checkpoints/halfcheetah-medium/sdmb-rtg/seed2/history.json
+  evaluate-halfcheetah-medium-sdmb-rtg-seed2:
+    cmd: sdmb --profile mujoco evaluate halfcheetah-medium sdmb-rtg 2
+    deps:
+    - checkpoints/halfcheetah-medium/sdmb-rtg/seed2/model.pt
+    - checkpoints/halfcheetah-medium/sdmb-rtg/seed2/history.json
+    params:
+    - device
+    - profiles.quick.evaluation
+    outs:
+    - results/runs/halfcheetah-medium/sdmb-rtg/seed2/metrics.json:
+        cache: false
+  energy-halfcheetah-medium-sdmb-rtg-seed2:
+    cmd: sdmb --profile mujoco energy halfcheetah-medium sdmb-rtg 2
+    deps:
+    - checkpoints/halfcheetah-medium/sdmb-rtg/seed2/model.pt
+    - results/runs/halfcheetah-medium/sdmb-rtg/seed2/metrics.json
+    - sdmb/running/energy.py
+    params:
+    - device
+    - energy
+    outs:
+    - results/runs/halfcheetah-medium/sdmb-rtg/seed2/energy.json:
+        cache: false
+  train-halfcheetah-medium-sdmb-noentropy-seed0:
+    cmd: sdmb --profile mujoco train halfcheetah-medium sdmb-noentropy 0
+    deps:
+    - data/halfcheetah-medium
+    - sdmb/running/training.py
+    - sdmb/running/trajectories.py
+    - sdmb/running/evaluation.py
+    - sdmb/models/methods.py
+    - sdmb/data/datasets.py
+    - baselines/pssa.py
+    - sdmb/models/spiking.py
+    - sdmb/method/bottleneck.py
+    - sdmb/method/information.py
+    params:
+    - device
+    - methods.sdmb-noentropy
+    - profiles.quick.train
+    - profiles.mujoco.overrides.sdmb-noentropy
+    - profiles.quick.overrides.sdmb-noentropy
+    outs:
+    - checkpoints/halfcheetah-medium/sdmb-noentropy/seed0/model.pt
+    - checkpoints/halfcheetah-medium/sdmb-noentropy/seed0/history.json
+  evaluate-halfcheetah-medium-sdmb-noentropy-seed0:
+    cmd: sdmb --profile mujoco evaluate halfcheetah-medium sdmb-noentropy 0
+    deps:
+    - checkpoints/halfcheetah-medium/sdmb-noentropy/seed0/model.pt
+    - checkpoints/halfcheetah-medium/sdmb-noentropy/seed0/history.json
+    params:
+    - device
+    - profiles.quick.evaluation
+    outs:
+    - results/runs/halfcheetah-medium/sdmb-noentropy/seed0/metrics.json:
+        cache: false
+  energy-halfcheetah-medium-sdmb-noentropy-seed0:
+    cmd: sdmb --profile mujoco energy halfcheetah-medium sdmb-noentropy 0
+    deps:
+    - checkpoints/halfcheetah-medium/sdmb-noentropy/seed0/model.pt
+    - results/runs/halfcheetah-medium/sdmb-noentropy/seed0/metrics.json
+    - sdmb/running/energy.py
+    params:
+    - device
+    - energy
+    outs:
+    - results/runs/halfcheetah-medium/sdmb-noentropy/seed0/energy.json:
+        cache: false
+  train-halfcheetah-medium-sdmb-noentropy-seed1:
+    cmd: sdmb --profile mujoco train halfcheetah-medium sdmb-noentropy 1
+    deps:
+    - data/halfcheetah-medium
+    - sdmb/running/training.py
+    - sdmb/running/trajectories.py
+    - sdmb/running/evaluation.py
+    - sdmb/models/methods.py
+    - sdmb/data/datasets.py
+    - baselines/pssa.py
+    - sdmb/models/spiking.py
+    - sdmb/method/bottleneck.py
+    - sdmb/method/information.py
+    params:
+    - device
+    - methods.sdmb-noentropy
+    - profiles.quick.train
+    - profiles.mujoco.overrides.sdmb-noentropy
+    - profiles.quick.overrides.sdmb-noentropy
+    outs:
+    - checkpoints/halfcheetah-medium/sdmb-noentropy/seed1/model.pt
+    - checkpoints/halfcheetah-medium/sdmb-noentropy/seed1/history.json
+  evaluate-halfcheetah-medium-sdmb-noentropy-seed1:
+    cmd: sdmb --profile mujoco evaluate halfcheetah-medium sdmb-noentropy 1
+    deps:
+    - checkpoints/halfcheetah-medium/sdmb-noentropy/seed1/model.pt
+    - checkpoints/halfcheetah-medium/sdmb-noentropy/seed1/history.json
+    params:
+    - device
+    - profiles.quick.evaluation
+    outs:
+    - results/runs/halfcheetah-medium/sdmb-noentropy/seed1/metrics.json:
+        cache: false
+  energy-halfcheetah-medium-sdmb-noentropy-seed1:
+    cmd: sdmb --profile mujoco energy halfcheetah-medium sdmb-noentropy 1
+    deps:
+    - checkpoints/halfcheetah-medium/sdmb-noentropy/seed1/model.pt
+    - results/runs/halfcheetah-medium/sdmb-noentropy/seed1/metrics.json
+    - sdmb/running/energy.py
+    params:
+    - device
+    - energy
+    outs:
+    - results/runs/halfcheetah-medium/sdmb-noentropy/seed1/energy.json:
+        cache: false
+  train-halfcheetah-medium-sdmb-noentropy-seed2:
+    cmd: sdmb --profile mujoco train halfcheetah-medium sdmb-noentropy 2
+    deps:
+    - data/halfcheetah-medium
+    - sdmb/running/training.py
+    - sdmb/running/trajectories.py
+    - sdmb/running/evaluation.py
+    - sdmb/models/methods.py
+    - sdmb/data/datasets.py
+    - baselines/pssa.py
+    - sdmb/models/spiking.py
+    - sdmb/method/bottleneck.py
+    - sdmb/method/information.py
+    params:
+    - device
+    - methods.sdmb-noentropy
+    - profiles.quick.train
+    - profiles.mujoco.overrides.sdmb-noentropy
+    - profiles.quick.overrides.sdmb-noentropy
+    outs:
+    - checkpoints/halfcheetah-medium/sdmb-noentropy/seed2/model.pt
+    - checkpoints/halfcheetah-medium/sdmb-noentropy/seed2/history.json
+  evaluate-halfcheetah-medium-sdmb-noentropy-seed2:
+    cmd: sdmb --profile mujoco evaluate halfcheetah-medium sdmb-noentropy 2
+    deps:
+    - checkpoints/halfcheetah-medium/sdmb-noentropy/seed2/model.pt
+    - checkpoints/halfcheetah-medium/sdmb-noentropy/seed2/history.json
+    params:
+    - device
+    - profiles.quick.evaluation
+    outs:
+    - results/runs/halfcheetah-medium/sdmb-noentropy/seed2/metrics.json:
+        cache: false
+  energy-halfcheetah-medium-sdmb-noentropy-seed2:
+    cmd: sdmb --profile mujoco energy halfcheetah-medium sdmb-noentropy 2
+    deps:
+    - checkpoints/halfcheetah-medium/sdmb-noentropy/seed2/model.pt
+    - results/runs/halfcheetah-medium/sdmb-noentropy/seed2/metrics.json
+    - sdmb/running/energy.py
+    params:
+    - device
+    - energy
+    outs:
+    - results/runs/halfcheetah-medium/sdmb-noentropy/seed2/energy.json:
+        cache: false
+  train-halfcheetah-medium-sdmb-rtg-noentropy-seed0:
+    cmd: sdmb --profile mujoco train halfcheetah-medium sdmb-rtg-noentropy 0
+    deps:
+    - data/halfcheetah-medium
+    - sdmb/running/training.py
+    - sdmb/running/trajectories.py
+    - sdmb/running/evaluation.py
+    - sdmb/models/methods.py
+    - sdmb/data/datasets.py
+    - baselines/pssa.py
+    - sdmb/models/spiking.py
+    - sdmb/method/bottleneck.py
+    - sdmb/method/information.py
+    params:
+    - device
+    - methods.sdmb-rtg-noentropy
+    - profiles.quick.train
+    - profiles.mujoco.overrides.sdmb-rtg-noentropy
+    outs:
+    - checkpoints/halfcheetah-medium/sdmb-rtg-noentropy/seed0/model.pt
+    - checkpoints/halfcheetah-medium/sdmb-rtg-noentropy/seed0/history.json
+  evaluate-halfcheetah-medium-sdmb-rtg-noentropy-seed0:
+    cmd: sdmb --profile mujoco evaluate halfcheetah-medium sdmb-rtg-noentropy 0
+    deps:
+    - checkpoints/halfcheetah-medium/sdmb-rtg-noentropy/seed0/model.pt
+    - checkpoints/halfcheetah-medium/sdmb-rtg-noentropy/seed0/history.json
+    params:
+    - device
+    - profiles.quick.evaluation
+    outs:
+    - results/runs/halfcheetah-medium/sdmb-rtg-noentropy/seed0/metrics.json:
+        cache: false
+  energy-halfcheetah-medium-sdmb-rtg-noentropy-seed0:
+    cmd: sdmb --profile mujoco energy halfcheetah-medium sdmb-rtg-noentropy 0
+    deps:
+    - checkpoints/halfcheetah-medium/sdmb-rtg-noentropy/seed0/model.pt
+    - results/runs/halfcheetah-medium/sdmb-rtg-noentropy/seed0/metrics.json
+    - sdmb/running/energy.py
+    params:
+    - device
+    - energy
+    outs:
+    - results/runs/halfcheetah-medium/sdmb-rtg-noentropy/seed0/energy.json:
+        cache: false
+  train-halfcheetah-medium-sdmb-rtg-noentropy-seed1:
+    cmd: sdmb --profile mujoco train halfcheetah-medium sdmb-rtg-noentropy 1
+    deps:
+    - data/halfcheetah-medium
+    - sdmb/running/training.py
+    - sdmb/running/trajectories.py
+    - sdmb/running/evaluation.py
+    - sdmb/models/methods.py
+    - sdmb/data/datasets.py
+    - baselines/pssa.py
+    - sdmb/models/spiking.py
+    - sdmb/method/bottleneck.py
+    - sdmb/method/information.py
+    params:
+    - device
+    - methods.sdmb-rtg-noentropy
+    - profiles.quick.train
+    - profiles.mujoco.overrides.sdmb-rtg-noentropy
+    outs:
+    - checkpoints/halfcheetah-medium/sdmb-rtg-noentropy/seed1/model.pt
+    - checkpoints/halfcheetah-medium/sdmb-rtg-noentropy/seed1/history.json
+  evaluate-halfcheetah-medium-sdmb-rtg-noentropy-seed1:
+    cmd: sdmb --profile mujoco evaluate halfcheetah-medium sdmb-rtg-noentropy 1
+    deps:
+    - checkpoints/halfcheetah-medium/sdmb-rtg-noentropy/seed1/model.pt
+    - checkpoints/halfcheetah-medium/sdmb-rtg-noentropy/seed1/history.json
+    params:
+    - device
+    - profiles.quick.evaluation
+    outs:
+    - results/runs/halfcheetah-medium/sdmb-rtg-noentropy/seed1/metrics.json:
+        cache: false
+  energy-halfcheetah-medium-sdmb-rtg-noentropy-seed1:
+    cmd: sdmb --profile mujoco energy halfcheetah-medium sdmb-rtg-noentropy 1
+    deps:
+    - checkpoints/halfcheetah-medium/sdmb-rtg-noentropy/seed1/model.pt
+    - results/runs/halfcheetah-medium/sdmb-rtg-noentropy/seed1/metrics.json
+    - sdmb/running/energy.py
+    params:
+    - device
+    - energy
+    outs:
+    - results/runs/halfcheetah-medium/sdmb-rtg-noentropy/seed1/energy.json:
+        cache: false
+  train-halfcheetah-medium-sdmb-rtg-noentropy-seed2:
+    cmd: sdmb --profile mujoco train halfcheetah-medium sdmb-rtg-noentropy 2
+    deps:
+    - data/halfcheetah-medium
+    - sdmb/running/training.py
+    - sdmb/running/trajectories.py
+    - sdmb/running/evaluation.py
+    - sdmb/models/methods.py
+    - sdmb/data/datasets.py
+    - baselines/pssa.py
+    - sdmb/models/spiking.py
+    - sdmb/method/bottleneck.py
+    - sdmb/method/information.py
+    params:
+    - device
+    - methods.sdmb-rtg-noentropy
+    - profiles.quick.train
+    - profiles.mujoco.overrides.sdmb-rtg-noentropy
+    outs:
+    - checkpoints/halfcheetah-medium/sdmb-rtg-noentropy/seed2/model.pt
+    - checkpoints/halfcheetah-medium/sdmb-rtg-noentropy/seed2/history.json
+  evaluate-halfcheetah-medium-sdmb-rtg-noentropy-seed2:
+    cmd: sdmb --profile mujoco evaluate halfcheetah-medium sdmb-rtg-noentropy 2
+    deps:
+    - checkpoints/halfcheetah-medium/sdmb-rtg-noentropy/seed2/model.pt
+    - checkpoints/halfcheetah-medium/sdmb-rtg-noentropy/seed2/history.json
+    params:
+    - device
+    - profiles.quick.evaluation
+    outs:
+    - results/runs/halfcheetah-medium/sdmb-rtg-noentropy/seed2/metrics.json:
+        cache: false
+  energy-halfcheetah-medium-sdmb-rtg-noentropy-seed2:
+    cmd: sdmb --profile mujoco energy halfcheetah-medium sdmb-rtg-noentropy 2
+    deps:
+    - checkpoints/halfcheetah-medium/sdmb-rtg-noentropy/seed2/model.pt
+    - results/runs/halfcheetah-medium/sdmb-rtg-noentropy/seed2/metrics.json
+    - sdmb/running/energy.py
+    params:
+    - device
+    - energy
+    outs:
+    - results/runs/halfcheetah-medium/sdmb-rtg-noentropy/seed2/energy.json:
+        cache: false
+  train-halfcheetah-medium-replay-bc-seed0:
+    cmd: sdmb --profile mujoco train halfcheetah-medium-replay bc 0
+    deps:
+    - data/halfcheetah-medium-replay
+    - sdmb/running/training.py
+    - sdmb/running/trajectories.py
+    - sdmb/running/evaluation.py
+    - sdmb/models/methods.py
+    - sdmb/data/datasets.py
+    - baselines/bc.py
+    params:
+    - device
+    - methods.bc
+    - profiles.quick.train
+    outs:
+    - checkpoints/halfcheetah-medium-replay/bc/seed0/model.pt
+    - checkpoints/halfcheetah-medium-replay/bc/seed0/history.json
+  evaluate-halfcheetah-medium-replay-bc-seed0:
+    cmd: sdmb --profile mujoco evaluate halfcheetah-medium-replay bc 0
+    deps:
+    - checkpoints/halfcheetah-medium-replay/bc/seed0/model.pt
+    - checkpoints/halfcheetah-medium-replay/bc/seed0/history.json
+    params:
+    - device
+    - profiles.quick.evaluation
+    outs:
+    - results/runs/halfcheetah-medium-replay/bc/seed0/metrics.json:
+        cache: false
+  train-halfcheetah-medium-replay-bc-seed1:
+    cmd: sdmb --profile mujoco train halfcheetah-medium-replay bc 1
+    deps:
+    - data/halfcheetah-medium-replay
+    - sdmb/running/training.py
+    - sdmb/running/trajectories.py
+    - sdmb/running/evaluation.py
+    - sdmb/models/methods.py
+    - sdmb/data/datasets.py
+    - baselines/bc.py
+    params:
+    - device
+    - methods.bc
+    - profiles.quick.train
+    outs:
+    - checkpoints/halfcheetah-medium-replay/bc/seed1/model.pt
+    - checkpoints/halfcheetah-medium-replay/bc/seed1/history.json
+  evaluate-halfcheetah-medium-replay-bc-seed1:
+    cmd: sdmb --profile mujoco evaluate halfcheetah-medium-replay bc 1
+    deps:
+    - checkpoints/halfcheetah-medium-replay/bc/seed1/model.pt
+    - checkpoints/halfcheetah-medium-replay/bc/seed1/history.json
+    params:
+    - device
+    - profiles.quick.evaluation
+    outs:
+    - results/runs/halfcheetah-medium-replay/bc/seed1/metrics.json:
+        cache: false
+  train-halfcheetah-medium-replay-bc-seed2:
+    cmd: sdmb --profile mujoco train halfcheetah-medium-replay bc 2
+    deps:
+    - data/halfcheetah-medium-replay
+    - sdmb/running/training.py
+    - sdmb/running/trajectories.py
+    - sdmb/running/evaluation.py
+    - sdmb/models/methods.py
+    - sdmb/data/datasets.py
+    - baselines/bc.py
+    params:
+    - device
+    - methods.bc
+    - profiles.quick.train
+    outs:
+    - checkpoints/halfcheetah-medium-replay/bc/seed2/model.pt
+    - checkpoints/halfcheetah-medium-replay/bc/seed2/history.json
+  evaluate-halfcheetah-medium-replay-bc-seed2:
+    cmd: sdmb --profile mujoco evaluate halfcheetah-medium-replay bc 2
+    deps:
+    - checkpoints/halfcheetah-medium-replay/bc/seed2/model.pt
+    - checkpoints/halfcheetah-medium-replay/bc/seed2/history.json
+    params:
+    - device
+    - profiles.quick.evaluation
+    outs:
+    - results/runs/halfcheetah-medium-replay/bc/seed2/metrics.json:
+        cache: false
+  train-halfcheetah-medium-replay-dt-seed0:
+    cmd: sdmb --profile mujoco train halfcheetah-medium-replay dt 0
+    deps:
+    - data/halfcheetah-medium-replay
+    - sdmb/running/training.py
+    - sdmb/running/trajectories.py
+    - sdmb/running/evaluation.py
+    - sdmb/models/methods.py
+    - sdmb/data/datasets.py
+    - baselines/dt.py
+    params:
+    - device
+    - methods.dt
+    - profiles.quick.train
+    - profiles.mujoco.overrides.dt
+    - profiles.quick.overrides.dt
+    outs:
+    - checkpoints/halfcheetah-medium-replay/dt/seed0/model.pt
+    - checkpoints/halfcheetah-medium-replay/dt/seed0/history.json
+  evaluate-halfcheetah-medium-replay-dt-seed0:
+    cmd: sdmb --profile mujoco evaluate halfcheetah-medium-replay dt 0
+    deps:
+    - checkpoints/halfcheetah-medium-replay/dt/seed0/model.pt
+    - checkpoints/halfcheetah-medium-replay/dt/seed0/history.json
+    params:
+    - device
+    - profiles.quick.evaluation
+    outs:
+    - results/runs/halfcheetah-medium-replay/dt/seed0/metrics.json:
+        cache: false
+  energy-halfcheetah-medium-replay-dt-seed0:
+    cmd: sdmb --profile mujoco energy halfcheetah-medium-replay dt 0
+    deps:
+    - checkpoints/halfcheetah-medium-replay/dt/seed0/model.pt
+    - results/runs/halfcheetah-medium-replay/dt/seed0/metrics.json
+    - sdmb/running/energy.py
+    params:
+    - device
+    - energy
+    outs:
+    - results/runs/halfcheetah-medium-replay/dt/seed0/energy.json:
+        cache: false
+  train-halfcheetah-medium-replay-dt-seed1:
+    cmd: sdmb --profile mujoco train halfcheetah-medium-replay dt 1
+    deps:
+    - data/halfcheetah-medium-replay
+    - sdmb/running/training.py
+    - sdmb/running/trajectories.py
+    - sdmb/running/evaluation.py
+    - sdmb/models/methods.py
+    - sdmb/data/datasets.py
+    - baselines/dt.py
+    params:
+    - device
+    - methods.dt
+    - profiles.quick.train
+    - profiles.mujoco.overrides.dt
+    - profiles.quick.overrides.dt
+    outs:
+    - checkpoints/halfcheetah-medium-replay/dt/seed1/model.pt
+    - checkpoints/halfcheetah-medium-replay/dt/seed1/history.json
+  evaluate-halfcheetah-medium-replay-dt-seed1:
+    cmd: sdmb --profile mujoco evaluate halfcheetah-medium-replay dt 1
+    deps:
+    - checkpoints/halfcheetah-medium-replay/dt/seed1/model.pt
+    - checkpoints/halfcheetah-medium-replay/dt/seed1/history.json
+    params:
+    - device
+    - profiles.quick.evaluation
+    outs:
+    - results/runs/halfcheetah-medium-replay/dt/seed1/metrics.json:
+        cache: false
+  energy-halfcheetah-medium-replay-dt-seed1:
+    cmd: sdmb --profile mujoco energy halfcheetah-medium-replay dt 1
+    deps:
+    - checkpoints/halfcheetah-medium-replay/dt/seed1/model.pt
+    - results/runs/halfcheetah-medium-replay/dt/seed1/metrics.json
+    - sdmb/running/energy.py
+    params:
+    - device
+    - energy
+    outs:
+    - results/runs/halfcheetah-medium-replay/dt/seed1/energy.json:
+        cache: false
+  train-halfcheetah-medium-replay-dt-seed2:
+    cmd: sdmb --profile mujoco train halfcheetah-medium-replay dt 2
+    deps:
+    - data/halfcheetah-medium-replay
+    - sdmb/running/training.py
+    - sdmb/running/trajectories.py
+    - sdmb/running/evaluation.py
+    - sdmb/models/methods.py
+    - sdmb/data/datasets.py
+    - baselines/dt.py
+    params:
+    - device
+    - methods.dt
+    - profiles.quick.train
+    - profiles.mujoco.overrides.dt
+    - profiles.quick.overrides.dt
+    outs:
+    - checkpoints/halfcheetah-medium-replay/dt/seed2/model.pt
+    - checkpoints/halfcheetah-medium-replay/dt/seed2/history.json
+  evaluate-halfcheetah-medium-replay-dt-seed2:
+    cmd: sdmb --profile mujoco evaluate halfcheetah-medium-replay dt 2
+    deps:
+    - checkpoints/halfcheetah-medium-replay/dt/seed2/model.pt
+    - checkpoints/halfcheetah-medium-replay/dt/seed2/history.json
+    params:
+    - device
+    - profiles.quick.evaluation
+    outs:
+    - results/runs/halfcheetah-medium-replay/dt/seed2/metrics.json:
+        cache: false
+  energy-halfcheetah-medium-replay-dt-seed2:
+    cmd: sdmb --profile mujoco energy halfcheetah-medium-replay dt 2
+    deps:
+    - checkpoints/halfcheetah-medium-replay/dt/seed2/model.pt
+    - results/runs/halfcheetah-medium-replay/dt/seed2/metrics.json
+    - sdmb/running/energy.py
+    params:
+    - device
+    - energy
+    outs:
+    - results/runs/halfcheetah-medium-replay/dt/seed2/energy.json:
+        cache: false
+  train-halfcheetah-medium-replay-pssa-seed0:
+    cmd: sdmb --profile mujoco train halfcheetah-medium-replay pssa 0
+    deps:
+    - data/halfcheetah-medium-replay
+    - sdmb/running/training.py
+    - sdmb/running/trajectories.py
+    - sdmb/running/evaluation.py
+    - sdmb/models/methods.py
+    - sdmb/data/datasets.py
+    - baselines/pssa.py
+    - sdmb/models/spiking.py
+    params:
+    - device
+    - methods.pssa
+    - profiles.quick.train
+    - profiles.mujoco.overrides.pssa
+    - profiles.quick.overrides.pssa
+    outs:
+    - checkpoints/halfcheetah-medium-replay/pssa/seed0/model.pt
+    - checkpoints/halfcheetah-medium-replay/pssa/seed0/history.json
+  evaluate-halfcheetah-medium-replay-pssa-seed0:
+    cmd: sdmb --profile mujoco evaluate halfcheetah-medium-replay pssa 0
+    deps:
+    - checkpoints/halfcheetah-medium-replay/pssa/seed0/model.pt
+    - checkpoints/halfcheetah-medium-replay/pssa/seed0/history.json
+    params:
+    - device
+    - profiles.quick.evaluation
+    outs:
+    - results/runs/halfcheetah-medium-replay/pssa/seed0/metrics.json:
+        cache: false
+  energy-halfcheetah-medium-replay-pssa-seed0:
+    cmd: sdmb --profile mujoco energy halfcheetah-medium-replay pssa 0
+    deps:
+    - checkpoints/halfcheetah-medium-replay/pssa/seed0/model.pt
+    - results/runs/halfcheetah-medium-replay/pssa/seed0/metrics.json
+    - sdmb/running/energy.py
+    params:
+    - device
+    - energy
+    outs:
+    - results/runs/halfcheetah-medium-replay/pssa/seed0/energy.json:
+        cache: false
+  train-halfcheetah-medium-replay-pssa-seed1:
+    cmd: sdmb --profile mujoco train halfcheetah-medium-replay pssa 1
+    deps:
+    - data/halfcheetah-medium-replay
+    - sdmb/running/training.py
+    - sdmb/running/trajectories.py
+    - sdmb/running/evaluation.py
+    - sdmb/models/methods.py
+    - sdmb/data/datasets.py
+    - baselines/pssa.py
+    - sdmb/models/spiking.py
+    params:
+    - device
+    - methods.pssa
+    - profiles.quick.train
+    - profiles.mujoco.overrides.pssa
+    - profiles.quick.overrides.pssa
+    outs:
+    - checkpoints/halfcheetah-medium-replay/pssa/seed1/model.pt
+    - checkpoints/halfcheetah-medium-replay/pssa/seed1/history.json
+  evaluate-halfcheetah-medium-replay-pssa-seed1:
+    cmd: sdmb --profile mujoco evaluate halfcheetah-medium-replay pssa 1
+    deps:
+    - checkpoints/halfcheetah-medium-replay/pssa/seed1/model.pt
+    - checkpoints/halfcheetah-medium-replay/pssa/seed1/history.json
+    params:
+    - device
+    - profiles.quick.evaluation
+    outs:
+    - results/runs/halfcheetah-medium-replay/pssa/seed1/metrics.json:
+        cache: false
+  energy-halfcheetah-medium-replay-pssa-seed1:
+    cmd: sdmb --profile mujoco energy halfcheetah-medium-replay pssa 1
+    deps:
+    - checkpoints/halfcheetah-medium-replay/pssa/seed1/model.pt
+    - results/runs/halfcheetah-medium-replay/pssa/seed1/metrics.json
+    - sdmb/running/energy.py
+    params:
+    - device
+    - energy
+    outs:
+    - results/runs/halfcheetah-medium-replay/pssa/seed1/energy.json:
+        cache: false
+  train-halfcheetah-medium-replay-pssa-seed2:
+    cmd: sdmb --profile mujoco train halfcheetah-medium-replay pssa 2
+    deps:
+    - data/halfcheetah-medium-replay
+    - sdmb/running/training.py
+    - sdmb/running/trajectories.py
+    - sdmb/running/evaluation.py
+    - sdmb/models/methods.py
+    - sdmb/data/datasets.py
+    - baselines/pssa.py
+    - sdmb/models/spiking.py
+    params:
+    - device
+    - methods.pssa
+    - profiles.quick.train
+    - profiles.mujoco.overrides.pssa
+    - profiles.quick.overrides.pssa
+    outs:
+    - checkpoints/halfcheetah-medium-replay/pssa/seed2/model.pt
+    - checkpoints/halfcheetah-medium-replay/pssa/seed2/history.json
+  evaluate-halfcheetah-medium-replay-pssa-seed2:
+    cmd: sdmb --profile mujoco evaluate halfcheetah-medium-replay pssa 2
+    deps:
+    - checkpoints/halfcheetah-medium-replay/pssa/seed2/model.pt
+    - checkpoints/halfcheetah-medium-replay/pssa/seed2/history.json
+    params:
+    - device
+    - profiles.quick.evaluation
+    outs:
+    - results/runs/halfcheetah-medium-replay/pssa/seed2/metrics.json:
+        cache: false
+  energy-halfcheetah-medium-replay-pssa-seed2:
+    cmd: sdmb --profile mujoco energy halfcheetah-medium-replay pssa 2
+    deps:
+    - checkpoints/halfcheetah-medium-replay/pssa/seed2/model.pt
+    - results/runs/halfcheetah-medium-replay/pssa/seed2/metrics.json
+    - sdmb/running/energy.py
+    params:
+    - device
+    - energy
+    outs:
+    - results/runs/halfcheetah-medium-replay/pssa/seed2/energy.json:
+        cache: false
+  train-halfcheetah-medium-replay-sdmb-seed0:
+    cmd: sdmb --profile mujoco train halfcheetah-medium-replay sdmb 0
+    deps:
+    - data/halfcheetah-medium-replay
+    - sdmb/running/training.py
+    - sdmb/running/trajectories.py
+    - sdmb/running/evaluation.py
+    - sdmb/models/methods.py
+    - sdmb/data/datasets.py
+    - baselines/pssa.py
+    - sdmb/models/spiking.py
+    - sdmb/method/bottleneck.py
+    - sdmb/method/information.py
+    params:
+    - device
+    - methods.sdmb
+    - profiles.quick.train
+    - profiles.mujoco.overrides.sdmb
+    - profiles.quick.overrides.sdmb
+    outs:
+    - checkpoints/halfcheetah-medium-replay/sdmb/seed0/model.pt
+    - checkpoints/halfcheetah-medium-replay/sdmb/seed0/history.json
+  evaluate-halfcheetah-medium-replay-sdmb-seed0:
+    cmd: sdmb --profile mujoco evaluate halfcheetah-medium-replay sdmb 0
+    deps:
+    - checkpoints/halfcheetah-medium-replay/sdmb/seed0/model.pt
+    - checkpoints/halfcheetah-medium-replay/sdmb/seed0/history.json
+    params:
+    - device
+    - profiles.quick.evaluation
+    outs:
+    - results/runs/halfcheetah-medium-replay/sdmb/seed0/metrics.json:
+        cache: false
+  energy-halfcheetah-medium-replay-sdmb-seed0:
+    cmd: sdmb --profile mujoco energy halfcheetah-medium-replay sdmb 0
+    deps:
+    - checkpoints/halfcheetah-medium-replay/sdmb/seed0/model.pt
+    - results/runs/halfcheetah-medium-replay/sdmb/seed0/metrics.json
+    - sdmb/running/energy.py
+    params:
+    - device
+    - energy
+    outs:
+    - results/runs/halfcheetah-medium-replay/sdmb/seed0/energy.json:
+        cache: false
+  train-halfcheetah-medium-replay-sdmb-seed1:
+    cmd: sdmb --profile mujoco train halfcheetah-medium-replay sdmb 1
+    deps:
+    - data/halfcheetah-medium-replay
+    - sdmb/running/training.py
+    - sdmb/running/trajectories.py
+    - sdmb/running/evaluation.py
+    - sdmb/models/methods.py
+    - sdmb/data/datasets.py
+    - baselines/pssa.py
+    - sdmb/models/spiking.py
+    - sdmb/method/bottleneck.py
+    - sdmb/method/information.py
+    params:
+    - device
+    - methods.sdmb
+    - profiles.quick.train
+    - profiles.mujoco.overrides.sdmb
+    - profiles.quick.overrides.sdmb
+    outs:
+    - checkpoints/halfcheetah-medium-replay/sdmb/seed1/model.pt
+    - checkpoints/halfcheetah-medium-replay/sdmb/seed1/history.json
+  evaluate-halfcheetah-medium-replay-sdmb-seed1:
+    cmd: sdmb --profile mujoco evaluate halfcheetah-medium-replay sdmb 1
+    deps:
+    - checkpoints/halfcheetah-medium-replay/sdmb/seed1/model.pt
+    - checkpoints/halfcheetah-medium-replay/sdmb/seed1/history.json
+    params:
+    - device
+    - profiles.quick.evaluation
+    outs:
+    - results/runs/halfcheetah-medium-replay/sdmb/seed1/metrics.json:
+        cache: false
+  energy-halfcheetah-medium-replay-sdmb-seed1:
+    cmd: sdmb --profile mujoco energy halfcheetah-medium-replay sdmb 1
+    deps:
+    - checkpoints/halfcheetah-medium-replay/sdmb/seed1/model.pt
+    - results/runs/halfcheetah-medium-replay/sdmb/seed1/metrics.json
+    - sdmb/running/energy.py
+    params:
+    - device
+    - energy
+    outs:
+    - results/runs/halfcheetah-medium-replay/sdmb/seed1/energy.json:
+        cache: false
+  train-halfcheetah-medium-replay-sdmb-seed2:
+    cmd: sdmb --profile mujoco train halfcheetah-medium-replay sdmb 2
+    deps:
+    - data/halfcheetah-medium-replay
+    - sdmb/running/training.py
+    - sdmb/running/trajectories.py
+    - sdmb/running/evaluation.py
+    - sdmb/models/methods.py
+    - sdmb/data/datasets.py
+    - baselines/pssa.py
+    - sdmb/models/spiking.py
+    - sdmb/method/bottleneck.py
+    - sdmb/method/information.py
+    params:
+    - device
+    - methods.sdmb
+    - profiles.quick.train
+    - profiles.mujoco.overrides.sdmb
+    - profiles.quick.overrides.sdmb
+    outs:
+    - checkpoints/halfcheetah-medium-replay/sdmb/seed2/model.pt
+    - checkpoints/halfcheetah-medium-replay/sdmb/seed2/history.json
+  evaluate-halfcheetah-medium-replay-sdmb-seed2:
+    cmd: sdmb --profile mujoco evaluate halfcheetah-medium-replay sdmb 2
+    deps:
+    - checkpoints/halfcheetah-medium-replay/sdmb/seed2/model.pt
+    - checkpoints/halfcheetah-medium-replay/sdmb/seed2/history.json
+    params:
+    - device
+    - profiles.quick.evaluation
+    outs:
+    - results/runs/halfcheetah-medium-replay/sdmb/seed2/metrics.json:
+        cache: false
+  energy-halfcheetah-medium-replay-sdmb-seed2:
+    cmd: sdmb --profile mujoco energy halfcheetah-medium-replay sdmb 2
+    deps:
+    - checkpoints/halfcheetah-medium-replay/sdmb/seed2/model.pt
+    - results/runs/halfcheetah-medium-replay/sdmb/seed2/metrics.json
+    - sdmb/running/energy.py
+    params:
+    - device
+    - energy
+    outs:
+    - results/runs/halfcheetah-medium-replay/sdmb/seed2/energy.json:
+        cache: false
+  train-halfcheetah-medium-replay-sdmb-rtg-seed0:
+    cmd: sdmb --profile mujoco train halfcheetah-medium-replay sdmb-rtg 0
+    deps:
+    - data/halfcheetah-medium-replay
+    - sdmb/running/training.py
+    - sdmb/running/trajectories.py
+    - sdmb/running/evaluation.py
+    - sdmb/models/methods.py
+    - sdmb/data/datasets.py
+    - baselines/pssa.py
+    - sdmb/models/spiking.py
+    - sdmb/method/bottleneck.py
+    - sdmb/method/information.py
+    params:
+    - device
+    - methods.sdmb-rtg
+    - profiles.quick.train
+    - profiles.mujoco.overrides.sdmb-rtg
+    outs:
+    - checkpoints/halfcheetah-medium-replay/sdmb-rtg/seed0/model.pt
+    - checkpoints/halfcheetah-medium-replay/sdmb-rtg/seed0/history.json
+  evaluate-halfcheetah-medium-replay-sdmb-rtg-seed0:
+    cmd: sdmb --profile mujoco evaluate halfcheetah-medium-replay sdmb-rtg 0
+    deps:
+    - checkpoints/halfcheetah-medium-replay/sdmb-rtg/seed0/model.pt
+    - checkpoints/halfcheetah-medium-replay/sdmb-rtg/seed0/history.json
+    params:
+    - device
+    - profiles.quick.evaluation
+    outs:
+    - results/runs/halfcheetah-medium-replay/sdmb-rtg/seed0/metrics.json:
+        cache: false
+  energy-halfcheetah-medium-replay-sdmb-rtg-seed0:
+    cmd: sdmb --profile mujoco energy halfcheetah-medium-replay sdmb-rtg 0
+    deps:
+    - checkpoints/halfcheetah-medium-replay/sdmb-rtg/seed0/model.pt
+    - results/runs/halfcheetah-medium-replay/sdmb-rtg/seed0/metrics.json
+    - sdmb/running/energy.py
+    params:
+    - device
+    - energy
+    outs:
+    - results/runs/halfcheetah-medium-replay/sdmb-rtg/seed0/energy.json:
+        cache: false
+  train-halfcheetah-medium-replay-sdmb-rtg-seed1:
+    cmd: sdmb --profile mujoco train halfcheetah-medium-replay sdmb-rtg 1
+    deps:
+    - data/halfcheetah-medium-replay
+    - sdmb/running/training.py
+    - sdmb/running/trajectories.py
+    - sdmb/running/evaluation.py
+    - sdmb/models/methods.py
+    - sdmb/data/datasets.py
+    - baselines/pssa.py
+    - sdmb/models/spiking.py
+    - sdmb/method/bottleneck.py
+    - sdmb/method/information.py
+    params:
+    - device
+    - methods.sdmb-rtg
+    - profiles.quick.train
+    - profiles.mujoco.overrides.sdmb-rtg
+    outs:
+    - checkpoints/halfcheetah-medium-replay/sdmb-rtg/seed1/model.pt
+    - checkpoints/halfcheetah-medium-replay/sdmb-rtg/seed1/history.json
+  evaluate-halfcheetah-medium-replay-sdmb-rtg-seed1:
+    cmd: sdmb --profile mujoco evaluate halfcheetah-medium-replay sdmb-rtg 1
+    deps:
+    - checkpoints/halfcheetah-medium-replay/sdmb-rtg/seed1/model.pt
+    - checkpoints/halfcheetah-medium-replay/sdmb-rtg/seed1/history.json
+    params:
+    - device
+    - profiles.quick.evaluation
+    outs:
+    - results/runs/halfcheetah-medium-replay/sdmb-rtg/seed1/metrics.json:
+        cache: false
+  energy-halfcheetah-medium-replay-sdmb-rtg-seed1:
+    cmd: sdmb --profile mujoco energy halfcheetah-medium-replay sdmb-rtg 1
+    deps:
+    - checkpoints/halfcheetah-medium-replay/sdmb-rtg/seed1/model.pt
+    - results/runs/halfcheetah-medium-replay/sdmb-rtg/seed1/metrics.json
+    - sdmb/running/energy.py
+    params:
+    - device
+    - energy
+    outs:
+    - results/runs/halfcheetah-medium-replay/sdmb-rtg/seed1/energy.json:
+        cache: false
+  train-halfcheetah-medium-replay-sdmb-rtg-seed2:
+    cmd: sdmb --profile mujoco train halfcheetah-medium-replay sdmb-rtg 2
+    deps:
+    - data/halfcheetah-medium-replay
+    - sdmb/running/training.py
+    - sdmb/running/trajectories.py
+    - sdmb/running/evaluation.py
+    - sdmb/models/methods.py
+    - sdmb/data/datasets.py
+    - baselines/pssa.py
+    - sdmb/models/spiking.py
+    - sdmb/method/bottleneck.py
+    - sdmb/method/information.py
+    params:
+    - device
+    - methods.sdmb-rtg
+    - profiles.quick.train
+    - profiles.mujoco.overrides.sdmb-rtg
+    outs:
+    - checkpoints/halfcheetah-medium-replay/sdmb-rtg/seed2/model.pt
+    - checkpoints/halfcheetah-medium-replay/sdmb-rtg/seed2/history.json
+  evaluate-halfcheetah-medium-replay-sdmb-rtg-seed2:
+    cmd: sdmb --profile mujoco evaluate halfcheetah-medium-replay sdmb-rtg 2
+    deps:
+    - checkpoints/halfcheetah-medium-replay/sdmb-rtg/seed2/model.pt
+    - checkpoints/halfcheetah-medium-replay/sdmb-rtg/seed2/history.json
+    params:
+    - device
+    - profiles.quick.evaluation
+    outs:
+    - results/runs/halfcheetah-medium-replay/sdmb-rtg/seed2/metrics.json:
+        cache: false
+  energy-halfcheetah-medium-replay-sdmb-rtg-seed2:
+    cmd: sdmb --profile mujoco energy halfcheetah-medium-replay sdmb-rtg 2
+    deps:
+    - checkpoints/halfcheetah-medium-replay/sdmb-rtg/seed2/model.pt
+    - results/runs/halfcheetah-medium-replay/sdmb-rtg/seed2/metrics.json
+    - sdmb/running/energy.py
+    params:
+    - device
+    - energy
+    outs:
+    - results/runs/halfcheetah-medium-replay/sdmb-rtg/seed2/energy.json:
+        cache: false
+  train-halfcheetah-medium-replay-sdmb-noentropy-seed0:
+    cmd: sdmb --profile mujoco train halfcheetah-medium-replay sdmb-noentropy 0
+    deps:
+    - data/halfcheetah-medium-replay
+    - sdmb/running/training.py
+    - sdmb/running/trajectories.py
+    - sdmb/running/evaluation.py
+    - sdmb/models/methods.py
+    - sdmb/data/datasets.py
+    - baselines/pssa.py
+    - sdmb/models/spiking.py
+    - sdmb/method/bottleneck.py
+    - sdmb/method/information.py
+    params:
+    - device
+    - methods.sdmb-noentropy
+    - profiles.quick.train
+    - profiles.mujoco.overrides.sdmb-noentropy
+    - profiles.quick.overrides.sdmb-noentropy
+    outs:
+    - checkpoints/halfcheetah-medium-replay/sdmb-noentropy/seed0/model.pt
+    - checkpoints/halfcheetah-medium-replay/sdmb-noentropy/seed0/history.json
+  evaluate-halfcheetah-medium-replay-sdmb-noentropy-seed0:
+    cmd: sdmb --profile mujoco evaluate halfcheetah-medium-replay sdmb-noentropy 0
+    deps:
+    - checkpoints/halfcheetah-medium-replay/sdmb-noentropy/seed0/model.pt
+    - checkpoints/halfcheetah-medium-replay/sdmb-noentropy/seed0/history.json
+    params:
+    - device
+    - profiles.quick.evaluation
+    outs:
+    - results/runs/halfcheetah-medium-replay/sdmb-noentropy/seed0/metrics.json:
+        cache: false
+  energy-halfcheetah-medium-replay-sdmb-noentropy-seed0:
+    cmd: sdmb --profile mujoco energy halfcheetah-medium-replay sdmb-noentropy 0
+    deps:
+    - checkpoints/halfcheetah-medium-replay/sdmb-noentropy/seed0/model.pt
+    - results/runs/halfcheetah-medium-replay/sdmb-noentropy/seed0/metrics.json
+    - sdmb/running/energy.py
+    params:
+    - device
+    - energy
+    outs:
+    - results/runs/halfcheetah-medium-replay/sdmb-noentropy/seed0/energy.json:
+        cache: false
+  train-halfcheetah-medium-replay-sdmb-noentropy-seed1:
+    cmd: sdmb --profile mujoco train halfcheetah-medium-replay sdmb-noentropy 1
+    deps:
+    - data/halfcheetah-medium-replay
+    - sdmb/running/training.py
+    - sdmb/running/trajectories.py
+    - sdmb/running/evaluation.py
+    - sdmb/models/methods.py
+    - sdmb/data/datasets.py
+    - baselines/pssa.py
+    - sdmb/models/spiking.py
+    - sdmb/method/bottleneck.py
+    - sdmb/method/information.py
+    params:
+    - device
+    - methods.sdmb-noentropy
+    - profiles.quick.train
+    - profiles.mujoco.overrides.sdmb-noentropy
+    - profiles.quick.overrides.sdmb-noentropy
+    outs:
+    - checkpoints/halfcheetah-medium-replay/sdmb-noentropy/seed1/model.pt
+    - checkpoints/halfcheetah-medium-replay/sdmb-noentropy/seed1/history.json
+  evaluate-halfcheetah-medium-replay-sdmb-noentropy-seed1:
+    cmd: sdmb --profile mujoco evaluate halfcheetah-medium-replay sdmb-noentropy 1
+    deps:
+    - checkpoints/halfcheetah-medium-replay/sdmb-noentropy/seed1/model.pt
+    - checkpoints/halfcheetah-medium-replay/sdmb-noentropy/seed1/history.json
+    params:
+    - device
+    - profiles.quick.evaluation
+    outs:
+    - results/runs/halfcheetah-medium-replay/sdmb-noentropy/seed1/metrics.json:
+        cache: false
+  energy-halfcheetah-medium-replay-sdmb-noentropy-seed1:
+    cmd: sdmb --profile mujoco energy halfcheetah-medium-replay sdmb-noentropy 1
+    deps:
+    - checkpoints/halfcheetah-medium-replay/sdmb-noentropy/seed1/model.pt
+    - results/runs/halfcheetah-medium-replay/sdmb-noentropy/seed1/metrics.json
+    - sdmb/running/energy.py
+    params:
+    - device
+    - energy
+    outs:
+    - results/runs/halfcheetah-medium-replay/sdmb-noentropy/seed1/energy.json:
+        cache: false
+  train-halfcheetah-medium-replay-sdmb-noentropy-seed2:
+    cmd: sdmb --profile mujoco train halfcheetah-medium-replay sdmb-noentropy 2
+    deps:
+    - data/halfcheetah-medium-replay
+    - sdmb/running/training.py
+    - sdmb/running/trajectories.py
+    - sdmb/running/evaluation.py
+    - sdmb/models/methods.py
+    - sdmb/data/datasets.py
+    - baselines/pssa.py
+    - sdmb/models/spiking.py
+    - sdmb/method/bottleneck.py
+    - sdmb/method/information.py
+    params:
+    - device
+    - methods.sdmb-noentropy
+    - profiles.quick.train
+    - profiles.mujoco.overrides.sdmb-noentropy
+    - profiles.quick.overrides.sdmb-noentropy
+    outs:
+    - checkpoints/halfcheetah-medium-replay/sdmb-noentropy/seed2/model.pt
+    - checkpoints/halfcheetah-medium-replay/sdmb-noentropy/seed2/history.json
+  evaluate-halfcheetah-medium-replay-sdmb-noentropy-seed2:
+    cmd: sdmb --profile mujoco evaluate halfcheetah-medium-replay sdmb-noentropy 2
+    deps:
+    - checkpoints/halfcheetah-medium-replay/sdmb-noentropy/seed2/model.pt
+    - checkpoints/halfcheetah-medium-replay/sdmb-noentropy/seed2/history.json
+    params:
+    - device
+    - profiles.quick.evaluation
+    outs:
+    - results/runs/halfcheetah-medium-replay/sdmb-noentropy/seed2/metrics.json:
+        cache: false
+  energy-halfcheetah-medium-replay-sdmb-noentropy-seed2:
+    cmd: sdmb --profile mujoco energy halfcheetah-medium-replay sdmb-noentropy 2
+    deps:
+    - checkpoints/halfcheetah-medium-replay/sdmb-noentropy/seed2/model.pt
+    - results/runs/halfcheetah-medium-replay/sdmb-noentropy/seed2/metrics.json
+    - sdmb/running/energy.py
+    params:
+    - device
+    - energy
+    outs:
+    - results/runs/halfcheetah-medium-replay/sdmb-noentropy/seed2/energy.json:
+        cache: false
+  train-halfcheetah-medium-replay-sdmb-rtg-noentropy-seed0:
+    cmd: sdmb --profile mujoco train halfcheetah-medium-replay sdmb-rtg-noentropy 0
+    deps:
+    - data/halfcheetah-medium-replay
+    - sdmb/running/training.py
+    - sdmb/running/trajectories.py
+    - sdmb/running/evaluation.py
+    - sdmb/models/methods.py
+    - sdmb/data/datasets.py
+    - baselines/pssa.py
+    - sdmb/models/spiking.py
+    - sdmb/method/bottleneck.py
+    - sdmb/method/information.py
+    params:
+    - device
+    - methods.sdmb-rtg-noentropy
+    - profiles.quick.train
+    - profiles.mujoco.overrides.sdmb-rtg-noentropy
+    outs:
+    - checkpoints/halfcheetah-medium-replay/sdmb-rtg-noentropy/seed0/model.pt
+    - checkpoints/halfcheetah-medium-replay/sdmb-rtg-noentropy/seed0/history.json
+  evaluate-halfcheetah-medium-replay-sdmb-rtg-noentropy-seed0:
+    cmd: sdmb --profile mujoco evaluate halfcheetah-medium-replay sdmb-rtg-noentropy 0
+    deps:
+    - checkpoints/halfcheetah-medium-replay/sdmb-rtg-noentropy/seed0/model.pt
+    - checkpoints/halfcheetah-medium-replay/sdmb-rtg-noentropy/seed0/history.json
+    params:
+    - device
+    - profiles.quick.evaluation
+    outs:
+    - results/runs/halfcheetah-medium-replay/sdmb-rtg-noentropy/seed0/metrics.json:
+        cache: false
+  energy-halfcheetah-medium-replay-sdmb-rtg-noentropy-seed0:
+    cmd: sdmb --profile mujoco energy halfcheetah-medium-replay sdmb-rtg-noentropy 0
+    deps:
+    - checkpoints/halfcheetah-medium-replay/sdmb-rtg-noentropy/seed0/model.pt
+    - results/runs/halfcheetah-medium-replay/sdmb-rtg-noentropy/seed0/metrics.json
+    - sdmb/running/energy.py
+    params:
+    - device
+    - energy
+    outs:
+    - results/runs/halfcheetah-medium-replay/sdmb-rtg-noentropy/seed0/energy.json:
+        cache: false
+  train-halfcheetah-medium-replay-sdmb-rtg-noentropy-seed1:
+    cmd: sdmb --profile mujoco train halfcheetah-medium-replay sdmb-rtg-noentropy 1
+    deps:
+    - data/halfcheetah-medium-replay
+    - sdmb/running/training.py
+    - sdmb/running/trajectories.py
+    - sdmb/running/evaluation.py
+    - sdmb/models/methods.py
+    - sdmb/data/datasets.py
+    - baselines/pssa.py
+    - sdmb/models/spiking.py
+    - sdmb/method/bottleneck.py
+    - sdmb/method/information.py
+    params:
+    - device
+    - methods.sdmb-rtg-noentropy
+    - profiles.quick.train
+    - profiles.mujoco.overrides.sdmb-rtg-noentropy
+    outs:
+    - checkpoints/halfcheetah-medium-replay/sdmb-rtg-noentropy/seed1/model.pt
+    - checkpoints/halfcheetah-medium-replay/sdmb-rtg-noentropy/seed1/history.json
+  evaluate-halfcheetah-medium-replay-sdmb-rtg-noentropy-seed1:
+    cmd: sdmb --profile mujoco evaluate halfcheetah-medium-replay sdmb-rtg-noentropy 1
+    deps:
+    - checkpoints/halfcheetah-medium-replay/sdmb-rtg-noentropy/seed1/model.pt
+    - checkpoints/halfcheetah-medium-replay/sdmb-rtg-noentropy/seed1/history.json
+    params:
+    - device
+    - profiles.quick.evaluation
+    outs:
+    - results/runs/halfcheetah-medium-replay/sdmb-rtg-noentropy/seed1/metrics.json:
+        cache: false
+  energy-halfcheetah-medium-replay-sdmb-rtg-noentropy-seed1:
+    cmd: sdmb --profile mujoco energy halfcheetah-medium-replay sdmb-rtg-noentropy 1
+    deps:
+    - checkpoints/halfcheetah-medium-replay/sdmb-rtg-noentropy/seed1/model.pt
+    - results/runs/halfcheetah-medium-replay/sdmb-rtg-noentropy/seed1/metrics.json
+    - sdmb/running/energy.py
+    params:
+    - device
+    - energy
+    outs:
+    - results/runs/halfcheetah-medium-replay/sdmb-rtg-noentropy/seed1/energy.json:
+        cache: false
+  train-halfcheetah-medium-replay-sdmb-rtg-noentropy-seed2:
+    cmd: sdmb --profile mujoco train halfcheetah-medium-replay sdmb-rtg-noentropy 2
+    deps:
+    - data/halfcheetah-medium-replay
+    - sdmb/running/training.py
+    - sdmb/running/trajectories.py
+    - sdmb/running/evaluation.py
+    - sdmb/models/methods.py
+    - sdmb/data/datasets.py
+    - baselines/pssa.py
+    - sdmb/models/spiking.py
+    - sdmb/method/bottleneck.py
+    - sdmb/method/information.py
+    params:
+    - device
+    - methods.sdmb-rtg-noentropy
+    - profiles.quick.train
+    - profiles.mujoco.overrides.sdmb-rtg-noentropy
+    outs:
+    - checkpoints/halfcheetah-medium-replay/sdmb-rtg-noentropy/seed2/model.pt
+    - checkpoints/halfcheetah-medium-replay/sdmb-rtg-noentropy/seed2/history.json
+  evaluate-halfcheetah-medium-replay-sdmb-rtg-noentropy-seed2:
+    cmd: sdmb --profile mujoco evaluate halfcheetah-medium-replay sdmb-rtg-noentropy 2
+    deps:
+    - checkpoints/halfcheetah-medium-replay/sdmb-rtg-noentropy/seed2/model.pt
+    - checkpoints/halfcheetah-medium-replay/sdmb-rtg-noentropy/seed2/history.json
+    params:
+    - device
+    - profiles.quick.evaluation
+    outs:
+    - results/runs/halfcheetah-medium-replay/sdmb-rtg-noentropy/seed2/metrics.json:
+        cache: false
+  energy-halfcheetah-medium-replay-sdmb-rtg-noentropy-seed2:
+    cmd: sdmb --profile mujoco energy halfcheetah-medium-replay sdmb-rtg-noentropy 2
+    deps:
+    - checkpoints/halfcheetah-medium-replay/sdmb-rtg-noentropy/seed2/model.pt
+    - results/runs/halfcheetah-medium-replay/sdmb-rtg-noentropy/seed2/metrics.json
+    - sdmb/running/energy.py
+    params:
+    - device
+    - energy
+    outs:
+    - results/runs/halfcheetah-medium-replay/sdmb-rtg-noentropy/seed2/energy.json:
+        cache: false
   availability:
     cmd: sdmb --profile mujoco plan --output results/availability.json
     deps:
@@ -3659,6 +5438,48 @@ stages:
     - results/runs/walker2d-medium-replay/sdmb-rtg-noentropy/seed0/metrics.json
     - results/runs/walker2d-medium-replay/sdmb-rtg-noentropy/seed1/metrics.json
     - results/runs/walker2d-medium-replay/sdmb-rtg-noentropy/seed2/metrics.json
+    - results/runs/halfcheetah-medium/bc/seed0/metrics.json
+    - results/runs/halfcheetah-medium/bc/seed1/metrics.json
+    - results/runs/halfcheetah-medium/bc/seed2/metrics.json
+    - results/runs/halfcheetah-medium/dt/seed0/metrics.json
+    - results/runs/halfcheetah-medium/dt/seed1/metrics.json
+    - results/runs/halfcheetah-medium/dt/seed2/metrics.json
+    - results/runs/halfcheetah-medium/pssa/seed0/metrics.json
+    - results/runs/halfcheetah-medium/pssa/seed1/metrics.json
+    - results/runs/halfcheetah-medium/pssa/seed2/metrics.json
+    - results/runs/halfcheetah-medium/sdmb/seed0/metrics.json
+    - results/runs/halfcheetah-medium/sdmb/seed1/metrics.json
+    - results/runs/halfcheetah-medium/sdmb/seed2/metrics.json
+    - results/runs/halfcheetah-medium/sdmb-rtg/seed0/metrics.json
+    - results/runs/halfcheetah-medium/sdmb-rtg/seed1/metrics.json
+    - results/runs/halfcheetah-medium/sdmb-rtg/seed2/metrics.json
+    - results/runs/halfcheetah-medium/sdmb-noentropy/seed0/metrics.json
+    - results/runs/halfcheetah-medium/sdmb-noentropy/seed1/metrics.json
+    - results/runs/halfcheetah-medium/sdmb-noentropy/seed2/metrics.json
+    - results/runs/halfcheetah-medium/sdmb-rtg-noentropy/seed0/metrics.json
+    - results/runs/halfcheetah-medium/sdmb-rtg-noentropy/seed1/metrics.json
+    - results/runs/halfcheetah-medium/sdmb-rtg-noentropy/seed2/metrics.json
+    - results/runs/halfcheetah-medium-replay/bc/seed0/metrics.json
+    - results/runs/halfcheetah-medium-replay/bc/seed1/metrics.json
+    - results/runs/halfcheetah-medium-replay/bc/seed2/metrics.json
+    - results/runs/halfcheetah-medium-replay/dt/seed0/metrics.json
+    - results/runs/halfcheetah-medium-replay/dt/seed1/metrics.json
+    - results/runs/halfcheetah-medium-replay/dt/seed2/metrics.json
+    - results/runs/halfcheetah-medium-replay/pssa/seed0/metrics.json
+    - results/runs/halfcheetah-medium-replay/pssa/seed1/metrics.json
+    - results/runs/halfcheetah-medium-replay/pssa/seed2/metrics.json
+    - results/runs/halfcheetah-medium-replay/sdmb/seed0/metrics.json
+    - results/runs/halfcheetah-medium-replay/sdmb/seed1/metrics.json
+    - results/runs/halfcheetah-medium-replay/sdmb/seed2/metrics.json
+    - results/runs/halfcheetah-medium-replay/sdmb-rtg/seed0/metrics.json
+    - results/runs/halfcheetah-medium-replay/sdmb-rtg/seed1/metrics.json
+    - results/runs/halfcheetah-medium-replay/sdmb-rtg/seed2/metrics.json
+    - results/runs/halfcheetah-medium-replay/sdmb-noentropy/seed0/metrics.json
+    - results/runs/halfcheetah-medium-replay/sdmb-noentropy/seed1/metrics.json
+    - results/runs/halfcheetah-medium-replay/sdmb-noentropy/seed2/metrics.json
+    - results/runs/halfcheetah-medium-replay/sdmb-rtg-noentropy/seed0/metrics.json
+    - results/runs/halfcheetah-medium-replay/sdmb-rtg-noentropy/seed1/metrics.json
+    - results/runs/halfcheetah-medium-replay/sdmb-rtg-noentropy/seed2/metrics.json
     - results/runs/hopper-medium/dt/seed0/energy.json
     - results/runs/hopper-medium/dt/seed1/energy.json
     - results/runs/hopper-medium/dt/seed2/energy.json
@@ -3731,6 +5552,42 @@ stages:
     - results/runs/walker2d-medium-replay/sdmb-rtg-noentropy/seed0/energy.json
     - results/runs/walker2d-medium-replay/sdmb-rtg-noentropy/seed1/energy.json
     - results/runs/walker2d-medium-replay/sdmb-rtg-noentropy/seed2/energy.json
+    - results/runs/halfcheetah-medium/dt/seed0/energy.json
+    - results/runs/halfcheetah-medium/dt/seed1/energy.json
+    - results/runs/halfcheetah-medium/dt/seed2/energy.json
+    - results/runs/halfcheetah-medium/pssa/seed0/energy.json
+    - results/runs/halfcheetah-medium/pssa/seed1/energy.json
+    - results/runs/halfcheetah-medium/pssa/seed2/energy.json
+    - results/runs/halfcheetah-medium/sdmb/seed0/energy.json
+    - results/runs/halfcheetah-medium/sdmb/seed1/energy.json
+    - results/runs/halfcheetah-medium/sdmb/seed2/energy.json
+    - results/runs/halfcheetah-medium/sdmb-rtg/seed0/energy.json
+    - results/runs/halfcheetah-medium/sdmb-rtg/seed1/energy.json
+    - results/runs/halfcheetah-medium/sdmb-rtg/seed2/energy.json
+    - results/runs/halfcheetah-medium/sdmb-noentropy/seed0/energy.json
+    - results/runs/halfcheetah-medium/sdmb-noentropy/seed1/energy.json
+    - results/runs/halfcheetah-medium/sdmb-noentropy/seed2/energy.json
+    - results/runs/halfcheetah-medium/sdmb-rtg-noentropy/seed0/energy.json
+    - results/runs/halfcheetah-medium/sdmb-rtg-noentropy/seed1/energy.json
+    - results/runs/halfcheetah-medium/sdmb-rtg-noentropy/seed2/energy.json
+    - results/runs/halfcheetah-medium-replay/dt/seed0/energy.json
+    - results/runs/halfcheetah-medium-replay/dt/seed1/energy.json
+    - results/runs/halfcheetah-medium-replay/dt/seed2/energy.json
+    - results/runs/halfcheetah-medium-replay/pssa/seed0/energy.json
+    - results/runs/halfcheetah-medium-replay/pssa/seed1/energy.json
+    - results/runs/halfcheetah-medium-replay/pssa/seed2/energy.json
+    - results/runs/halfcheetah-medium-replay/sdmb/seed0/energy.json
+    - results/runs/halfcheetah-medium-replay/sdmb/seed1/energy.json
+    - results/runs/halfcheetah-medium-replay/sdmb/seed2/energy.json
+    - results/runs/halfcheetah-medium-replay/sdmb-rtg/seed0/energy.json
+    - results/runs/halfcheetah-medium-replay/sdmb-rtg/seed1/energy.json
+    - results/runs/halfcheetah-medium-replay/sdmb-rtg/seed2/energy.json
+    - results/runs/halfcheetah-medium-replay/sdmb-noentropy/seed0/energy.json
+    - results/runs/halfcheetah-medium-replay/sdmb-noentropy/seed1/energy.json
+    - results/runs/halfcheetah-medium-replay/sdmb-noentropy/seed2/energy.json
+    - results/runs/halfcheetah-medium-replay/sdmb-rtg-noentropy/seed0/energy.json
+    - results/runs/halfcheetah-medium-replay/sdmb-rtg-noentropy/seed1/energy.json
+    - results/runs/halfcheetah-medium-replay/sdmb-rtg-noentropy/seed2/energy.json
     - sdmb/reports
     - paper/reported.csv
     params:
@@ -3796,12 +5653,15 @@ stages:
   record:
     cmd: sdmb --profile mujoco record
     deps:
+    - data/behaviour/halfcheetah
     - data/behaviour/hopper
     - data/behaviour/walker2d
     - data/hopper-medium
     - data/hopper-medium-replay
     - data/walker2d-medium
     - data/walker2d-medium-replay
+    - data/halfcheetah-medium
+    - data/halfcheetah-medium-replay
     - checkpoints/hopper-medium/bc/seed0/model.pt
     - checkpoints/hopper-medium/bc/seed0/history.json
     - results/runs/hopper-medium/bc/seed0/metrics.json
@@ -4126,6 +5986,168 @@ stages:
     - checkpoints/walker2d-medium-replay/sdmb-rtg-noentropy/seed2/history.json
     - results/runs/walker2d-medium-replay/sdmb-rtg-noentropy/seed2/metrics.json
     - results/runs/walker2d-medium-replay/sdmb-rtg-noentropy/seed2/energy.json
+    - checkpoints/halfcheetah-medium/bc/seed0/model.pt
+    - checkpoints/halfcheetah-medium/bc/seed0/history.json
+    - results/runs/halfcheetah-medium/bc/seed0/metrics.json
+    - checkpoints/halfcheetah-medium/bc/seed1/model.pt
+    - checkpoints/halfcheetah-medium/bc/seed1/history.json
+    - results/runs/halfcheetah-medium/bc/seed1/metrics.json
+    - checkpoints/halfcheetah-medium/bc/seed2/model.pt
+    - checkpoints/halfcheetah-medium/bc/seed2/history.json
+    - results/runs/halfcheetah-medium/bc/seed2/metrics.json
+    - checkpoints/halfcheetah-medium/dt/seed0/model.pt
+    - checkpoints/halfcheetah-medium/dt/seed0/history.json
+    - results/runs/halfcheetah-medium/dt/seed0/metrics.json
+    - results/runs/halfcheetah-medium/dt/seed0/energy.json
+    - checkpoints/halfcheetah-medium/dt/seed1/model.pt
+    - checkpoints/halfcheetah-medium/dt/seed1/history.json
+    - results/runs/halfcheetah-medium/dt/seed1/metrics.json
+    - results/runs/halfcheetah-medium/dt/seed1/energy.json
+    - checkpoints/halfcheetah-medium/dt/seed2/model.pt
+    - checkpoints/halfcheetah-medium/dt/seed2/history.json
+    - results/runs/halfcheetah-medium/dt/seed2/metrics.json
+    - results/runs/halfcheetah-medium/dt/seed2/energy.json
+    - checkpoints/halfcheetah-medium/pssa/seed0/model.pt
+    - checkpoints/halfcheetah-medium/pssa/seed0/history.json
+    - results/runs/halfcheetah-medium/pssa/seed0/metrics.json
+    - results/runs/halfcheetah-medium/pssa/seed0/energy.json
+    - checkpoints/halfcheetah-medium/pssa/seed1/model.pt
+    - checkpoints/halfcheetah-medium/pssa/seed1/history.json
+    - results/runs/halfcheetah-medium/pssa/seed1/metrics.json
+    - results/runs/halfcheetah-medium/pssa/seed1/energy.json
+    - checkpoints/halfcheetah-medium/pssa/seed2/model.pt
+    - checkpoints/halfcheetah-medium/pssa/seed2/history.json
+    - results/runs/halfcheetah-medium/pssa/seed2/metrics.json
+    - results/runs/halfcheetah-medium/pssa/seed2/energy.json
+    - checkpoints/halfcheetah-medium/sdmb/seed0/model.pt
+    - checkpoints/halfcheetah-medium/sdmb/seed0/history.json
+    - results/runs/halfcheetah-medium/sdmb/seed0/metrics.json
+    - results/runs/halfcheetah-medium/sdmb/seed0/energy.json
+    - checkpoints/halfcheetah-medium/sdmb/seed1/model.pt
+    - checkpoints/halfcheetah-medium/sdmb/seed1/history.json
+    - results/runs/halfcheetah-medium/sdmb/seed1/metrics.json
+    - results/runs/halfcheetah-medium/sdmb/seed1/energy.json
+    - checkpoints/halfcheetah-medium/sdmb/seed2/model.pt
+    - checkpoints/halfcheetah-medium/sdmb/seed2/history.json
+    - results/runs/halfcheetah-medium/sdmb/seed2/metrics.json
+    - results/runs/halfcheetah-medium/sdmb/seed2/energy.json
+    - checkpoints/halfcheetah-medium/sdmb-rtg/seed0/model.pt
+    - checkpoints/halfcheetah-medium/sdmb-rtg/seed0/history.json
+    - results/runs/halfcheetah-medium/sdmb-rtg/seed0/metrics.json
+    - results/runs/halfcheetah-medium/sdmb-rtg/seed0/energy.json
+    - checkpoints/halfcheetah-medium/sdmb-rtg/seed1/model.pt
+    - checkpoints/halfcheetah-medium/sdmb-rtg/seed1/history.json
+    - results/runs/halfcheetah-medium/sdmb-rtg/seed1/metrics.json
+    - results/runs/halfcheetah-medium/sdmb-rtg/seed1/energy.json
+    - checkpoints/halfcheetah-medium/sdmb-rtg/seed2/model.pt
+    - checkpoints/halfcheetah-medium/sdmb-rtg/seed2/history.json
+    - results/runs/halfcheetah-medium/sdmb-rtg/seed2/metrics.json
+    - results/runs/halfcheetah-medium/sdmb-rtg/seed2/energy.json
+    - checkpoints/halfcheetah-medium/sdmb-noentropy/seed0/model.pt
+    - checkpoints/halfcheetah-medium/sdmb-noentropy/seed0/history.json
+    - results/runs/halfcheetah-medium/sdmb-noentropy/seed0/metrics.json
+    - results/runs/halfcheetah-medium/sdmb-noentropy/seed0/energy.json
+    - checkpoints/halfcheetah-medium/sdmb-noentropy/seed1/model.pt
+    - checkpoints/halfcheetah-medium/sdmb-noentropy/seed1/history.json
+    - results/runs/halfcheetah-medium/sdmb-noentropy/seed1/metrics.json
+    - results/runs/halfcheetah-medium/sdmb-noentropy/seed1/energy.json
+    - checkpoints/halfcheetah-medium/sdmb-noentropy/seed2/model.pt
+    - checkpoints/halfcheetah-medium/sdmb-noentropy/seed2/history.json
+    - results/runs/halfcheetah-medium/sdmb-noentropy/seed2/metrics.json
+    - results/runs/halfcheetah-medium/sdmb-noentropy/seed2/energy.json
+    - checkpoints/halfcheetah-medium/sdmb-rtg-noentropy/seed0/model.pt
+    - checkpoints/halfcheetah-medium/sdmb-rtg-noentropy/seed0/history.json
+    - results/runs/halfcheetah-medium/sdmb-rtg-noentropy/seed0/metrics.json
+    - results/runs/halfcheetah-medium/sdmb-rtg-noentropy/seed0/energy.json
+    - checkpoints/halfcheetah-medium/sdmb-rtg-noentropy/seed1/model.pt
+    - checkpoints/halfcheetah-medium/sdmb-rtg-noentropy/seed1/history.json
+    - results/runs/halfcheetah-medium/sdmb-rtg-noentropy/seed1/metrics.json
+    - results/runs/halfcheetah-medium/sdmb-rtg-noentropy/seed1/energy.json
+    - checkpoints/halfcheetah-medium/sdmb-rtg-noentropy/seed2/model.pt
+    - checkpoints/halfcheetah-medium/sdmb-rtg-noentropy/seed2/history.json
+    - results/runs/halfcheetah-medium/sdmb-rtg-noentropy/seed2/metrics.json
+    - results/runs/halfcheetah-medium/sdmb-rtg-noentropy/seed2/energy.json
+    - checkpoints/halfcheetah-medium-replay/bc/seed0/model.pt
+    - checkpoints/halfcheetah-medium-replay/bc/seed0/history.json
+    - results/runs/halfcheetah-medium-replay/bc/seed0/metrics.json
+    - checkpoints/halfcheetah-medium-replay/bc/seed1/model.pt
+    - checkpoints/halfcheetah-medium-replay/bc/seed1/history.json
+    - results/runs/halfcheetah-medium-replay/bc/seed1/metrics.json
+    - checkpoints/halfcheetah-medium-replay/bc/seed2/model.pt
+    - checkpoints/halfcheetah-medium-replay/bc/seed2/history.json
+    - results/runs/halfcheetah-medium-replay/bc/seed2/metrics.json
+    - checkpoints/halfcheetah-medium-replay/dt/seed0/model.pt
+    - checkpoints/halfcheetah-medium-replay/dt/seed0/history.json
+    - results/runs/halfcheetah-medium-replay/dt/seed0/metrics.json
+    - results/runs/halfcheetah-medium-replay/dt/seed0/energy.json
+    - checkpoints/halfcheetah-medium-replay/dt/seed1/model.pt
+    - checkpoints/halfcheetah-medium-replay/dt/seed1/history.json
+    - results/runs/halfcheetah-medium-replay/dt/seed1/metrics.json
+    - results/runs/halfcheetah-medium-replay/dt/seed1/energy.json
+    - checkpoints/halfcheetah-medium-replay/dt/seed2/model.pt
+    - checkpoints/halfcheetah-medium-replay/dt/seed2/history.json
+    - results/runs/halfcheetah-medium-replay/dt/seed2/metrics.json
+    - results/runs/halfcheetah-medium-replay/dt/seed2/energy.json
+    - checkpoints/halfcheetah-medium-replay/pssa/seed0/model.pt
+    - checkpoints/halfcheetah-medium-replay/pssa/seed0/history.json
+    - results/runs/halfcheetah-medium-replay/pssa/seed0/metrics.json
+    - results/runs/halfcheetah-medium-replay/pssa/seed0/energy.json
+    - checkpoints/halfcheetah-medium-replay/pssa/seed1/model.pt
+    - checkpoints/halfcheetah-medium-replay/pssa/seed1/history.json
+    - results/runs/halfcheetah-medium-replay/pssa/seed1/metrics.json
+    - results/runs/halfcheetah-medium-replay/pssa/seed1/energy.json
+    - checkpoints/halfcheetah-medium-replay/pssa/seed2/model.pt
+    - checkpoints/halfcheetah-medium-replay/pssa/seed2/history.json
+    - results/runs/halfcheetah-medium-replay/pssa/seed2/metrics.json
+    - results/runs/halfcheetah-medium-replay/pssa/seed2/energy.json
+    - checkpoints/halfcheetah-medium-replay/sdmb/seed0/model.pt
+    - checkpoints/halfcheetah-medium-replay/sdmb/seed0/history.json
+    - results/runs/halfcheetah-medium-replay/sdmb/seed0/metrics.json
+    - results/runs/halfcheetah-medium-replay/sdmb/seed0/energy.json
+    - checkpoints/halfcheetah-medium-replay/sdmb/seed1/model.pt
+    - checkpoints/halfcheetah-medium-replay/sdmb/seed1/history.json
+    - results/runs/halfcheetah-medium-replay/sdmb/seed1/metrics.json
+    - results/runs/halfcheetah-medium-replay/sdmb/seed1/energy.json
+    - checkpoints/halfcheetah-medium-replay/sdmb/seed2/model.pt
+    - checkpoints/halfcheetah-medium-replay/sdmb/seed2/history.json
+    - results/runs/halfcheetah-medium-replay/sdmb/seed2/metrics.json
+    - results/runs/halfcheetah-medium-replay/sdmb/seed2/energy.json
+    - checkpoints/halfcheetah-medium-replay/sdmb-rtg/seed0/model.pt
+    - checkpoints/halfcheetah-medium-replay/sdmb-rtg/seed0/history.json
+    - results/runs/halfcheetah-medium-replay/sdmb-rtg/seed0/metrics.json
+    - results/runs/halfcheetah-medium-replay/sdmb-rtg/seed0/energy.json
+    - checkpoints/halfcheetah-medium-replay/sdmb-rtg/seed1/model.pt
+    - checkpoints/halfcheetah-medium-replay/sdmb-rtg/seed1/history.json
+    - results/runs/halfcheetah-medium-replay/sdmb-rtg/seed1/metrics.json
+    - results/runs/halfcheetah-medium-replay/sdmb-rtg/seed1/energy.json
+    - checkpoints/halfcheetah-medium-replay/sdmb-rtg/seed2/model.pt
+    - checkpoints/halfcheetah-medium-replay/sdmb-rtg/seed2/history.json
+    - results/runs/halfcheetah-medium-replay/sdmb-rtg/seed2/metrics.json
+    - results/runs/halfcheetah-medium-replay/sdmb-rtg/seed2/energy.json
+    - checkpoints/halfcheetah-medium-replay/sdmb-noentropy/seed0/model.pt
+    - checkpoints/halfcheetah-medium-replay/sdmb-noentropy/seed0/history.json
+    - results/runs/halfcheetah-medium-replay/sdmb-noentropy/seed0/metrics.json
+    - results/runs/halfcheetah-medium-replay/sdmb-noentropy/seed0/energy.json
+    - checkpoints/halfcheetah-medium-replay/sdmb-noentropy/seed1/model.pt
+    - checkpoints/halfcheetah-medium-replay/sdmb-noentropy/seed1/history.json
+    - results/runs/halfcheetah-medium-replay/sdmb-noentropy/seed1/metrics.json
+    - results/runs/halfcheetah-medium-replay/sdmb-noentropy/seed1/energy.json
+    - checkpoints/halfcheetah-medium-replay/sdmb-noentropy/seed2/model.pt
+    - checkpoints/halfcheetah-medium-replay/sdmb-noentropy/seed2/history.json
+    - results/runs/halfcheetah-medium-replay/sdmb-noentropy/seed2/metrics.json
+    - results/runs/halfcheetah-medium-replay/sdmb-noentropy/seed2/energy.json
+    - checkpoints/halfcheetah-medium-replay/sdmb-rtg-noentropy/seed0/model.pt
+    - checkpoints/halfcheetah-medium-replay/sdmb-rtg-noentropy/seed0/history.json
+    - results/runs/halfcheetah-medium-replay/sdmb-rtg-noentropy/seed0/metrics.json
+    - results/runs/halfcheetah-medium-replay/sdmb-rtg-noentropy/seed0/energy.json
+    - checkpoints/halfcheetah-medium-replay/sdmb-rtg-noentropy/seed1/model.pt
+    - checkpoints/halfcheetah-medium-replay/sdmb-rtg-noentropy/seed1/history.json
+    - results/runs/halfcheetah-medium-replay/sdmb-rtg-noentropy/seed1/metrics.json
+    - results/runs/halfcheetah-medium-replay/sdmb-rtg-noentropy/seed1/energy.json
+    - checkpoints/halfcheetah-medium-replay/sdmb-rtg-noentropy/seed2/model.pt
+    - checkpoints/halfcheetah-medium-replay/sdmb-rtg-noentropy/seed2/history.json
+    - results/runs/halfcheetah-medium-replay/sdmb-rtg-noentropy/seed2/metrics.json
+    - results/runs/halfcheetah-medium-replay/sdmb-rtg-noentropy/seed2/energy.json
     - results/availability.json
     - results/tables.md
     - results/tables.csv
@@ -4136,6 +6158,7 @@ stages:
     - sdmb/pipeline/jobs.py
     params:
     - generation.defaults
+    - profiles.mujoco.generation.domains.halfcheetah
     - profiles.mujoco.generation.domains.hopper
     - profiles.quick.generation.domains.hopper
     - profiles.mujoco.generation.domains.walker2d
