@@ -304,16 +304,15 @@ def expert_level(task: Task, folder: Path, training: dict[str, Any], generation:
     with minari_root(folder):
         data = minari.load_dataset(generated_id(task.domain, "expert"))
         returns = [float(np.sum(e.rewards)) for e in data.iterate_episodes()]
-    low, high = training["reference"]
-    normalize = lambda r: 100.0 * (r - low) / (high - low)  # noqa: E731
+    reference = tuple(training["reference"])
     d4rl = D4RL_DATASETS.get((task.domain, "expert"))
     target = d4rl.return_mean if d4rl is not None else float(training["expert_target"])
     mean = float(np.mean(returns))
     return {
-        "return_mean": mean, "normalized_mean": normalize(mean), "episodes": len(returns),
+        "return_mean": mean, "normalized_mean": task.normalized_score(mean, reference), "episodes": len(returns),
         "policy": {"step": training["expert"]["step"], "return": training["expert"]["return"],
                    "learner_steps": training["steps"], "algorithm": generation.algorithm},
-        "target_return": target, "target_normalized": normalize(target),
+        "target_return": target, "target_normalized": task.normalized_score(target, reference),
         "target_source": "D4RL's expert data" if d4rl is not None else "the domain's expert return",
         "reached": bool(mean >= (1.0 - generation.calibration_tolerance) * target),
     }

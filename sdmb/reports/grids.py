@@ -302,9 +302,7 @@ def energy_grid(tables: list[EnergyTable]) -> Grid:
             cells = [Cell(component)]
             for method in methods:
                 cell = table.cells.get((component, method))
-                if cell is None or cell.summary is None:
-                    empty.add(_energy_reason(table, method), table.task, display_name(method))
-                cells.append(Cell("" if cell is None or cell.summary is None else fmt_energy(cell.summary)))
+                cells.append(_energy_cell(table, component, method, empty))
                 if paired[method]:
                     cells.append(Cell("" if cell is None else _paper(cell.paper)))
             rows.append(cells)
@@ -341,11 +339,7 @@ def energy_totals_grid(tables: list[EnergyTable]) -> Grid:
     empty = _Empty()
     for table in tables:
         cells = [Cell(table.task)]
-        for method in methods:
-            cell = table.cells.get(("total", method))
-            if cell is None or cell.summary is None:
-                empty.add(_energy_reason(table, method), table.task, display_name(method))
-            cells.append(Cell("" if cell is None or cell.summary is None else fmt_energy(cell.summary)))
+        cells += [_energy_cell(table, "total", method, empty) for method in methods]
         for method in savings:
             mine = table.reductions.get(method)
             cells.append(Cell("" if mine is None else fmt_summary(mine)))
@@ -364,6 +358,15 @@ def energy_totals_grid(tables: list[EnergyTable]) -> Grid:
                "(paired by seed), mean ± std over seeds.")
     return Grid("4b", "Table 4b: energy per task", caption, columns, rows, {len(rows) - 1}, footnotes,
                 key="table4b")
+
+
+def _energy_cell(table: EnergyTable, component: str, method: str, empty: _Empty) -> Cell:
+    """Our µJ of one component and method; an empty cell, its reason noted for the footnote, where none was measured."""
+    cell = table.cells.get((component, method))
+    if cell is None or cell.summary is None:
+        empty.add(_energy_reason(table, method), table.task, display_name(method))
+        return Cell("")
+    return Cell(fmt_energy(cell.summary))
 
 
 def _energy_reason(table: EnergyTable, method: str) -> str:
