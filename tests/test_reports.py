@@ -19,7 +19,8 @@ from sdmb.reports import Plan, PlannedRun, ReportSettings, build_appendix, build
 from sdmb.reports.appendix import compile_pdf, escape
 from sdmb.reports.collect import RunRecord, collect_runs, expects_energy, mean_of_last
 from sdmb.reports.grids import Section, dataset_grid, energy_totals_grid, expert_levels_note, hyperparameter_grid
-from sdmb.reports.report import DatasetInfo, assemble_report
+from sdmb.reports.markdown import _beside_d4rl
+from sdmb.reports.report import DatasetInfo, assemble_report, dataset_infos
 from sdmb.reports.statistics import (
                                      AGGREGATES,
                                      compute_aggregates,
@@ -392,6 +393,21 @@ def test_an_expert_half_below_d4rls_is_named_in_the_dataset_table_and_the_score_
     reached = RunRecord(task, "bc", 0, Path("m.json"), Path("e.json"),
                         metrics={"dataset": {"expert_level": {**level, "reached": True}}, "protocol": {}})
     assert data_caveats([reached], [task]) == []
+
+def test_a_medium_expert_dataset_is_shown_beside_d4rls_pooled_figures():
+    """Issue 27: dataset.json records no D4RL figures for medium-expert; the tables pool its medium and expert files'."""
+    task = "hopper-medium-expert"
+    recorded = {"source": "generated", "episodes": 3465, "steps": 2_000_000, "reference": [-20.272305, 3234.3],
+                "reference_source": "d4rl", "d4rl": None,
+                "returns": {"mean": 1783.8, "std": 817.9, "min": 171.9, "max": 3317.4, "normalized_mean": 55.4}}
+    infos, _ = dataset_infos([], {task: recorded}, [task])
+    assert infos[task].d4rl["normalized_mean"] == pytest.approx(64.85, abs=0.01) and infos[task].d4rl["episodes"] == 3214
+    report = SimpleNamespace(datasets=infos, plan=Plan([], frozenset(), {}))
+    row = next(r for r in dataset_grid(report).rows if r[0].text == task)
+    assert [c.text for c in row][6:8] == ["55.4", "64.9"]
+    assert f"| {task} | 3465 / 3214 | 2000000 / — | 1784 / 2090 | 818 / 1040 |" in _beside_d4rl(report)
+    assert "medium-expert: D4RL's medium and expert figures pooled" in _beside_d4rl(report)
+
 
 def test_aggregates_in_tables_md(workspace):
     section = _section(workspace["md"], "Aggregate statistics")

@@ -4,7 +4,7 @@ import pytest
 
 from sdmb.core.errors import UserError
 from sdmb.data.envs import make_env
-from sdmb.data.tasks import PAPER_TASKS, TASKS, get_task
+from sdmb.data.tasks import D4RL_DATASETS, PAPER_TASKS, TASKS, d4rl_figures, get_task
 
 
 def test_the_papers_21_tasks_are_registered():
@@ -59,3 +59,22 @@ def test_d4rl_dataset_statistics_of_the_generated_hopper_tasks():
     assert (medium.episodes, medium.steps, replay.episodes, replay.steps) == (2187, 1_000_000, 2041, 402_000)
     assert "tensorflow/datasets" in medium.source and "v2-medium-replay" in replay.source
     assert get_task("pendulum-medium").d4rl is None and get_task("pen-human").d4rl is None
+
+
+@pytest.mark.parametrize("domain", ["hopper", "walker2d", "halfcheetah"])
+def test_d4rls_medium_expert_figures_are_its_medium_and_expert_files_pooled(domain):
+    """D4RL stitches its medium file (cut after its last finished episode) and its expert file: the pooled figures
+    sit between the parts, spread wider than either, and never enter dataset.json (the task registers none)."""
+    task = get_task(f"{domain}-medium-expert")
+    medium, expert, pooled = D4RL_DATASETS[domain, "medium"], D4RL_DATASETS[domain, "expert"], d4rl_figures(task)
+    assert task.d4rl is None and d4rl_figures(get_task(f"{domain}-medium")) is D4RL_DATASETS[domain, "medium"]
+    kept = pooled.episodes - expert.episodes  # TFDS's count: the medium file's finished episodes + the expert file's
+    assert kept in (medium.episodes - 1, medium.episodes)
+    assert pooled.return_mean == pytest.approx((kept * medium.return_mean + expert.episodes * expert.return_mean)
+                                               / pooled.episodes)
+    assert pooled.return_std > max(medium.return_std, expert.return_std)
+    assert (pooled.return_min, pooled.return_max) == (min(medium.return_min, expert.return_min),
+                                                      max(medium.return_max, expert.return_max))
+    assert pooled.steps == (2_000_000 if kept == medium.episodes else None)  # the cut drops an unpublished count
+    assert "stitch_dataset.py" in pooled.source and f"d4rl_mujoco_{domain}/v2-medium-expert" in pooled.source
+    assert d4rl_figures(get_task("pendulum-medium")) is None and d4rl_figures(get_task("pen-expert")) is None

@@ -8,6 +8,7 @@ which tasks run.
 
 from __future__ import annotations
 
+import math
 import re
 from dataclasses import dataclass, field, replace
 from typing import Any
@@ -31,7 +32,7 @@ class D4RLStats:
 
     return_mean: float  # mean undiscounted return of the dataset's episodes
     episodes: int  # episodes, a last unfinished one included
-    steps: int  # transitions
+    steps: int | None  # transitions; None where no source gives them exactly
     source: str  # where each figure was read
     # The spread of the finished episodes' returns, where it has been measured (the tables show it beside
     # the data's own); not part of dataset.json's record, which the datasets' calibration reads.
@@ -101,6 +102,46 @@ D4RL_DATASETS = {
                                          _LOADER_SOURCE.format(domain="halfcheetah", quality="expert"),
                                          **_spread(441.68, 2045.83, 11252.04)),
 }
+
+# D4RL's medium-expert v2 file is its medium file cut after the last finished episode, then its expert file
+# (D4RL scripts/generation/mujoco/stitch_dataset.py). TensorFlow Datasets' catalog counts its episodes
+# (tensorflow/datasets docs/catalog/d4rl_mujoco_<domain>.md, v2-medium-expert, Splits 'train'): each is the
+# expert file's count plus the medium file's finished episodes, which confirms that order.
+_MEDIUM_EXPERT_EPISODES = {"hopper": 3214, "walker2d": 2191, "halfcheetah": 2000}
+
+
+def stitched_medium_expert(domain: str) -> D4RLStats | None:
+    """D4RL's medium-expert dataset of a domain, pooled from its medium and expert files' figures.
+
+    No source prints them, so they are derived for the tables only: dataset.json's `d4rl` record, which
+    calibration and the D4RL-file check read, stays None for medium-expert (D4RL_DATASETS lists no such task).
+    """
+    medium, expert = D4RL_DATASETS.get((domain, "medium")), D4RL_DATASETS.get((domain, "expert"))
+    total = _MEDIUM_EXPERT_EPISODES.get(domain)
+    if medium is None or expert is None or total is None:
+        return None
+    parts = ((total - expert.episodes, medium), (expert.episodes, expert))  # (episodes kept, figures)
+    mean = sum(n * part.return_mean for n, part in parts) / total
+    spread = {}
+    if all(part.return_std is not None for _, part in parts):
+        variance = sum(n * (part.return_std ** 2 + (part.return_mean - mean) ** 2) for n, part in parts) / total
+        spread = {"return_std": math.sqrt(variance), "return_min": min(part.return_min for _, part in parts),
+                  "return_max": max(part.return_max for _, part in parts),
+                  "spread_source": "medium-expert: D4RL's medium and expert figures pooled (D4RL stitches the two files, scripts/generation/mujoco/stitch_dataset.py; episodes from TensorFlow Datasets' catalog)"}
+    # Cut before an unfinished last episode, the medium file gives fewer steps than it holds, by an unpublished count.
+    steps = medium.steps + expert.steps if parts[0][0] == medium.episodes else None
+    source = (f"pooled from D4RL's {domain} medium and expert files' figures (mean weighted by episodes): D4RL "
+              "concatenates the two (scripts/generation/mujoco/stitch_dataset.py); episodes: TensorFlow Datasets' "
+              f"catalog (d4rl_mujoco_{domain}/v2-medium-expert)")
+    return D4RLStats(mean, total, steps, source, **spread)
+
+
+def d4rl_figures(task: Task) -> D4RLStats | None:
+    """D4RL's dataset of a task as the tables show it beside the data: registered, or pooled for medium-expert."""
+    if task.d4rl is not None:
+        return task.d4rl
+    return stitched_medium_expert(task.domain) if task.suite == "mujoco" and task.quality == "medium-expert" else None
+
 
 ENV_IDS = {
     "hopper": "Hopper-v5",

@@ -3,7 +3,7 @@ folded away, the long format (one row per task and method, with every note and d
 
 from __future__ import annotations
 
-from sdmb.data.tasks import get_task
+from sdmb.data.tasks import d4rl_figures, get_task
 from sdmb.reports.collect import PROTOCOL_LABELS, PROTOCOLS
 from sdmb.reports.figures import Figure
 from sdmb.reports.grids import (
@@ -149,7 +149,7 @@ def _beside_d4rl(report: Report) -> str:
     rows, sources = [], []
     recorded = any(i.lengths or i.action_bound_fraction is not None for i in report.datasets.values())  # since issue 26
     for task, info in report.datasets.items():
-        stats = get_task(task).d4rl
+        stats = d4rl_figures(get_task(task))
         if info.d4rl is None or stats is None or report.plan.unavailable.get(task):
             continue
         ours, lengths = info.returns or {}, info.lengths or {}

@@ -15,6 +15,7 @@ import pandas as pd
 
 from sdmb.core.layout import Paths
 from sdmb.core.plan import Plan
+from sdmb.data.tasks import d4rl_figures, get_task
 from sdmb.reports.collect import PROTOCOLS, RunRecord, collect_runs, load_datasets, order_methods, scores_frame
 from sdmb.reports.grids import flatten, format_value
 from sdmb.reports.paper import Reported
@@ -159,6 +160,8 @@ def dataset_infos(records: list[RunRecord], files: dict[str, dict | None], tasks
         for key in ("returns", "lengths", "d4rl", "expert_level"):
             found = next((d[key] for d in [*copied, data or {}] if isinstance(d.get(key), Mapping)), None)
             setattr(info, key, dict(found) if found is not None else None)
+        if info.d4rl is None and info.reference_source == "d4rl":
+            info.d4rl = _pooled_d4rl(task, info.reference)
         info.action_bound_fraction = next((d["action_bound_fraction"] for d in [*copied, data or {}]
                                            if isinstance(d.get("action_bound_fraction"), (int, float))), None)
         infos[task] = info
@@ -171,6 +174,12 @@ def dataset_infos(records: list[RunRecord], files: dict[str, dict | None], tasks
             if info.reference and ref and [float(x) for x in ref] != [float(x) for x in info.reference]:
                 warnings.append(f"{r.key} normalised with reference {ref}, dataset.json says {info.reference}.")
     return infos, warnings
+
+
+def _pooled_d4rl(task: str, reference) -> dict | None:
+    """D4RL's figures where dataset.json records none but the tables can derive them (medium-expert)."""
+    figures = d4rl_figures(get_task(task))
+    return None if figures is None or not reference else figures.as_dict(tuple(float(x) for x in reference))
 
 
 def _dataset_info(task: str, d: Mapping, origin: str) -> DatasetInfo:
