@@ -104,6 +104,19 @@ stages:
     - profiles.mujoco.generation.domains.halfcheetah
     outs:
     - data/halfcheetah-medium-replay
+  dataset-hopper-medium-expert:
+    cmd: sdmb --profile mujoco dataset hopper-medium-expert
+    deps:
+    - data/behaviour/hopper
+    - sdmb/data/datasets.py
+    - sdmb/data/behaviour.py
+    params:
+    - profiles.quick.dataset_sources
+    - generation.defaults
+    - profiles.mujoco.generation.domains.hopper
+    - profiles.quick.generation.domains.hopper
+    outs:
+    - data/hopper-medium-expert
   train-hopper-medium-bc-seed0:
     cmd: sdmb --profile mujoco train hopper-medium bc 0
     deps:
@@ -5342,6 +5355,879 @@ stages:
     outs:
     - results/runs/halfcheetah-medium-replay/sdmb-rtg-noentropy/seed2/energy.json:
         cache: false
+  train-hopper-medium-expert-bc-seed0:
+    cmd: sdmb --profile mujoco train hopper-medium-expert bc 0
+    deps:
+    - data/hopper-medium-expert
+    - sdmb/running/training.py
+    - sdmb/running/trajectories.py
+    - sdmb/running/evaluation.py
+    - sdmb/models/methods.py
+    - sdmb/data/datasets.py
+    - baselines/bc.py
+    params:
+    - device
+    - methods.bc
+    - profiles.quick.train
+    outs:
+    - checkpoints/hopper-medium-expert/bc/seed0/model.pt
+    - checkpoints/hopper-medium-expert/bc/seed0/history.json
+  evaluate-hopper-medium-expert-bc-seed0:
+    cmd: sdmb --profile mujoco evaluate hopper-medium-expert bc 0
+    deps:
+    - checkpoints/hopper-medium-expert/bc/seed0/model.pt
+    - checkpoints/hopper-medium-expert/bc/seed0/history.json
+    params:
+    - device
+    - profiles.quick.evaluation
+    outs:
+    - results/runs/hopper-medium-expert/bc/seed0/metrics.json:
+        cache: false
+  train-hopper-medium-expert-bc-seed1:
+    cmd: sdmb --profile mujoco train hopper-medium-expert bc 1
+    deps:
+    - data/hopper-medium-expert
+    - sdmb/running/training.py
+    - sdmb/running/trajectories.py
+    - sdmb/running/evaluation.py
+    - sdmb/models/methods.py
+    - sdmb/data/datasets.py
+    - baselines/bc.py
+    params:
+    - device
+    - methods.bc
+    - profiles.quick.train
+    outs:
+    - checkpoints/hopper-medium-expert/bc/seed1/model.pt
+    - checkpoints/hopper-medium-expert/bc/seed1/history.json
+  evaluate-hopper-medium-expert-bc-seed1:
+    cmd: sdmb --profile mujoco evaluate hopper-medium-expert bc 1
+    deps:
+    - checkpoints/hopper-medium-expert/bc/seed1/model.pt
+    - checkpoints/hopper-medium-expert/bc/seed1/history.json
+    params:
+    - device
+    - profiles.quick.evaluation
+    outs:
+    - results/runs/hopper-medium-expert/bc/seed1/metrics.json:
+        cache: false
+  train-hopper-medium-expert-bc-seed2:
+    cmd: sdmb --profile mujoco train hopper-medium-expert bc 2
+    deps:
+    - data/hopper-medium-expert
+    - sdmb/running/training.py
+    - sdmb/running/trajectories.py
+    - sdmb/running/evaluation.py
+    - sdmb/models/methods.py
+    - sdmb/data/datasets.py
+    - baselines/bc.py
+    params:
+    - device
+    - methods.bc
+    - profiles.quick.train
+    outs:
+    - checkpoints/hopper-medium-expert/bc/seed2/model.pt
+    - checkpoints/hopper-medium-expert/bc/seed2/history.json
+  evaluate-hopper-medium-expert-bc-seed2:
+    cmd: sdmb --profile mujoco evaluate hopper-medium-expert bc 2
+    deps:
+    - checkpoints/hopper-medium-expert/bc/seed2/model.pt
+    - checkpoints/hopper-medium-expert/bc/seed2/history.json
+    params:
+    - device
+    - profiles.quick.evaluation
+    outs:
+    - results/runs/hopper-medium-expert/bc/seed2/metrics.json:
+        cache: false
+  train-hopper-medium-expert-dt-seed0:
+    cmd: sdmb --profile mujoco train hopper-medium-expert dt 0
+    deps:
+    - data/hopper-medium-expert
+    - sdmb/running/training.py
+    - sdmb/running/trajectories.py
+    - sdmb/running/evaluation.py
+    - sdmb/models/methods.py
+    - sdmb/data/datasets.py
+    - baselines/dt.py
+    params:
+    - device
+    - methods.dt
+    - profiles.quick.train
+    - profiles.mujoco.overrides.dt
+    - profiles.quick.overrides.dt
+    outs:
+    - checkpoints/hopper-medium-expert/dt/seed0/model.pt
+    - checkpoints/hopper-medium-expert/dt/seed0/history.json
+  evaluate-hopper-medium-expert-dt-seed0:
+    cmd: sdmb --profile mujoco evaluate hopper-medium-expert dt 0
+    deps:
+    - checkpoints/hopper-medium-expert/dt/seed0/model.pt
+    - checkpoints/hopper-medium-expert/dt/seed0/history.json
+    params:
+    - device
+    - profiles.quick.evaluation
+    outs:
+    - results/runs/hopper-medium-expert/dt/seed0/metrics.json:
+        cache: false
+  energy-hopper-medium-expert-dt-seed0:
+    cmd: sdmb --profile mujoco energy hopper-medium-expert dt 0
+    deps:
+    - checkpoints/hopper-medium-expert/dt/seed0/model.pt
+    - results/runs/hopper-medium-expert/dt/seed0/metrics.json
+    - sdmb/running/energy.py
+    params:
+    - device
+    - energy
+    outs:
+    - results/runs/hopper-medium-expert/dt/seed0/energy.json:
+        cache: false
+  train-hopper-medium-expert-dt-seed1:
+    cmd: sdmb --profile mujoco train hopper-medium-expert dt 1
+    deps:
+    - data/hopper-medium-expert
+    - sdmb/running/training.py
+    - sdmb/running/trajectories.py
+    - sdmb/running/evaluation.py
+    - sdmb/models/methods.py
+    - sdmb/data/datasets.py
+    - baselines/dt.py
+    params:
+    - device
+    - methods.dt
+    - profiles.quick.train
+    - profiles.mujoco.overrides.dt
+    - profiles.quick.overrides.dt
+    outs:
+    - checkpoints/hopper-medium-expert/dt/seed1/model.pt
+    - checkpoints/hopper-medium-expert/dt/seed1/history.json
+  evaluate-hopper-medium-expert-dt-seed1:
+    cmd: sdmb --profile mujoco evaluate hopper-medium-expert dt 1
+    deps:
+    - checkpoints/hopper-medium-expert/dt/seed1/model.pt
+    - checkpoints/hopper-medium-expert/dt/seed1/history.json
+    params:
+    - device
+    - profiles.quick.evaluation
+    outs:
+    - results/runs/hopper-medium-expert/dt/seed1/metrics.json:
+        cache: false
+  energy-hopper-medium-expert-dt-seed1:
+    cmd: sdmb --profile mujoco energy hopper-medium-expert dt 1
+    deps:
+    - checkpoints/hopper-medium-expert/dt/seed1/model.pt
+    - results/runs/hopper-medium-expert/dt/seed1/metrics.json
+    - sdmb/running/energy.py
+    params:
+    - device
+    - energy
+    outs:
+    - results/runs/hopper-medium-expert/dt/seed1/energy.json:
+        cache: false
+  train-hopper-medium-expert-dt-seed2:
+    cmd: sdmb --profile mujoco train hopper-medium-expert dt 2
+    deps:
+    - data/hopper-medium-expert
+    - sdmb/running/training.py
+    - sdmb/running/trajectories.py
+    - sdmb/running/evaluation.py
+    - sdmb/models/methods.py
+    - sdmb/data/datasets.py
+    - baselines/dt.py
+    params:
+    - device
+    - methods.dt
+    - profiles.quick.train
+    - profiles.mujoco.overrides.dt
+    - profiles.quick.overrides.dt
+    outs:
+    - checkpoints/hopper-medium-expert/dt/seed2/model.pt
+    - checkpoints/hopper-medium-expert/dt/seed2/history.json
+  evaluate-hopper-medium-expert-dt-seed2:
+    cmd: sdmb --profile mujoco evaluate hopper-medium-expert dt 2
+    deps:
+    - checkpoints/hopper-medium-expert/dt/seed2/model.pt
+    - checkpoints/hopper-medium-expert/dt/seed2/history.json
+    params:
+    - device
+    - profiles.quick.evaluation
+    outs:
+    - results/runs/hopper-medium-expert/dt/seed2/metrics.json:
+        cache: false
+  energy-hopper-medium-expert-dt-seed2:
+    cmd: sdmb --profile mujoco energy hopper-medium-expert dt 2
+    deps:
+    - checkpoints/hopper-medium-expert/dt/seed2/model.pt
+    - results/runs/hopper-medium-expert/dt/seed2/metrics.json
+    - sdmb/running/energy.py
+    params:
+    - device
+    - energy
+    outs:
+    - results/runs/hopper-medium-expert/dt/seed2/energy.json:
+        cache: false
+  train-hopper-medium-expert-pssa-seed0:
+    cmd: sdmb --profile mujoco train hopper-medium-expert pssa 0
+    deps:
+    - data/hopper-medium-expert
+    - sdmb/running/training.py
+    - sdmb/running/trajectories.py
+    - sdmb/running/evaluation.py
+    - sdmb/models/methods.py
+    - sdmb/data/datasets.py
+    - baselines/pssa.py
+    - sdmb/models/spiking.py
+    params:
+    - device
+    - methods.pssa
+    - profiles.quick.train
+    - profiles.mujoco.overrides.pssa
+    - profiles.quick.overrides.pssa
+    outs:
+    - checkpoints/hopper-medium-expert/pssa/seed0/model.pt
+    - checkpoints/hopper-medium-expert/pssa/seed0/history.json
+  evaluate-hopper-medium-expert-pssa-seed0:
+    cmd: sdmb --profile mujoco evaluate hopper-medium-expert pssa 0
+    deps:
+    - checkpoints/hopper-medium-expert/pssa/seed0/model.pt
+    - checkpoints/hopper-medium-expert/pssa/seed0/history.json
+    params:
+    - device
+    - profiles.quick.evaluation
+    outs:
+    - results/runs/hopper-medium-expert/pssa/seed0/metrics.json:
+        cache: false
+  energy-hopper-medium-expert-pssa-seed0:
+    cmd: sdmb --profile mujoco energy hopper-medium-expert pssa 0
+    deps:
+    - checkpoints/hopper-medium-expert/pssa/seed0/model.pt
+    - results/runs/hopper-medium-expert/pssa/seed0/metrics.json
+    - sdmb/running/energy.py
+    params:
+    - device
+    - energy
+    outs:
+    - results/runs/hopper-medium-expert/pssa/seed0/energy.json:
+        cache: false
+  train-hopper-medium-expert-pssa-seed1:
+    cmd: sdmb --profile mujoco train hopper-medium-expert pssa 1
+    deps:
+    - data/hopper-medium-expert
+    - sdmb/running/training.py
+    - sdmb/running/trajectories.py
+    - sdmb/running/evaluation.py
+    - sdmb/models/methods.py
+    - sdmb/data/datasets.py
+    - baselines/pssa.py
+    - sdmb/models/spiking.py
+    params:
+    - device
+    - methods.pssa
+    - profiles.quick.train
+    - profiles.mujoco.overrides.pssa
+    - profiles.quick.overrides.pssa
+    outs:
+    - checkpoints/hopper-medium-expert/pssa/seed1/model.pt
+    - checkpoints/hopper-medium-expert/pssa/seed1/history.json
+  evaluate-hopper-medium-expert-pssa-seed1:
+    cmd: sdmb --profile mujoco evaluate hopper-medium-expert pssa 1
+    deps:
+    - checkpoints/hopper-medium-expert/pssa/seed1/model.pt
+    - checkpoints/hopper-medium-expert/pssa/seed1/history.json
+    params:
+    - device
+    - profiles.quick.evaluation
+    outs:
+    - results/runs/hopper-medium-expert/pssa/seed1/metrics.json:
+        cache: false
+  energy-hopper-medium-expert-pssa-seed1:
+    cmd: sdmb --profile mujoco energy hopper-medium-expert pssa 1
+    deps:
+    - checkpoints/hopper-medium-expert/pssa/seed1/model.pt
+    - results/runs/hopper-medium-expert/pssa/seed1/metrics.json
+    - sdmb/running/energy.py
+    params:
+    - device
+    - energy
+    outs:
+    - results/runs/hopper-medium-expert/pssa/seed1/energy.json:
+        cache: false
+  train-hopper-medium-expert-pssa-seed2:
+    cmd: sdmb --profile mujoco train hopper-medium-expert pssa 2
+    deps:
+    - data/hopper-medium-expert
+    - sdmb/running/training.py
+    - sdmb/running/trajectories.py
+    - sdmb/running/evaluation.py
+    - sdmb/models/methods.py
+    - sdmb/data/datasets.py
+    - baselines/pssa.py
+    - sdmb/models/spiking.py
+    params:
+    - device
+    - methods.pssa
+    - profiles.quick.train
+    - profiles.mujoco.overrides.pssa
+    - profiles.quick.overrides.pssa
+    outs:
+    - checkpoints/hopper-medium-expert/pssa/seed2/model.pt
+    - checkpoints/hopper-medium-expert/pssa/seed2/history.json
+  evaluate-hopper-medium-expert-pssa-seed2:
+    cmd: sdmb --profile mujoco evaluate hopper-medium-expert pssa 2
+    deps:
+    - checkpoints/hopper-medium-expert/pssa/seed2/model.pt
+    - checkpoints/hopper-medium-expert/pssa/seed2/history.json
+    params:
+    - device
+    - profiles.quick.evaluation
+    outs:
+    - results/runs/hopper-medium-expert/pssa/seed2/metrics.json:
+        cache: false
+  energy-hopper-medium-expert-pssa-seed2:
+    cmd: sdmb --profile mujoco energy hopper-medium-expert pssa 2
+    deps:
+    - checkpoints/hopper-medium-expert/pssa/seed2/model.pt
+    - results/runs/hopper-medium-expert/pssa/seed2/metrics.json
+    - sdmb/running/energy.py
+    params:
+    - device
+    - energy
+    outs:
+    - results/runs/hopper-medium-expert/pssa/seed2/energy.json:
+        cache: false
+  train-hopper-medium-expert-sdmb-seed0:
+    cmd: sdmb --profile mujoco train hopper-medium-expert sdmb 0
+    deps:
+    - data/hopper-medium-expert
+    - sdmb/running/training.py
+    - sdmb/running/trajectories.py
+    - sdmb/running/evaluation.py
+    - sdmb/models/methods.py
+    - sdmb/data/datasets.py
+    - baselines/pssa.py
+    - sdmb/models/spiking.py
+    - sdmb/method/bottleneck.py
+    - sdmb/method/information.py
+    params:
+    - device
+    - methods.sdmb
+    - profiles.quick.train
+    - profiles.mujoco.overrides.sdmb
+    - profiles.quick.overrides.sdmb
+    outs:
+    - checkpoints/hopper-medium-expert/sdmb/seed0/model.pt
+    - checkpoints/hopper-medium-expert/sdmb/seed0/history.json
+  evaluate-hopper-medium-expert-sdmb-seed0:
+    cmd: sdmb --profile mujoco evaluate hopper-medium-expert sdmb 0
+    deps:
+    - checkpoints/hopper-medium-expert/sdmb/seed0/model.pt
+    - checkpoints/hopper-medium-expert/sdmb/seed0/history.json
+    params:
+    - device
+    - profiles.quick.evaluation
+    outs:
+    - results/runs/hopper-medium-expert/sdmb/seed0/metrics.json:
+        cache: false
+  energy-hopper-medium-expert-sdmb-seed0:
+    cmd: sdmb --profile mujoco energy hopper-medium-expert sdmb 0
+    deps:
+    - checkpoints/hopper-medium-expert/sdmb/seed0/model.pt
+    - results/runs/hopper-medium-expert/sdmb/seed0/metrics.json
+    - sdmb/running/energy.py
+    params:
+    - device
+    - energy
+    outs:
+    - results/runs/hopper-medium-expert/sdmb/seed0/energy.json:
+        cache: false
+  train-hopper-medium-expert-sdmb-seed1:
+    cmd: sdmb --profile mujoco train hopper-medium-expert sdmb 1
+    deps:
+    - data/hopper-medium-expert
+    - sdmb/running/training.py
+    - sdmb/running/trajectories.py
+    - sdmb/running/evaluation.py
+    - sdmb/models/methods.py
+    - sdmb/data/datasets.py
+    - baselines/pssa.py
+    - sdmb/models/spiking.py
+    - sdmb/method/bottleneck.py
+    - sdmb/method/information.py
+    params:
+    - device
+    - methods.sdmb
+    - profiles.quick.train
+    - profiles.mujoco.overrides.sdmb
+    - profiles.quick.overrides.sdmb
+    outs:
+    - checkpoints/hopper-medium-expert/sdmb/seed1/model.pt
+    - checkpoints/hopper-medium-expert/sdmb/seed1/history.json
+  evaluate-hopper-medium-expert-sdmb-seed1:
+    cmd: sdmb --profile mujoco evaluate hopper-medium-expert sdmb 1
+    deps:
+    - checkpoints/hopper-medium-expert/sdmb/seed1/model.pt
+    - checkpoints/hopper-medium-expert/sdmb/seed1/history.json
+    params:
+    - device
+    - profiles.quick.evaluation
+    outs:
+    - results/runs/hopper-medium-expert/sdmb/seed1/metrics.json:
+        cache: false
+  energy-hopper-medium-expert-sdmb-seed1:
+    cmd: sdmb --profile mujoco energy hopper-medium-expert sdmb 1
+    deps:
+    - checkpoints/hopper-medium-expert/sdmb/seed1/model.pt
+    - results/runs/hopper-medium-expert/sdmb/seed1/metrics.json
+    - sdmb/running/energy.py
+    params:
+    - device
+    - energy
+    outs:
+    - results/runs/hopper-medium-expert/sdmb/seed1/energy.json:
+        cache: false
+  train-hopper-medium-expert-sdmb-seed2:
+    cmd: sdmb --profile mujoco train hopper-medium-expert sdmb 2
+    deps:
+    - data/hopper-medium-expert
+    - sdmb/running/training.py
+    - sdmb/running/trajectories.py
+    - sdmb/running/evaluation.py
+    - sdmb/models/methods.py
+    - sdmb/data/datasets.py
+    - baselines/pssa.py
+    - sdmb/models/spiking.py
+    - sdmb/method/bottleneck.py
+    - sdmb/method/information.py
+    params:
+    - device
+    - methods.sdmb
+    - profiles.quick.train
+    - profiles.mujoco.overrides.sdmb
+    - profiles.quick.overrides.sdmb
+    outs:
+    - checkpoints/hopper-medium-expert/sdmb/seed2/model.pt
+    - checkpoints/hopper-medium-expert/sdmb/seed2/history.json
+  evaluate-hopper-medium-expert-sdmb-seed2:
+    cmd: sdmb --profile mujoco evaluate hopper-medium-expert sdmb 2
+    deps:
+    - checkpoints/hopper-medium-expert/sdmb/seed2/model.pt
+    - checkpoints/hopper-medium-expert/sdmb/seed2/history.json
+    params:
+    - device
+    - profiles.quick.evaluation
+    outs:
+    - results/runs/hopper-medium-expert/sdmb/seed2/metrics.json:
+        cache: false
+  energy-hopper-medium-expert-sdmb-seed2:
+    cmd: sdmb --profile mujoco energy hopper-medium-expert sdmb 2
+    deps:
+    - checkpoints/hopper-medium-expert/sdmb/seed2/model.pt
+    - results/runs/hopper-medium-expert/sdmb/seed2/metrics.json
+    - sdmb/running/energy.py
+    params:
+    - device
+    - energy
+    outs:
+    - results/runs/hopper-medium-expert/sdmb/seed2/energy.json:
+        cache: false
+  train-hopper-medium-expert-sdmb-rtg-seed0:
+    cmd: sdmb --profile mujoco train hopper-medium-expert sdmb-rtg 0
+    deps:
+    - data/hopper-medium-expert
+    - sdmb/running/training.py
+    - sdmb/running/trajectories.py
+    - sdmb/running/evaluation.py
+    - sdmb/models/methods.py
+    - sdmb/data/datasets.py
+    - baselines/pssa.py
+    - sdmb/models/spiking.py
+    - sdmb/method/bottleneck.py
+    - sdmb/method/information.py
+    params:
+    - device
+    - methods.sdmb-rtg
+    - profiles.quick.train
+    - profiles.mujoco.overrides.sdmb-rtg
+    outs:
+    - checkpoints/hopper-medium-expert/sdmb-rtg/seed0/model.pt
+    - checkpoints/hopper-medium-expert/sdmb-rtg/seed0/history.json
+  evaluate-hopper-medium-expert-sdmb-rtg-seed0:
+    cmd: sdmb --profile mujoco evaluate hopper-medium-expert sdmb-rtg 0
+    deps:
+    - checkpoints/hopper-medium-expert/sdmb-rtg/seed0/model.pt
+    - checkpoints/hopper-medium-expert/sdmb-rtg/seed0/history.json
+    params:
+    - device
+    - profiles.quick.evaluation
+    outs:
+    - results/runs/hopper-medium-expert/sdmb-rtg/seed0/metrics.json:
+        cache: false
+  energy-hopper-medium-expert-sdmb-rtg-seed0:
+    cmd: sdmb --profile mujoco energy hopper-medium-expert sdmb-rtg 0
+    deps:
+    - checkpoints/hopper-medium-expert/sdmb-rtg/seed0/model.pt
+    - results/runs/hopper-medium-expert/sdmb-rtg/seed0/metrics.json
+    - sdmb/running/energy.py
+    params:
+    - device
+    - energy
+    outs:
+    - results/runs/hopper-medium-expert/sdmb-rtg/seed0/energy.json:
+        cache: false
+  train-hopper-medium-expert-sdmb-rtg-seed1:
+    cmd: sdmb --profile mujoco train hopper-medium-expert sdmb-rtg 1
+    deps:
+    - data/hopper-medium-expert
+    - sdmb/running/training.py
+    - sdmb/running/trajectories.py
+    - sdmb/running/evaluation.py
+    - sdmb/models/methods.py
+    - sdmb/data/datasets.py
+    - baselines/pssa.py
+    - sdmb/models/spiking.py
+    - sdmb/method/bottleneck.py
+    - sdmb/method/information.py
+    params:
+    - device
+    - methods.sdmb-rtg
+    - profiles.quick.train
+    - profiles.mujoco.overrides.sdmb-rtg
+    outs:
+    - checkpoints/hopper-medium-expert/sdmb-rtg/seed1/model.pt
+    - checkpoints/hopper-medium-expert/sdmb-rtg/seed1/history.json
+  evaluate-hopper-medium-expert-sdmb-rtg-seed1:
+    cmd: sdmb --profile mujoco evaluate hopper-medium-expert sdmb-rtg 1
+    deps:
+    - checkpoints/hopper-medium-expert/sdmb-rtg/seed1/model.pt
+    - checkpoints/hopper-medium-expert/sdmb-rtg/seed1/history.json
+    params:
+    - device
+    - profiles.quick.evaluation
+    outs:
+    - results/runs/hopper-medium-expert/sdmb-rtg/seed1/metrics.json:
+        cache: false
+  energy-hopper-medium-expert-sdmb-rtg-seed1:
+    cmd: sdmb --profile mujoco energy hopper-medium-expert sdmb-rtg 1
+    deps:
+    - checkpoints/hopper-medium-expert/sdmb-rtg/seed1/model.pt
+    - results/runs/hopper-medium-expert/sdmb-rtg/seed1/metrics.json
+    - sdmb/running/energy.py
+    params:
+    - device
+    - energy
+    outs:
+    - results/runs/hopper-medium-expert/sdmb-rtg/seed1/energy.json:
+        cache: false
+  train-hopper-medium-expert-sdmb-rtg-seed2:
+    cmd: sdmb --profile mujoco train hopper-medium-expert sdmb-rtg 2
+    deps:
+    - data/hopper-medium-expert
+    - sdmb/running/training.py
+    - sdmb/running/trajectories.py
+    - sdmb/running/evaluation.py
+    - sdmb/models/methods.py
+    - sdmb/data/datasets.py
+    - baselines/pssa.py
+    - sdmb/models/spiking.py
+    - sdmb/method/bottleneck.py
+    - sdmb/method/information.py
+    params:
+    - device
+    - methods.sdmb-rtg
+    - profiles.quick.train
+    - profiles.mujoco.overrides.sdmb-rtg
+    outs:
+    - checkpoints/hopper-medium-expert/sdmb-rtg/seed2/model.pt
+    - checkpoints/hopper-medium-expert/sdmb-rtg/seed2/history.json
+  evaluate-hopper-medium-expert-sdmb-rtg-seed2:
+    cmd: sdmb --profile mujoco evaluate hopper-medium-expert sdmb-rtg 2
+    deps:
+    - checkpoints/hopper-medium-expert/sdmb-rtg/seed2/model.pt
+    - checkpoints/hopper-medium-expert/sdmb-rtg/seed2/history.json
+    params:
+    - device
+    - profiles.quick.evaluation
+    outs:
+    - results/runs/hopper-medium-expert/sdmb-rtg/seed2/metrics.json:
+        cache: false
+  energy-hopper-medium-expert-sdmb-rtg-seed2:
+    cmd: sdmb --profile mujoco energy hopper-medium-expert sdmb-rtg 2
+    deps:
+    - checkpoints/hopper-medium-expert/sdmb-rtg/seed2/model.pt
+    - results/runs/hopper-medium-expert/sdmb-rtg/seed2/metrics.json
+    - sdmb/running/energy.py
+    params:
+    - device
+    - energy
+    outs:
+    - results/runs/hopper-medium-expert/sdmb-rtg/seed2/energy.json:
+        cache: false
+  train-hopper-medium-expert-sdmb-noentropy-seed0:
+    cmd: sdmb --profile mujoco train hopper-medium-expert sdmb-noentropy 0
+    deps:
+    - data/hopper-medium-expert
+    - sdmb/running/training.py
+    - sdmb/running/trajectories.py
+    - sdmb/running/evaluation.py
+    - sdmb/models/methods.py
+    - sdmb/data/datasets.py
+    - baselines/pssa.py
+    - sdmb/models/spiking.py
+    - sdmb/method/bottleneck.py
+    - sdmb/method/information.py
+    params:
+    - device
+    - methods.sdmb-noentropy
+    - profiles.quick.train
+    - profiles.mujoco.overrides.sdmb-noentropy
+    - profiles.quick.overrides.sdmb-noentropy
+    outs:
+    - checkpoints/hopper-medium-expert/sdmb-noentropy/seed0/model.pt
+    - checkpoints/hopper-medium-expert/sdmb-noentropy/seed0/history.json
+  evaluate-hopper-medium-expert-sdmb-noentropy-seed0:
+    cmd: sdmb --profile mujoco evaluate hopper-medium-expert sdmb-noentropy 0
+    deps:
+    - checkpoints/hopper-medium-expert/sdmb-noentropy/seed0/model.pt
+    - checkpoints/hopper-medium-expert/sdmb-noentropy/seed0/history.json
+    params:
+    - device
+    - profiles.quick.evaluation
+    outs:
+    - results/runs/hopper-medium-expert/sdmb-noentropy/seed0/metrics.json:
+        cache: false
+  energy-hopper-medium-expert-sdmb-noentropy-seed0:
+    cmd: sdmb --profile mujoco energy hopper-medium-expert sdmb-noentropy 0
+    deps:
+    - checkpoints/hopper-medium-expert/sdmb-noentropy/seed0/model.pt
+    - results/runs/hopper-medium-expert/sdmb-noentropy/seed0/metrics.json
+    - sdmb/running/energy.py
+    params:
+    - device
+    - energy
+    outs:
+    - results/runs/hopper-medium-expert/sdmb-noentropy/seed0/energy.json:
+        cache: false
+  train-hopper-medium-expert-sdmb-noentropy-seed1:
+    cmd: sdmb --profile mujoco train hopper-medium-expert sdmb-noentropy 1
+    deps:
+    - data/hopper-medium-expert
+    - sdmb/running/training.py
+    - sdmb/running/trajectories.py
+    - sdmb/running/evaluation.py
+    - sdmb/models/methods.py
+    - sdmb/data/datasets.py
+    - baselines/pssa.py
+    - sdmb/models/spiking.py
+    - sdmb/method/bottleneck.py
+    - sdmb/method/information.py
+    params:
+    - device
+    - methods.sdmb-noentropy
+    - profiles.quick.train
+    - profiles.mujoco.overrides.sdmb-noentropy
+    - profiles.quick.overrides.sdmb-noentropy
+    outs:
+    - checkpoints/hopper-medium-expert/sdmb-noentropy/seed1/model.pt
+    - checkpoints/hopper-medium-expert/sdmb-noentropy/seed1/history.json
+  evaluate-hopper-medium-expert-sdmb-noentropy-seed1:
+    cmd: sdmb --profile mujoco evaluate hopper-medium-expert sdmb-noentropy 1
+    deps:
+    - checkpoints/hopper-medium-expert/sdmb-noentropy/seed1/model.pt
+    - checkpoints/hopper-medium-expert/sdmb-noentropy/seed1/history.json
+    params:
+    - device
+    - profiles.quick.evaluation
+    outs:
+    - results/runs/hopper-medium-expert/sdmb-noentropy/seed1/metrics.json:
+        cache: false
+  energy-hopper-medium-expert-sdmb-noentropy-seed1:
+    cmd: sdmb --profile mujoco energy hopper-medium-expert sdmb-noentropy 1
+    deps:
+    - checkpoints/hopper-medium-expert/sdmb-noentropy/seed1/model.pt
+    - results/runs/hopper-medium-expert/sdmb-noentropy/seed1/metrics.json
+    - sdmb/running/energy.py
+    params:
+    - device
+    - energy
+    outs:
+    - results/runs/hopper-medium-expert/sdmb-noentropy/seed1/energy.json:
+        cache: false
+  train-hopper-medium-expert-sdmb-noentropy-seed2:
+    cmd: sdmb --profile mujoco train hopper-medium-expert sdmb-noentropy 2
+    deps:
+    - data/hopper-medium-expert
+    - sdmb/running/training.py
+    - sdmb/running/trajectories.py
+    - sdmb/running/evaluation.py
+    - sdmb/models/methods.py
+    - sdmb/data/datasets.py
+    - baselines/pssa.py
+    - sdmb/models/spiking.py
+    - sdmb/method/bottleneck.py
+    - sdmb/method/information.py
+    params:
+    - device
+    - methods.sdmb-noentropy
+    - profiles.quick.train
+    - profiles.mujoco.overrides.sdmb-noentropy
+    - profiles.quick.overrides.sdmb-noentropy
+    outs:
+    - checkpoints/hopper-medium-expert/sdmb-noentropy/seed2/model.pt
+    - checkpoints/hopper-medium-expert/sdmb-noentropy/seed2/history.json
+  evaluate-hopper-medium-expert-sdmb-noentropy-seed2:
+    cmd: sdmb --profile mujoco evaluate hopper-medium-expert sdmb-noentropy 2
+    deps:
+    - checkpoints/hopper-medium-expert/sdmb-noentropy/seed2/model.pt
+    - checkpoints/hopper-medium-expert/sdmb-noentropy/seed2/history.json
+    params:
+    - device
+    - profiles.quick.evaluation
+    outs:
+    - results/runs/hopper-medium-expert/sdmb-noentropy/seed2/metrics.json:
+        cache: false
+  energy-hopper-medium-expert-sdmb-noentropy-seed2:
+    cmd: sdmb --profile mujoco energy hopper-medium-expert sdmb-noentropy 2
+    deps:
+    - checkpoints/hopper-medium-expert/sdmb-noentropy/seed2/model.pt
+    - results/runs/hopper-medium-expert/sdmb-noentropy/seed2/metrics.json
+    - sdmb/running/energy.py
+    params:
+    - device
+    - energy
+    outs:
+    - results/runs/hopper-medium-expert/sdmb-noentropy/seed2/energy.json:
+        cache: false
+  train-hopper-medium-expert-sdmb-rtg-noentropy-seed0:
+    cmd: sdmb --profile mujoco train hopper-medium-expert sdmb-rtg-noentropy 0
+    deps:
+    - data/hopper-medium-expert
+    - sdmb/running/training.py
+    - sdmb/running/trajectories.py
+    - sdmb/running/evaluation.py
+    - sdmb/models/methods.py
+    - sdmb/data/datasets.py
+    - baselines/pssa.py
+    - sdmb/models/spiking.py
+    - sdmb/method/bottleneck.py
+    - sdmb/method/information.py
+    params:
+    - device
+    - methods.sdmb-rtg-noentropy
+    - profiles.quick.train
+    - profiles.mujoco.overrides.sdmb-rtg-noentropy
+    outs:
+    - checkpoints/hopper-medium-expert/sdmb-rtg-noentropy/seed0/model.pt
+    - checkpoints/hopper-medium-expert/sdmb-rtg-noentropy/seed0/history.json
+  evaluate-hopper-medium-expert-sdmb-rtg-noentropy-seed0:
+    cmd: sdmb --profile mujoco evaluate hopper-medium-expert sdmb-rtg-noentropy 0
+    deps:
+    - checkpoints/hopper-medium-expert/sdmb-rtg-noentropy/seed0/model.pt
+    - checkpoints/hopper-medium-expert/sdmb-rtg-noentropy/seed0/history.json
+    params:
+    - device
+    - profiles.quick.evaluation
+    outs:
+    - results/runs/hopper-medium-expert/sdmb-rtg-noentropy/seed0/metrics.json:
+        cache: false
+  energy-hopper-medium-expert-sdmb-rtg-noentropy-seed0:
+    cmd: sdmb --profile mujoco energy hopper-medium-expert sdmb-rtg-noentropy 0
+    deps:
+    - checkpoints/hopper-medium-expert/sdmb-rtg-noentropy/seed0/model.pt
+    - results/runs/hopper-medium-expert/sdmb-rtg-noentropy/seed0/metrics.json
+    - sdmb/running/energy.py
+    params:
+    - device
+    - energy
+    outs:
+    - results/runs/hopper-medium-expert/sdmb-rtg-noentropy/seed0/energy.json:
+        cache: false
+  train-hopper-medium-expert-sdmb-rtg-noentropy-seed1:
+    cmd: sdmb --profile mujoco train hopper-medium-expert sdmb-rtg-noentropy 1
+    deps:
+    - data/hopper-medium-expert
+    - sdmb/running/training.py
+    - sdmb/running/trajectories.py
+    - sdmb/running/evaluation.py
+    - sdmb/models/methods.py
+    - sdmb/data/datasets.py
+    - baselines/pssa.py
+    - sdmb/models/spiking.py
+    - sdmb/method/bottleneck.py
+    - sdmb/method/information.py
+    params:
+    - device
+    - methods.sdmb-rtg-noentropy
+    - profiles.quick.train
+    - profiles.mujoco.overrides.sdmb-rtg-noentropy
+    outs:
+    - checkpoints/hopper-medium-expert/sdmb-rtg-noentropy/seed1/model.pt
+    - checkpoints/hopper-medium-expert/sdmb-rtg-noentropy/seed1/history.json
+  evaluate-hopper-medium-expert-sdmb-rtg-noentropy-seed1:
+    cmd: sdmb --profile mujoco evaluate hopper-medium-expert sdmb-rtg-noentropy 1
+    deps:
+    - checkpoints/hopper-medium-expert/sdmb-rtg-noentropy/seed1/model.pt
+    - checkpoints/hopper-medium-expert/sdmb-rtg-noentropy/seed1/history.json
+    params:
+    - device
+    - profiles.quick.evaluation
+    outs:
+    - results/runs/hopper-medium-expert/sdmb-rtg-noentropy/seed1/metrics.json:
+        cache: false
+  energy-hopper-medium-expert-sdmb-rtg-noentropy-seed1:
+    cmd: sdmb --profile mujoco energy hopper-medium-expert sdmb-rtg-noentropy 1
+    deps:
+    - checkpoints/hopper-medium-expert/sdmb-rtg-noentropy/seed1/model.pt
+    - results/runs/hopper-medium-expert/sdmb-rtg-noentropy/seed1/metrics.json
+    - sdmb/running/energy.py
+    params:
+    - device
+    - energy
+    outs:
+    - results/runs/hopper-medium-expert/sdmb-rtg-noentropy/seed1/energy.json:
+        cache: false
+  train-hopper-medium-expert-sdmb-rtg-noentropy-seed2:
+    cmd: sdmb --profile mujoco train hopper-medium-expert sdmb-rtg-noentropy 2
+    deps:
+    - data/hopper-medium-expert
+    - sdmb/running/training.py
+    - sdmb/running/trajectories.py
+    - sdmb/running/evaluation.py
+    - sdmb/models/methods.py
+    - sdmb/data/datasets.py
+    - baselines/pssa.py
+    - sdmb/models/spiking.py
+    - sdmb/method/bottleneck.py
+    - sdmb/method/information.py
+    params:
+    - device
+    - methods.sdmb-rtg-noentropy
+    - profiles.quick.train
+    - profiles.mujoco.overrides.sdmb-rtg-noentropy
+    outs:
+    - checkpoints/hopper-medium-expert/sdmb-rtg-noentropy/seed2/model.pt
+    - checkpoints/hopper-medium-expert/sdmb-rtg-noentropy/seed2/history.json
+  evaluate-hopper-medium-expert-sdmb-rtg-noentropy-seed2:
+    cmd: sdmb --profile mujoco evaluate hopper-medium-expert sdmb-rtg-noentropy 2
+    deps:
+    - checkpoints/hopper-medium-expert/sdmb-rtg-noentropy/seed2/model.pt
+    - checkpoints/hopper-medium-expert/sdmb-rtg-noentropy/seed2/history.json
+    params:
+    - device
+    - profiles.quick.evaluation
+    outs:
+    - results/runs/hopper-medium-expert/sdmb-rtg-noentropy/seed2/metrics.json:
+        cache: false
+  energy-hopper-medium-expert-sdmb-rtg-noentropy-seed2:
+    cmd: sdmb --profile mujoco energy hopper-medium-expert sdmb-rtg-noentropy 2
+    deps:
+    - checkpoints/hopper-medium-expert/sdmb-rtg-noentropy/seed2/model.pt
+    - results/runs/hopper-medium-expert/sdmb-rtg-noentropy/seed2/metrics.json
+    - sdmb/running/energy.py
+    params:
+    - device
+    - energy
+    outs:
+    - results/runs/hopper-medium-expert/sdmb-rtg-noentropy/seed2/energy.json:
+        cache: false
   availability:
     cmd: sdmb --profile mujoco plan --output results/availability.json
     deps:
@@ -5480,6 +6366,27 @@ stages:
     - results/runs/halfcheetah-medium-replay/sdmb-rtg-noentropy/seed0/metrics.json
     - results/runs/halfcheetah-medium-replay/sdmb-rtg-noentropy/seed1/metrics.json
     - results/runs/halfcheetah-medium-replay/sdmb-rtg-noentropy/seed2/metrics.json
+    - results/runs/hopper-medium-expert/bc/seed0/metrics.json
+    - results/runs/hopper-medium-expert/bc/seed1/metrics.json
+    - results/runs/hopper-medium-expert/bc/seed2/metrics.json
+    - results/runs/hopper-medium-expert/dt/seed0/metrics.json
+    - results/runs/hopper-medium-expert/dt/seed1/metrics.json
+    - results/runs/hopper-medium-expert/dt/seed2/metrics.json
+    - results/runs/hopper-medium-expert/pssa/seed0/metrics.json
+    - results/runs/hopper-medium-expert/pssa/seed1/metrics.json
+    - results/runs/hopper-medium-expert/pssa/seed2/metrics.json
+    - results/runs/hopper-medium-expert/sdmb/seed0/metrics.json
+    - results/runs/hopper-medium-expert/sdmb/seed1/metrics.json
+    - results/runs/hopper-medium-expert/sdmb/seed2/metrics.json
+    - results/runs/hopper-medium-expert/sdmb-rtg/seed0/metrics.json
+    - results/runs/hopper-medium-expert/sdmb-rtg/seed1/metrics.json
+    - results/runs/hopper-medium-expert/sdmb-rtg/seed2/metrics.json
+    - results/runs/hopper-medium-expert/sdmb-noentropy/seed0/metrics.json
+    - results/runs/hopper-medium-expert/sdmb-noentropy/seed1/metrics.json
+    - results/runs/hopper-medium-expert/sdmb-noentropy/seed2/metrics.json
+    - results/runs/hopper-medium-expert/sdmb-rtg-noentropy/seed0/metrics.json
+    - results/runs/hopper-medium-expert/sdmb-rtg-noentropy/seed1/metrics.json
+    - results/runs/hopper-medium-expert/sdmb-rtg-noentropy/seed2/metrics.json
     - results/runs/hopper-medium/dt/seed0/energy.json
     - results/runs/hopper-medium/dt/seed1/energy.json
     - results/runs/hopper-medium/dt/seed2/energy.json
@@ -5588,6 +6495,24 @@ stages:
     - results/runs/halfcheetah-medium-replay/sdmb-rtg-noentropy/seed0/energy.json
     - results/runs/halfcheetah-medium-replay/sdmb-rtg-noentropy/seed1/energy.json
     - results/runs/halfcheetah-medium-replay/sdmb-rtg-noentropy/seed2/energy.json
+    - results/runs/hopper-medium-expert/dt/seed0/energy.json
+    - results/runs/hopper-medium-expert/dt/seed1/energy.json
+    - results/runs/hopper-medium-expert/dt/seed2/energy.json
+    - results/runs/hopper-medium-expert/pssa/seed0/energy.json
+    - results/runs/hopper-medium-expert/pssa/seed1/energy.json
+    - results/runs/hopper-medium-expert/pssa/seed2/energy.json
+    - results/runs/hopper-medium-expert/sdmb/seed0/energy.json
+    - results/runs/hopper-medium-expert/sdmb/seed1/energy.json
+    - results/runs/hopper-medium-expert/sdmb/seed2/energy.json
+    - results/runs/hopper-medium-expert/sdmb-rtg/seed0/energy.json
+    - results/runs/hopper-medium-expert/sdmb-rtg/seed1/energy.json
+    - results/runs/hopper-medium-expert/sdmb-rtg/seed2/energy.json
+    - results/runs/hopper-medium-expert/sdmb-noentropy/seed0/energy.json
+    - results/runs/hopper-medium-expert/sdmb-noentropy/seed1/energy.json
+    - results/runs/hopper-medium-expert/sdmb-noentropy/seed2/energy.json
+    - results/runs/hopper-medium-expert/sdmb-rtg-noentropy/seed0/energy.json
+    - results/runs/hopper-medium-expert/sdmb-rtg-noentropy/seed1/energy.json
+    - results/runs/hopper-medium-expert/sdmb-rtg-noentropy/seed2/energy.json
     - sdmb/reports
     - paper/reported.csv
     params:
@@ -5662,6 +6587,7 @@ stages:
     - data/walker2d-medium-replay
     - data/halfcheetah-medium
     - data/halfcheetah-medium-replay
+    - data/hopper-medium-expert
     - checkpoints/hopper-medium/bc/seed0/model.pt
     - checkpoints/hopper-medium/bc/seed0/history.json
     - results/runs/hopper-medium/bc/seed0/metrics.json
@@ -6148,6 +7074,87 @@ stages:
     - checkpoints/halfcheetah-medium-replay/sdmb-rtg-noentropy/seed2/history.json
     - results/runs/halfcheetah-medium-replay/sdmb-rtg-noentropy/seed2/metrics.json
     - results/runs/halfcheetah-medium-replay/sdmb-rtg-noentropy/seed2/energy.json
+    - checkpoints/hopper-medium-expert/bc/seed0/model.pt
+    - checkpoints/hopper-medium-expert/bc/seed0/history.json
+    - results/runs/hopper-medium-expert/bc/seed0/metrics.json
+    - checkpoints/hopper-medium-expert/bc/seed1/model.pt
+    - checkpoints/hopper-medium-expert/bc/seed1/history.json
+    - results/runs/hopper-medium-expert/bc/seed1/metrics.json
+    - checkpoints/hopper-medium-expert/bc/seed2/model.pt
+    - checkpoints/hopper-medium-expert/bc/seed2/history.json
+    - results/runs/hopper-medium-expert/bc/seed2/metrics.json
+    - checkpoints/hopper-medium-expert/dt/seed0/model.pt
+    - checkpoints/hopper-medium-expert/dt/seed0/history.json
+    - results/runs/hopper-medium-expert/dt/seed0/metrics.json
+    - results/runs/hopper-medium-expert/dt/seed0/energy.json
+    - checkpoints/hopper-medium-expert/dt/seed1/model.pt
+    - checkpoints/hopper-medium-expert/dt/seed1/history.json
+    - results/runs/hopper-medium-expert/dt/seed1/metrics.json
+    - results/runs/hopper-medium-expert/dt/seed1/energy.json
+    - checkpoints/hopper-medium-expert/dt/seed2/model.pt
+    - checkpoints/hopper-medium-expert/dt/seed2/history.json
+    - results/runs/hopper-medium-expert/dt/seed2/metrics.json
+    - results/runs/hopper-medium-expert/dt/seed2/energy.json
+    - checkpoints/hopper-medium-expert/pssa/seed0/model.pt
+    - checkpoints/hopper-medium-expert/pssa/seed0/history.json
+    - results/runs/hopper-medium-expert/pssa/seed0/metrics.json
+    - results/runs/hopper-medium-expert/pssa/seed0/energy.json
+    - checkpoints/hopper-medium-expert/pssa/seed1/model.pt
+    - checkpoints/hopper-medium-expert/pssa/seed1/history.json
+    - results/runs/hopper-medium-expert/pssa/seed1/metrics.json
+    - results/runs/hopper-medium-expert/pssa/seed1/energy.json
+    - checkpoints/hopper-medium-expert/pssa/seed2/model.pt
+    - checkpoints/hopper-medium-expert/pssa/seed2/history.json
+    - results/runs/hopper-medium-expert/pssa/seed2/metrics.json
+    - results/runs/hopper-medium-expert/pssa/seed2/energy.json
+    - checkpoints/hopper-medium-expert/sdmb/seed0/model.pt
+    - checkpoints/hopper-medium-expert/sdmb/seed0/history.json
+    - results/runs/hopper-medium-expert/sdmb/seed0/metrics.json
+    - results/runs/hopper-medium-expert/sdmb/seed0/energy.json
+    - checkpoints/hopper-medium-expert/sdmb/seed1/model.pt
+    - checkpoints/hopper-medium-expert/sdmb/seed1/history.json
+    - results/runs/hopper-medium-expert/sdmb/seed1/metrics.json
+    - results/runs/hopper-medium-expert/sdmb/seed1/energy.json
+    - checkpoints/hopper-medium-expert/sdmb/seed2/model.pt
+    - checkpoints/hopper-medium-expert/sdmb/seed2/history.json
+    - results/runs/hopper-medium-expert/sdmb/seed2/metrics.json
+    - results/runs/hopper-medium-expert/sdmb/seed2/energy.json
+    - checkpoints/hopper-medium-expert/sdmb-rtg/seed0/model.pt
+    - checkpoints/hopper-medium-expert/sdmb-rtg/seed0/history.json
+    - results/runs/hopper-medium-expert/sdmb-rtg/seed0/metrics.json
+    - results/runs/hopper-medium-expert/sdmb-rtg/seed0/energy.json
+    - checkpoints/hopper-medium-expert/sdmb-rtg/seed1/model.pt
+    - checkpoints/hopper-medium-expert/sdmb-rtg/seed1/history.json
+    - results/runs/hopper-medium-expert/sdmb-rtg/seed1/metrics.json
+    - results/runs/hopper-medium-expert/sdmb-rtg/seed1/energy.json
+    - checkpoints/hopper-medium-expert/sdmb-rtg/seed2/model.pt
+    - checkpoints/hopper-medium-expert/sdmb-rtg/seed2/history.json
+    - results/runs/hopper-medium-expert/sdmb-rtg/seed2/metrics.json
+    - results/runs/hopper-medium-expert/sdmb-rtg/seed2/energy.json
+    - checkpoints/hopper-medium-expert/sdmb-noentropy/seed0/model.pt
+    - checkpoints/hopper-medium-expert/sdmb-noentropy/seed0/history.json
+    - results/runs/hopper-medium-expert/sdmb-noentropy/seed0/metrics.json
+    - results/runs/hopper-medium-expert/sdmb-noentropy/seed0/energy.json
+    - checkpoints/hopper-medium-expert/sdmb-noentropy/seed1/model.pt
+    - checkpoints/hopper-medium-expert/sdmb-noentropy/seed1/history.json
+    - results/runs/hopper-medium-expert/sdmb-noentropy/seed1/metrics.json
+    - results/runs/hopper-medium-expert/sdmb-noentropy/seed1/energy.json
+    - checkpoints/hopper-medium-expert/sdmb-noentropy/seed2/model.pt
+    - checkpoints/hopper-medium-expert/sdmb-noentropy/seed2/history.json
+    - results/runs/hopper-medium-expert/sdmb-noentropy/seed2/metrics.json
+    - results/runs/hopper-medium-expert/sdmb-noentropy/seed2/energy.json
+    - checkpoints/hopper-medium-expert/sdmb-rtg-noentropy/seed0/model.pt
+    - checkpoints/hopper-medium-expert/sdmb-rtg-noentropy/seed0/history.json
+    - results/runs/hopper-medium-expert/sdmb-rtg-noentropy/seed0/metrics.json
+    - results/runs/hopper-medium-expert/sdmb-rtg-noentropy/seed0/energy.json
+    - checkpoints/hopper-medium-expert/sdmb-rtg-noentropy/seed1/model.pt
+    - checkpoints/hopper-medium-expert/sdmb-rtg-noentropy/seed1/history.json
+    - results/runs/hopper-medium-expert/sdmb-rtg-noentropy/seed1/metrics.json
+    - results/runs/hopper-medium-expert/sdmb-rtg-noentropy/seed1/energy.json
+    - checkpoints/hopper-medium-expert/sdmb-rtg-noentropy/seed2/model.pt
+    - checkpoints/hopper-medium-expert/sdmb-rtg-noentropy/seed2/history.json
+    - results/runs/hopper-medium-expert/sdmb-rtg-noentropy/seed2/metrics.json
+    - results/runs/hopper-medium-expert/sdmb-rtg-noentropy/seed2/energy.json
     - results/availability.json
     - results/tables.md
     - results/tables.csv
