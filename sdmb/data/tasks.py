@@ -127,7 +127,9 @@ def stitched_medium_expert(domain: str) -> D4RLStats | None:
         variance = sum(n * (part.return_std ** 2 + (part.return_mean - mean) ** 2) for n, part in parts) / total
         spread = {"return_std": math.sqrt(variance), "return_min": min(part.return_min for _, part in parts),
                   "return_max": max(part.return_max for _, part in parts),
-                  "spread_source": "medium-expert: D4RL's medium and expert figures pooled (D4RL stitches the two files, scripts/generation/mujoco/stitch_dataset.py; episodes from TensorFlow Datasets' catalog)"}
+                  "spread_source": "medium-expert: D4RL's medium and expert figures pooled (D4RL stitches the two "
+                                   "files, scripts/generation/mujoco/stitch_dataset.py; episodes from TensorFlow "
+                                   "Datasets' catalog)"}
     # Cut before an unfinished last episode, the medium file gives fewer steps than it holds, by an unpublished count.
     steps = medium.steps + expert.steps if parts[0][0] == medium.episodes else None
     source = (f"pooled from D4RL's {domain} medium and expert files' figures (mean weighted by episodes): D4RL "
@@ -136,11 +138,16 @@ def stitched_medium_expert(domain: str) -> D4RLStats | None:
     return D4RLStats(mean, total, steps, source, **spread)
 
 
+def pooled_figures(task: Task) -> D4RLStats | None:
+    """D4RL's figures of a task that registers none but whose file D4RL stitches from two that do (medium-expert)."""
+    if task.d4rl is None and task.suite == "mujoco" and task.quality == "medium-expert":
+        return stitched_medium_expert(task.domain)
+    return None
+
+
 def d4rl_figures(task: Task) -> D4RLStats | None:
     """D4RL's dataset of a task as the tables show it beside the data: registered, or pooled for medium-expert."""
-    if task.d4rl is not None:
-        return task.d4rl
-    return stitched_medium_expert(task.domain) if task.suite == "mujoco" and task.quality == "medium-expert" else None
+    return task.d4rl if task.d4rl is not None else pooled_figures(task)
 
 
 ENV_IDS = {

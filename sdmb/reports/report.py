@@ -15,7 +15,7 @@ import pandas as pd
 
 from sdmb.core.layout import Paths
 from sdmb.core.plan import Plan
-from sdmb.data.tasks import d4rl_figures, get_task
+from sdmb.data.tasks import get_task, pooled_figures
 from sdmb.reports.collect import PROTOCOLS, RunRecord, collect_runs, load_datasets, order_methods, scores_frame
 from sdmb.reports.grids import flatten, format_value
 from sdmb.reports.paper import Reported
@@ -178,7 +178,7 @@ def dataset_infos(records: list[RunRecord], files: dict[str, dict | None], tasks
 
 def _pooled_d4rl(task: str, reference) -> dict | None:
     """D4RL's figures where dataset.json records none but the tables can derive them (medium-expert)."""
-    figures = d4rl_figures(get_task(task))
+    figures = pooled_figures(get_task(task))
     return None if figures is None or not reference else figures.as_dict(tuple(float(x) for x in reference))
 
 
