@@ -110,6 +110,15 @@ def run_plan(tmp_path: Path, edit) -> subprocess.CompletedProcess:
                           capture_output=True, text=True)
 
 
+def test_only_a_growing_profile_may_be_left_without_tasks():
+    """mujoco-next keeps its name once its tasks all joined mujoco: 1000-odd frozen runs' records name it."""
+    params = copy.deepcopy(PARAMS)
+    params["profiles"]["smoke-next"] = {"base": "smoke", "tasks": []}
+    assert get_profile(params, "smoke-next").tasks == ()
+    assert "only a profile growing its base (`base:`) is left without tasks" in refused(
+        lambda p: p["profiles"]["smoke"].update(tasks=[]))
+
+
 def test_an_evaluation_seed_of_zero_is_valid(tmp_path):
     """A range is what a field declares: evaluation.seed is a seed (>= 0), not a count that had to be >= 1."""
     result = run_plan(tmp_path, lambda p: p["profiles"]["quick"]["evaluation"].update(seed=0))

@@ -131,3 +131,15 @@ def test_tasks_makes_only_their_runs_and_leaves_the_profile_s_target_for_when_al
     assert pipeline.calls == [["data"], ["bc"], ["dt"]] and pipeline.partial_tables == 1  # not the profile's own target
     with pytest.raises(UserError, match="hopper-medium is not a task of profile 'smoke'; name one of pendulum-medium, "):
         resume(pipeline, plan, paths, batch_size=1, within_hours=None, tasks=["hopper-medium"])
+
+
+def test_a_growing_profile_whose_tasks_all_joined_its_base_runs_nothing(tmp_path, capsys):
+    """mujoco-next once all nine tasks are frozen (docs/MUJOCO.md): no data, no batch, no tables of nothing."""
+    from sdmb.core.layout import Paths
+    from sdmb.core.plan import Plan
+    from sdmb.pipeline.resume import resume
+
+    pipeline = _Pipeline(_Clock(), data_s=1, batch_s=1)
+    made = resume(pipeline, Plan([], frozenset(), profile="smoke-next"), Paths(tmp_path), batch_size=4, within_hours=2)
+    assert made == {"made": 0, "left": 0} and pipeline.calls == [] and pipeline.partial_tables == 0
+    assert "list a task under profiles.smoke-next.tasks" in capsys.readouterr().err

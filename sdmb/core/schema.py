@@ -85,7 +85,7 @@ class MethodEntry(Section):
 class ProfileSettings(Section):
     """One profile, after `base` is resolved; `train` holds TrainConfig fields for every method."""
 
-    tasks: Annotated[list[Text], Field(min_length=1)]
+    tasks: list[Text]  # empty only in a profile growing its base, once its tasks all joined it (config._check_profile)
     seeds: Annotated[list[NonNegativeInt], Field(min_length=1)]
     methods: Annotated[list[Text], Field(min_length=1)]
     dataset_sources: list[Literal[SOURCES]] = list(SOURCES)

@@ -244,9 +244,11 @@ def validate_params(params: dict) -> Params:
 
 
 def _check_profile(params: dict, name: str, raw: Any, train_config: type, generation_config: type) -> None:
-
     where = f"profiles.{name}"
     settings = validate(ProfileSettings, raw, where)
+    if not settings.tasks and "base" not in params["profiles"][name]:
+        raise UserError(f"{where}.tasks: expected a non-empty list, got []; only a profile growing its base "
+                        "(`base:`) is left without tasks, once they all joined it.")
     for i, task in enumerate(settings.tasks):
         _named(get_task, task, f"{where}.tasks[{i}]")
     for i, method in enumerate(settings.methods):

@@ -69,6 +69,10 @@ def resume(pipeline: Pipeline, plan: Plan, paths: Paths, batch_size: int, within
     if unknown:
         raise UserError(f"sdmb resume --tasks: {unknown[0]} is not a task of profile '{plan.profile}'; "
                         f"name one of {', '.join(plan.tasks)}.")
+    if not plan.runs:  # a growing profile whose tasks all joined its base (docs/MUJOCO.md)
+        print(f"sdmb: profile '{plan.profile}' has no runs to make: list a task under profiles.{plan.profile}.tasks "
+              "to grow it again.", file=sys.stderr)
+        return {"made": 0, "left": 0}
     deadline = None if within_hours is None else clock() + within_hours * 3600
     every = missing_runs(plan, paths)
     missing = [run for run in every if not tasks or run.task in tasks]
