@@ -94,7 +94,7 @@ def test_gpu_check_agreement_path_runs_against_the_cpu():
 def test_a_behaviour_learner_asks_for_the_time_its_slowest_measured_domain_took(params):
     """walker2d's PPO took 3627 s of one core for its 1M steps (docs/MUJOCO.md): a cluster job asking for
     less would be killed at its limit."""
-    profile = get_profile(params, "mujoco-next")
-    planned = plan(profile, Paths(ROOT / "out" / "mujoco-next"))
+    profile = get_profile(params, "mujoco")
+    planned = plan(profile, Paths(ROOT))
     jobs = resources.ProfileResources(params, profile, planned.generated_tasks)
     assert jobs.behaviour("walker2d").runtime_min >= 3627 / 60
