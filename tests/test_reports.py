@@ -258,6 +258,7 @@ def test_pivoted_tables_have_the_paper_values_from_reported_csv(workspace):
                                                      "SDMB w/o entropy paper", "PSSA", "PSSA paper"]
     assert ablation[TASK_DOOR]["SDMB w/o entropy paper"] == "104.9"
     assert ablation["door-human"]["SDMB paper"] == "" and ablation["door-human"]["PSSA"] == ""
+    assert list(ablation)[-1] == "mean (3 of 5 tasks)"  # it averages the three measured rows, not the paper-only two
     notes = _footnotes(md, "3a")
     assert "Blank in the paper (paper): door-human (SDMB)" in notes
     assert "Not in profile 'synthetic': door-human; door-cloned" in notes

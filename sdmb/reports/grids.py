@@ -153,8 +153,10 @@ def score_grid(table: ScoreTable, protocol: str, n_protocols: int, index: int) -
         columns += [Column("ours", name), Column("paper", name)] if paired[method] else [Column(name)]
     empty, partial = _Empty(), []
     rows: list[list[Cell] | Section] = []
+    measured = [t for t in tasks if any((row := table.row(t, m)) and row.summary(protocol) for m in methods)]
+    mean_label = _mean_label(tasks, measured)
     for task in tasks + [MEAN_ROW]:
-        label = _mean_label(tasks) if task == MEAN_ROW else task
+        label = mean_label if task == MEAN_ROW else task
         cells = [Cell(label)]
         if table.shows_data:
             cells += _data_cells(table, task, tasks, label, empty)
@@ -177,7 +179,7 @@ def score_grid(table: ScoreTable, protocol: str, n_protocols: int, index: int) -
                     empty.add(f"{row.paper_note if row and row.paper_note else 'not in the paper'} (paper)", label, name)
                 cells.append(Cell(_paper(paper), bold=_is(paper and paper.mean, best_paper)))
         rows.append(cells)
-    labels = [*tasks, _mean_label(tasks)]
+    labels = [*tasks, mean_label]
     footnotes = [f for f in (empty.footnote(labels, [display_name(m) for m in methods]),) if f]
     if partial:
         footnotes.append(f"{PARTIAL} Fewer seeds than planned: {'; '.join(partial)}.")
@@ -192,8 +194,11 @@ def score_grid(table: ScoreTable, protocol: str, n_protocols: int, index: int) -
                 rules={len(rows) - 1}, footnotes=footnotes, key=f"table{table.key}-{protocol}")
 
 
-def _mean_label(tasks: list[str]) -> str:
-    return f"mean ({len(tasks)} task{'' if len(tasks) == 1 else 's'})"
+def _mean_label(tasks: list[str], measured: list[str]) -> str:
+    """The mean row's count is of the tasks it averages: a table whose paper-only rows (the paper's ablation's
+    door tasks) have no run says over how many of its rows the measured means are."""
+    of = f"{len(measured)} of " if measured and len(measured) < len(tasks) else ""
+    return f"mean ({of}{len(tasks)} task{'' if len(tasks) == 1 else 's'})"
 
 
 def _data_cells(table: ScoreTable, task: str, tasks: list[str], label: str, empty: _Empty) -> list[Cell]:
