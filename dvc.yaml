@@ -117,6 +117,30 @@ stages:
     - profiles.quick.generation.domains.hopper
     outs:
     - data/hopper-medium-expert
+  dataset-walker2d-medium-expert:
+    cmd: sdmb --profile mujoco dataset walker2d-medium-expert
+    deps:
+    - data/behaviour/walker2d
+    - sdmb/data/datasets.py
+    - sdmb/data/behaviour.py
+    params:
+    - profiles.quick.dataset_sources
+    - generation.defaults
+    - profiles.mujoco.generation.domains.walker2d
+    outs:
+    - data/walker2d-medium-expert
+  dataset-halfcheetah-medium-expert:
+    cmd: sdmb --profile mujoco dataset halfcheetah-medium-expert
+    deps:
+    - data/behaviour/halfcheetah
+    - sdmb/data/datasets.py
+    - sdmb/data/behaviour.py
+    params:
+    - profiles.quick.dataset_sources
+    - generation.defaults
+    - profiles.mujoco.generation.domains.halfcheetah
+    outs:
+    - data/halfcheetah-medium-expert
   train-hopper-medium-bc-seed0:
     cmd: sdmb --profile mujoco train hopper-medium bc 0
     deps:
@@ -6228,6 +6252,1752 @@ stages:
     outs:
     - results/runs/hopper-medium-expert/sdmb-rtg-noentropy/seed2/energy.json:
         cache: false
+  train-walker2d-medium-expert-bc-seed0:
+    cmd: sdmb --profile mujoco train walker2d-medium-expert bc 0
+    deps:
+    - data/walker2d-medium-expert
+    - sdmb/running/training.py
+    - sdmb/running/trajectories.py
+    - sdmb/running/evaluation.py
+    - sdmb/models/methods.py
+    - sdmb/data/datasets.py
+    - baselines/bc.py
+    params:
+    - device
+    - methods.bc
+    - profiles.quick.train
+    outs:
+    - checkpoints/walker2d-medium-expert/bc/seed0/model.pt
+    - checkpoints/walker2d-medium-expert/bc/seed0/history.json
+  evaluate-walker2d-medium-expert-bc-seed0:
+    cmd: sdmb --profile mujoco evaluate walker2d-medium-expert bc 0
+    deps:
+    - checkpoints/walker2d-medium-expert/bc/seed0/model.pt
+    - checkpoints/walker2d-medium-expert/bc/seed0/history.json
+    params:
+    - device
+    - profiles.quick.evaluation
+    outs:
+    - results/runs/walker2d-medium-expert/bc/seed0/metrics.json:
+        cache: false
+  train-walker2d-medium-expert-bc-seed1:
+    cmd: sdmb --profile mujoco train walker2d-medium-expert bc 1
+    deps:
+    - data/walker2d-medium-expert
+    - sdmb/running/training.py
+    - sdmb/running/trajectories.py
+    - sdmb/running/evaluation.py
+    - sdmb/models/methods.py
+    - sdmb/data/datasets.py
+    - baselines/bc.py
+    params:
+    - device
+    - methods.bc
+    - profiles.quick.train
+    outs:
+    - checkpoints/walker2d-medium-expert/bc/seed1/model.pt
+    - checkpoints/walker2d-medium-expert/bc/seed1/history.json
+  evaluate-walker2d-medium-expert-bc-seed1:
+    cmd: sdmb --profile mujoco evaluate walker2d-medium-expert bc 1
+    deps:
+    - checkpoints/walker2d-medium-expert/bc/seed1/model.pt
+    - checkpoints/walker2d-medium-expert/bc/seed1/history.json
+    params:
+    - device
+    - profiles.quick.evaluation
+    outs:
+    - results/runs/walker2d-medium-expert/bc/seed1/metrics.json:
+        cache: false
+  train-walker2d-medium-expert-bc-seed2:
+    cmd: sdmb --profile mujoco train walker2d-medium-expert bc 2
+    deps:
+    - data/walker2d-medium-expert
+    - sdmb/running/training.py
+    - sdmb/running/trajectories.py
+    - sdmb/running/evaluation.py
+    - sdmb/models/methods.py
+    - sdmb/data/datasets.py
+    - baselines/bc.py
+    params:
+    - device
+    - methods.bc
+    - profiles.quick.train
+    outs:
+    - checkpoints/walker2d-medium-expert/bc/seed2/model.pt
+    - checkpoints/walker2d-medium-expert/bc/seed2/history.json
+  evaluate-walker2d-medium-expert-bc-seed2:
+    cmd: sdmb --profile mujoco evaluate walker2d-medium-expert bc 2
+    deps:
+    - checkpoints/walker2d-medium-expert/bc/seed2/model.pt
+    - checkpoints/walker2d-medium-expert/bc/seed2/history.json
+    params:
+    - device
+    - profiles.quick.evaluation
+    outs:
+    - results/runs/walker2d-medium-expert/bc/seed2/metrics.json:
+        cache: false
+  train-walker2d-medium-expert-dt-seed0:
+    cmd: sdmb --profile mujoco train walker2d-medium-expert dt 0
+    deps:
+    - data/walker2d-medium-expert
+    - sdmb/running/training.py
+    - sdmb/running/trajectories.py
+    - sdmb/running/evaluation.py
+    - sdmb/models/methods.py
+    - sdmb/data/datasets.py
+    - baselines/dt.py
+    params:
+    - device
+    - methods.dt
+    - profiles.quick.train
+    - profiles.mujoco.overrides.dt
+    - profiles.quick.overrides.dt
+    outs:
+    - checkpoints/walker2d-medium-expert/dt/seed0/model.pt
+    - checkpoints/walker2d-medium-expert/dt/seed0/history.json
+  evaluate-walker2d-medium-expert-dt-seed0:
+    cmd: sdmb --profile mujoco evaluate walker2d-medium-expert dt 0
+    deps:
+    - checkpoints/walker2d-medium-expert/dt/seed0/model.pt
+    - checkpoints/walker2d-medium-expert/dt/seed0/history.json
+    params:
+    - device
+    - profiles.quick.evaluation
+    outs:
+    - results/runs/walker2d-medium-expert/dt/seed0/metrics.json:
+        cache: false
+  energy-walker2d-medium-expert-dt-seed0:
+    cmd: sdmb --profile mujoco energy walker2d-medium-expert dt 0
+    deps:
+    - checkpoints/walker2d-medium-expert/dt/seed0/model.pt
+    - results/runs/walker2d-medium-expert/dt/seed0/metrics.json
+    - sdmb/running/energy.py
+    params:
+    - device
+    - energy
+    outs:
+    - results/runs/walker2d-medium-expert/dt/seed0/energy.json:
+        cache: false
+  train-walker2d-medium-expert-dt-seed1:
+    cmd: sdmb --profile mujoco train walker2d-medium-expert dt 1
+    deps:
+    - data/walker2d-medium-expert
+    - sdmb/running/training.py
+    - sdmb/running/trajectories.py
+    - sdmb/running/evaluation.py
+    - sdmb/models/methods.py
+    - sdmb/data/datasets.py
+    - baselines/dt.py
+    params:
+    - device
+    - methods.dt
+    - profiles.quick.train
+    - profiles.mujoco.overrides.dt
+    - profiles.quick.overrides.dt
+    outs:
+    - checkpoints/walker2d-medium-expert/dt/seed1/model.pt
+    - checkpoints/walker2d-medium-expert/dt/seed1/history.json
+  evaluate-walker2d-medium-expert-dt-seed1:
+    cmd: sdmb --profile mujoco evaluate walker2d-medium-expert dt 1
+    deps:
+    - checkpoints/walker2d-medium-expert/dt/seed1/model.pt
+    - checkpoints/walker2d-medium-expert/dt/seed1/history.json
+    params:
+    - device
+    - profiles.quick.evaluation
+    outs:
+    - results/runs/walker2d-medium-expert/dt/seed1/metrics.json:
+        cache: false
+  energy-walker2d-medium-expert-dt-seed1:
+    cmd: sdmb --profile mujoco energy walker2d-medium-expert dt 1
+    deps:
+    - checkpoints/walker2d-medium-expert/dt/seed1/model.pt
+    - results/runs/walker2d-medium-expert/dt/seed1/metrics.json
+    - sdmb/running/energy.py
+    params:
+    - device
+    - energy
+    outs:
+    - results/runs/walker2d-medium-expert/dt/seed1/energy.json:
+        cache: false
+  train-walker2d-medium-expert-dt-seed2:
+    cmd: sdmb --profile mujoco train walker2d-medium-expert dt 2
+    deps:
+    - data/walker2d-medium-expert
+    - sdmb/running/training.py
+    - sdmb/running/trajectories.py
+    - sdmb/running/evaluation.py
+    - sdmb/models/methods.py
+    - sdmb/data/datasets.py
+    - baselines/dt.py
+    params:
+    - device
+    - methods.dt
+    - profiles.quick.train
+    - profiles.mujoco.overrides.dt
+    - profiles.quick.overrides.dt
+    outs:
+    - checkpoints/walker2d-medium-expert/dt/seed2/model.pt
+    - checkpoints/walker2d-medium-expert/dt/seed2/history.json
+  evaluate-walker2d-medium-expert-dt-seed2:
+    cmd: sdmb --profile mujoco evaluate walker2d-medium-expert dt 2
+    deps:
+    - checkpoints/walker2d-medium-expert/dt/seed2/model.pt
+    - checkpoints/walker2d-medium-expert/dt/seed2/history.json
+    params:
+    - device
+    - profiles.quick.evaluation
+    outs:
+    - results/runs/walker2d-medium-expert/dt/seed2/metrics.json:
+        cache: false
+  energy-walker2d-medium-expert-dt-seed2:
+    cmd: sdmb --profile mujoco energy walker2d-medium-expert dt 2
+    deps:
+    - checkpoints/walker2d-medium-expert/dt/seed2/model.pt
+    - results/runs/walker2d-medium-expert/dt/seed2/metrics.json
+    - sdmb/running/energy.py
+    params:
+    - device
+    - energy
+    outs:
+    - results/runs/walker2d-medium-expert/dt/seed2/energy.json:
+        cache: false
+  train-walker2d-medium-expert-pssa-seed0:
+    cmd: sdmb --profile mujoco train walker2d-medium-expert pssa 0
+    deps:
+    - data/walker2d-medium-expert
+    - sdmb/running/training.py
+    - sdmb/running/trajectories.py
+    - sdmb/running/evaluation.py
+    - sdmb/models/methods.py
+    - sdmb/data/datasets.py
+    - baselines/pssa.py
+    - sdmb/models/spiking.py
+    params:
+    - device
+    - methods.pssa
+    - profiles.quick.train
+    - profiles.mujoco.overrides.pssa
+    - profiles.quick.overrides.pssa
+    outs:
+    - checkpoints/walker2d-medium-expert/pssa/seed0/model.pt
+    - checkpoints/walker2d-medium-expert/pssa/seed0/history.json
+  evaluate-walker2d-medium-expert-pssa-seed0:
+    cmd: sdmb --profile mujoco evaluate walker2d-medium-expert pssa 0
+    deps:
+    - checkpoints/walker2d-medium-expert/pssa/seed0/model.pt
+    - checkpoints/walker2d-medium-expert/pssa/seed0/history.json
+    params:
+    - device
+    - profiles.quick.evaluation
+    outs:
+    - results/runs/walker2d-medium-expert/pssa/seed0/metrics.json:
+        cache: false
+  energy-walker2d-medium-expert-pssa-seed0:
+    cmd: sdmb --profile mujoco energy walker2d-medium-expert pssa 0
+    deps:
+    - checkpoints/walker2d-medium-expert/pssa/seed0/model.pt
+    - results/runs/walker2d-medium-expert/pssa/seed0/metrics.json
+    - sdmb/running/energy.py
+    params:
+    - device
+    - energy
+    outs:
+    - results/runs/walker2d-medium-expert/pssa/seed0/energy.json:
+        cache: false
+  train-walker2d-medium-expert-pssa-seed1:
+    cmd: sdmb --profile mujoco train walker2d-medium-expert pssa 1
+    deps:
+    - data/walker2d-medium-expert
+    - sdmb/running/training.py
+    - sdmb/running/trajectories.py
+    - sdmb/running/evaluation.py
+    - sdmb/models/methods.py
+    - sdmb/data/datasets.py
+    - baselines/pssa.py
+    - sdmb/models/spiking.py
+    params:
+    - device
+    - methods.pssa
+    - profiles.quick.train
+    - profiles.mujoco.overrides.pssa
+    - profiles.quick.overrides.pssa
+    outs:
+    - checkpoints/walker2d-medium-expert/pssa/seed1/model.pt
+    - checkpoints/walker2d-medium-expert/pssa/seed1/history.json
+  evaluate-walker2d-medium-expert-pssa-seed1:
+    cmd: sdmb --profile mujoco evaluate walker2d-medium-expert pssa 1
+    deps:
+    - checkpoints/walker2d-medium-expert/pssa/seed1/model.pt
+    - checkpoints/walker2d-medium-expert/pssa/seed1/history.json
+    params:
+    - device
+    - profiles.quick.evaluation
+    outs:
+    - results/runs/walker2d-medium-expert/pssa/seed1/metrics.json:
+        cache: false
+  energy-walker2d-medium-expert-pssa-seed1:
+    cmd: sdmb --profile mujoco energy walker2d-medium-expert pssa 1
+    deps:
+    - checkpoints/walker2d-medium-expert/pssa/seed1/model.pt
+    - results/runs/walker2d-medium-expert/pssa/seed1/metrics.json
+    - sdmb/running/energy.py
+    params:
+    - device
+    - energy
+    outs:
+    - results/runs/walker2d-medium-expert/pssa/seed1/energy.json:
+        cache: false
+  train-walker2d-medium-expert-pssa-seed2:
+    cmd: sdmb --profile mujoco train walker2d-medium-expert pssa 2
+    deps:
+    - data/walker2d-medium-expert
+    - sdmb/running/training.py
+    - sdmb/running/trajectories.py
+    - sdmb/running/evaluation.py
+    - sdmb/models/methods.py
+    - sdmb/data/datasets.py
+    - baselines/pssa.py
+    - sdmb/models/spiking.py
+    params:
+    - device
+    - methods.pssa
+    - profiles.quick.train
+    - profiles.mujoco.overrides.pssa
+    - profiles.quick.overrides.pssa
+    outs:
+    - checkpoints/walker2d-medium-expert/pssa/seed2/model.pt
+    - checkpoints/walker2d-medium-expert/pssa/seed2/history.json
+  evaluate-walker2d-medium-expert-pssa-seed2:
+    cmd: sdmb --profile mujoco evaluate walker2d-medium-expert pssa 2
+    deps:
+    - checkpoints/walker2d-medium-expert/pssa/seed2/model.pt
+    - checkpoints/walker2d-medium-expert/pssa/seed2/history.json
+    params:
+    - device
+    - profiles.quick.evaluation
+    outs:
+    - results/runs/walker2d-medium-expert/pssa/seed2/metrics.json:
+        cache: false
+  energy-walker2d-medium-expert-pssa-seed2:
+    cmd: sdmb --profile mujoco energy walker2d-medium-expert pssa 2
+    deps:
+    - checkpoints/walker2d-medium-expert/pssa/seed2/model.pt
+    - results/runs/walker2d-medium-expert/pssa/seed2/metrics.json
+    - sdmb/running/energy.py
+    params:
+    - device
+    - energy
+    outs:
+    - results/runs/walker2d-medium-expert/pssa/seed2/energy.json:
+        cache: false
+  train-walker2d-medium-expert-sdmb-seed0:
+    cmd: sdmb --profile mujoco train walker2d-medium-expert sdmb 0
+    deps:
+    - data/walker2d-medium-expert
+    - sdmb/running/training.py
+    - sdmb/running/trajectories.py
+    - sdmb/running/evaluation.py
+    - sdmb/models/methods.py
+    - sdmb/data/datasets.py
+    - baselines/pssa.py
+    - sdmb/models/spiking.py
+    - sdmb/method/bottleneck.py
+    - sdmb/method/information.py
+    params:
+    - device
+    - methods.sdmb
+    - profiles.quick.train
+    - profiles.mujoco.overrides.sdmb
+    - profiles.quick.overrides.sdmb
+    outs:
+    - checkpoints/walker2d-medium-expert/sdmb/seed0/model.pt
+    - checkpoints/walker2d-medium-expert/sdmb/seed0/history.json
+  evaluate-walker2d-medium-expert-sdmb-seed0:
+    cmd: sdmb --profile mujoco evaluate walker2d-medium-expert sdmb 0
+    deps:
+    - checkpoints/walker2d-medium-expert/sdmb/seed0/model.pt
+    - checkpoints/walker2d-medium-expert/sdmb/seed0/history.json
+    params:
+    - device
+    - profiles.quick.evaluation
+    outs:
+    - results/runs/walker2d-medium-expert/sdmb/seed0/metrics.json:
+        cache: false
+  energy-walker2d-medium-expert-sdmb-seed0:
+    cmd: sdmb --profile mujoco energy walker2d-medium-expert sdmb 0
+    deps:
+    - checkpoints/walker2d-medium-expert/sdmb/seed0/model.pt
+    - results/runs/walker2d-medium-expert/sdmb/seed0/metrics.json
+    - sdmb/running/energy.py
+    params:
+    - device
+    - energy
+    outs:
+    - results/runs/walker2d-medium-expert/sdmb/seed0/energy.json:
+        cache: false
+  train-walker2d-medium-expert-sdmb-seed1:
+    cmd: sdmb --profile mujoco train walker2d-medium-expert sdmb 1
+    deps:
+    - data/walker2d-medium-expert
+    - sdmb/running/training.py
+    - sdmb/running/trajectories.py
+    - sdmb/running/evaluation.py
+    - sdmb/models/methods.py
+    - sdmb/data/datasets.py
+    - baselines/pssa.py
+    - sdmb/models/spiking.py
+    - sdmb/method/bottleneck.py
+    - sdmb/method/information.py
+    params:
+    - device
+    - methods.sdmb
+    - profiles.quick.train
+    - profiles.mujoco.overrides.sdmb
+    - profiles.quick.overrides.sdmb
+    outs:
+    - checkpoints/walker2d-medium-expert/sdmb/seed1/model.pt
+    - checkpoints/walker2d-medium-expert/sdmb/seed1/history.json
+  evaluate-walker2d-medium-expert-sdmb-seed1:
+    cmd: sdmb --profile mujoco evaluate walker2d-medium-expert sdmb 1
+    deps:
+    - checkpoints/walker2d-medium-expert/sdmb/seed1/model.pt
+    - checkpoints/walker2d-medium-expert/sdmb/seed1/history.json
+    params:
+    - device
+    - profiles.quick.evaluation
+    outs:
+    - results/runs/walker2d-medium-expert/sdmb/seed1/metrics.json:
+        cache: false
+  energy-walker2d-medium-expert-sdmb-seed1:
+    cmd: sdmb --profile mujoco energy walker2d-medium-expert sdmb 1
+    deps:
+    - checkpoints/walker2d-medium-expert/sdmb/seed1/model.pt
+    - results/runs/walker2d-medium-expert/sdmb/seed1/metrics.json
+    - sdmb/running/energy.py
+    params:
+    - device
+    - energy
+    outs:
+    - results/runs/walker2d-medium-expert/sdmb/seed1/energy.json:
+        cache: false
+  train-walker2d-medium-expert-sdmb-seed2:
+    cmd: sdmb --profile mujoco train walker2d-medium-expert sdmb 2
+    deps:
+    - data/walker2d-medium-expert
+    - sdmb/running/training.py
+    - sdmb/running/trajectories.py
+    - sdmb/running/evaluation.py
+    - sdmb/models/methods.py
+    - sdmb/data/datasets.py
+    - baselines/pssa.py
+    - sdmb/models/spiking.py
+    - sdmb/method/bottleneck.py
+    - sdmb/method/information.py
+    params:
+    - device
+    - methods.sdmb
+    - profiles.quick.train
+    - profiles.mujoco.overrides.sdmb
+    - profiles.quick.overrides.sdmb
+    outs:
+    - checkpoints/walker2d-medium-expert/sdmb/seed2/model.pt
+    - checkpoints/walker2d-medium-expert/sdmb/seed2/history.json
+  evaluate-walker2d-medium-expert-sdmb-seed2:
+    cmd: sdmb --profile mujoco evaluate walker2d-medium-expert sdmb 2
+    deps:
+    - checkpoints/walker2d-medium-expert/sdmb/seed2/model.pt
+    - checkpoints/walker2d-medium-expert/sdmb/seed2/history.json
+    params:
+    - device
+    - profiles.quick.evaluation
+    outs:
+    - results/runs/walker2d-medium-expert/sdmb/seed2/metrics.json:
+        cache: false
+  energy-walker2d-medium-expert-sdmb-seed2:
+    cmd: sdmb --profile mujoco energy walker2d-medium-expert sdmb 2
+    deps:
+    - checkpoints/walker2d-medium-expert/sdmb/seed2/model.pt
+    - results/runs/walker2d-medium-expert/sdmb/seed2/metrics.json
+    - sdmb/running/energy.py
+    params:
+    - device
+    - energy
+    outs:
+    - results/runs/walker2d-medium-expert/sdmb/seed2/energy.json:
+        cache: false
+  train-walker2d-medium-expert-sdmb-rtg-seed0:
+    cmd: sdmb --profile mujoco train walker2d-medium-expert sdmb-rtg 0
+    deps:
+    - data/walker2d-medium-expert
+    - sdmb/running/training.py
+    - sdmb/running/trajectories.py
+    - sdmb/running/evaluation.py
+    - sdmb/models/methods.py
+    - sdmb/data/datasets.py
+    - baselines/pssa.py
+    - sdmb/models/spiking.py
+    - sdmb/method/bottleneck.py
+    - sdmb/method/information.py
+    params:
+    - device
+    - methods.sdmb-rtg
+    - profiles.quick.train
+    - profiles.mujoco.overrides.sdmb-rtg
+    outs:
+    - checkpoints/walker2d-medium-expert/sdmb-rtg/seed0/model.pt
+    - checkpoints/walker2d-medium-expert/sdmb-rtg/seed0/history.json
+  evaluate-walker2d-medium-expert-sdmb-rtg-seed0:
+    cmd: sdmb --profile mujoco evaluate walker2d-medium-expert sdmb-rtg 0
+    deps:
+    - checkpoints/walker2d-medium-expert/sdmb-rtg/seed0/model.pt
+    - checkpoints/walker2d-medium-expert/sdmb-rtg/seed0/history.json
+    params:
+    - device
+    - profiles.quick.evaluation
+    outs:
+    - results/runs/walker2d-medium-expert/sdmb-rtg/seed0/metrics.json:
+        cache: false
+  energy-walker2d-medium-expert-sdmb-rtg-seed0:
+    cmd: sdmb --profile mujoco energy walker2d-medium-expert sdmb-rtg 0
+    deps:
+    - checkpoints/walker2d-medium-expert/sdmb-rtg/seed0/model.pt
+    - results/runs/walker2d-medium-expert/sdmb-rtg/seed0/metrics.json
+    - sdmb/running/energy.py
+    params:
+    - device
+    - energy
+    outs:
+    - results/runs/walker2d-medium-expert/sdmb-rtg/seed0/energy.json:
+        cache: false
+  train-walker2d-medium-expert-sdmb-rtg-seed1:
+    cmd: sdmb --profile mujoco train walker2d-medium-expert sdmb-rtg 1
+    deps:
+    - data/walker2d-medium-expert
+    - sdmb/running/training.py
+    - sdmb/running/trajectories.py
+    - sdmb/running/evaluation.py
+    - sdmb/models/methods.py
+    - sdmb/data/datasets.py
+    - baselines/pssa.py
+    - sdmb/models/spiking.py
+    - sdmb/method/bottleneck.py
+    - sdmb/method/information.py
+    params:
+    - device
+    - methods.sdmb-rtg
+    - profiles.quick.train
+    - profiles.mujoco.overrides.sdmb-rtg
+    outs:
+    - checkpoints/walker2d-medium-expert/sdmb-rtg/seed1/model.pt
+    - checkpoints/walker2d-medium-expert/sdmb-rtg/seed1/history.json
+  evaluate-walker2d-medium-expert-sdmb-rtg-seed1:
+    cmd: sdmb --profile mujoco evaluate walker2d-medium-expert sdmb-rtg 1
+    deps:
+    - checkpoints/walker2d-medium-expert/sdmb-rtg/seed1/model.pt
+    - checkpoints/walker2d-medium-expert/sdmb-rtg/seed1/history.json
+    params:
+    - device
+    - profiles.quick.evaluation
+    outs:
+    - results/runs/walker2d-medium-expert/sdmb-rtg/seed1/metrics.json:
+        cache: false
+  energy-walker2d-medium-expert-sdmb-rtg-seed1:
+    cmd: sdmb --profile mujoco energy walker2d-medium-expert sdmb-rtg 1
+    deps:
+    - checkpoints/walker2d-medium-expert/sdmb-rtg/seed1/model.pt
+    - results/runs/walker2d-medium-expert/sdmb-rtg/seed1/metrics.json
+    - sdmb/running/energy.py
+    params:
+    - device
+    - energy
+    outs:
+    - results/runs/walker2d-medium-expert/sdmb-rtg/seed1/energy.json:
+        cache: false
+  train-walker2d-medium-expert-sdmb-rtg-seed2:
+    cmd: sdmb --profile mujoco train walker2d-medium-expert sdmb-rtg 2
+    deps:
+    - data/walker2d-medium-expert
+    - sdmb/running/training.py
+    - sdmb/running/trajectories.py
+    - sdmb/running/evaluation.py
+    - sdmb/models/methods.py
+    - sdmb/data/datasets.py
+    - baselines/pssa.py
+    - sdmb/models/spiking.py
+    - sdmb/method/bottleneck.py
+    - sdmb/method/information.py
+    params:
+    - device
+    - methods.sdmb-rtg
+    - profiles.quick.train
+    - profiles.mujoco.overrides.sdmb-rtg
+    outs:
+    - checkpoints/walker2d-medium-expert/sdmb-rtg/seed2/model.pt
+    - checkpoints/walker2d-medium-expert/sdmb-rtg/seed2/history.json
+  evaluate-walker2d-medium-expert-sdmb-rtg-seed2:
+    cmd: sdmb --profile mujoco evaluate walker2d-medium-expert sdmb-rtg 2
+    deps:
+    - checkpoints/walker2d-medium-expert/sdmb-rtg/seed2/model.pt
+    - checkpoints/walker2d-medium-expert/sdmb-rtg/seed2/history.json
+    params:
+    - device
+    - profiles.quick.evaluation
+    outs:
+    - results/runs/walker2d-medium-expert/sdmb-rtg/seed2/metrics.json:
+        cache: false
+  energy-walker2d-medium-expert-sdmb-rtg-seed2:
+    cmd: sdmb --profile mujoco energy walker2d-medium-expert sdmb-rtg 2
+    deps:
+    - checkpoints/walker2d-medium-expert/sdmb-rtg/seed2/model.pt
+    - results/runs/walker2d-medium-expert/sdmb-rtg/seed2/metrics.json
+    - sdmb/running/energy.py
+    params:
+    - device
+    - energy
+    outs:
+    - results/runs/walker2d-medium-expert/sdmb-rtg/seed2/energy.json:
+        cache: false
+  train-walker2d-medium-expert-sdmb-noentropy-seed0:
+    cmd: sdmb --profile mujoco train walker2d-medium-expert sdmb-noentropy 0
+    deps:
+    - data/walker2d-medium-expert
+    - sdmb/running/training.py
+    - sdmb/running/trajectories.py
+    - sdmb/running/evaluation.py
+    - sdmb/models/methods.py
+    - sdmb/data/datasets.py
+    - baselines/pssa.py
+    - sdmb/models/spiking.py
+    - sdmb/method/bottleneck.py
+    - sdmb/method/information.py
+    params:
+    - device
+    - methods.sdmb-noentropy
+    - profiles.quick.train
+    - profiles.mujoco.overrides.sdmb-noentropy
+    - profiles.quick.overrides.sdmb-noentropy
+    outs:
+    - checkpoints/walker2d-medium-expert/sdmb-noentropy/seed0/model.pt
+    - checkpoints/walker2d-medium-expert/sdmb-noentropy/seed0/history.json
+  evaluate-walker2d-medium-expert-sdmb-noentropy-seed0:
+    cmd: sdmb --profile mujoco evaluate walker2d-medium-expert sdmb-noentropy 0
+    deps:
+    - checkpoints/walker2d-medium-expert/sdmb-noentropy/seed0/model.pt
+    - checkpoints/walker2d-medium-expert/sdmb-noentropy/seed0/history.json
+    params:
+    - device
+    - profiles.quick.evaluation
+    outs:
+    - results/runs/walker2d-medium-expert/sdmb-noentropy/seed0/metrics.json:
+        cache: false
+  energy-walker2d-medium-expert-sdmb-noentropy-seed0:
+    cmd: sdmb --profile mujoco energy walker2d-medium-expert sdmb-noentropy 0
+    deps:
+    - checkpoints/walker2d-medium-expert/sdmb-noentropy/seed0/model.pt
+    - results/runs/walker2d-medium-expert/sdmb-noentropy/seed0/metrics.json
+    - sdmb/running/energy.py
+    params:
+    - device
+    - energy
+    outs:
+    - results/runs/walker2d-medium-expert/sdmb-noentropy/seed0/energy.json:
+        cache: false
+  train-walker2d-medium-expert-sdmb-noentropy-seed1:
+    cmd: sdmb --profile mujoco train walker2d-medium-expert sdmb-noentropy 1
+    deps:
+    - data/walker2d-medium-expert
+    - sdmb/running/training.py
+    - sdmb/running/trajectories.py
+    - sdmb/running/evaluation.py
+    - sdmb/models/methods.py
+    - sdmb/data/datasets.py
+    - baselines/pssa.py
+    - sdmb/models/spiking.py
+    - sdmb/method/bottleneck.py
+    - sdmb/method/information.py
+    params:
+    - device
+    - methods.sdmb-noentropy
+    - profiles.quick.train
+    - profiles.mujoco.overrides.sdmb-noentropy
+    - profiles.quick.overrides.sdmb-noentropy
+    outs:
+    - checkpoints/walker2d-medium-expert/sdmb-noentropy/seed1/model.pt
+    - checkpoints/walker2d-medium-expert/sdmb-noentropy/seed1/history.json
+  evaluate-walker2d-medium-expert-sdmb-noentropy-seed1:
+    cmd: sdmb --profile mujoco evaluate walker2d-medium-expert sdmb-noentropy 1
+    deps:
+    - checkpoints/walker2d-medium-expert/sdmb-noentropy/seed1/model.pt
+    - checkpoints/walker2d-medium-expert/sdmb-noentropy/seed1/history.json
+    params:
+    - device
+    - profiles.quick.evaluation
+    outs:
+    - results/runs/walker2d-medium-expert/sdmb-noentropy/seed1/metrics.json:
+        cache: false
+  energy-walker2d-medium-expert-sdmb-noentropy-seed1:
+    cmd: sdmb --profile mujoco energy walker2d-medium-expert sdmb-noentropy 1
+    deps:
+    - checkpoints/walker2d-medium-expert/sdmb-noentropy/seed1/model.pt
+    - results/runs/walker2d-medium-expert/sdmb-noentropy/seed1/metrics.json
+    - sdmb/running/energy.py
+    params:
+    - device
+    - energy
+    outs:
+    - results/runs/walker2d-medium-expert/sdmb-noentropy/seed1/energy.json:
+        cache: false
+  train-walker2d-medium-expert-sdmb-noentropy-seed2:
+    cmd: sdmb --profile mujoco train walker2d-medium-expert sdmb-noentropy 2
+    deps:
+    - data/walker2d-medium-expert
+    - sdmb/running/training.py
+    - sdmb/running/trajectories.py
+    - sdmb/running/evaluation.py
+    - sdmb/models/methods.py
+    - sdmb/data/datasets.py
+    - baselines/pssa.py
+    - sdmb/models/spiking.py
+    - sdmb/method/bottleneck.py
+    - sdmb/method/information.py
+    params:
+    - device
+    - methods.sdmb-noentropy
+    - profiles.quick.train
+    - profiles.mujoco.overrides.sdmb-noentropy
+    - profiles.quick.overrides.sdmb-noentropy
+    outs:
+    - checkpoints/walker2d-medium-expert/sdmb-noentropy/seed2/model.pt
+    - checkpoints/walker2d-medium-expert/sdmb-noentropy/seed2/history.json
+  evaluate-walker2d-medium-expert-sdmb-noentropy-seed2:
+    cmd: sdmb --profile mujoco evaluate walker2d-medium-expert sdmb-noentropy 2
+    deps:
+    - checkpoints/walker2d-medium-expert/sdmb-noentropy/seed2/model.pt
+    - checkpoints/walker2d-medium-expert/sdmb-noentropy/seed2/history.json
+    params:
+    - device
+    - profiles.quick.evaluation
+    outs:
+    - results/runs/walker2d-medium-expert/sdmb-noentropy/seed2/metrics.json:
+        cache: false
+  energy-walker2d-medium-expert-sdmb-noentropy-seed2:
+    cmd: sdmb --profile mujoco energy walker2d-medium-expert sdmb-noentropy 2
+    deps:
+    - checkpoints/walker2d-medium-expert/sdmb-noentropy/seed2/model.pt
+    - results/runs/walker2d-medium-expert/sdmb-noentropy/seed2/metrics.json
+    - sdmb/running/energy.py
+    params:
+    - device
+    - energy
+    outs:
+    - results/runs/walker2d-medium-expert/sdmb-noentropy/seed2/energy.json:
+        cache: false
+  train-walker2d-medium-expert-sdmb-rtg-noentropy-seed0:
+    cmd: sdmb --profile mujoco train walker2d-medium-expert sdmb-rtg-noentropy 0
+    deps:
+    - data/walker2d-medium-expert
+    - sdmb/running/training.py
+    - sdmb/running/trajectories.py
+    - sdmb/running/evaluation.py
+    - sdmb/models/methods.py
+    - sdmb/data/datasets.py
+    - baselines/pssa.py
+    - sdmb/models/spiking.py
+    - sdmb/method/bottleneck.py
+    - sdmb/method/information.py
+    params:
+    - device
+    - methods.sdmb-rtg-noentropy
+    - profiles.quick.train
+    - profiles.mujoco.overrides.sdmb-rtg-noentropy
+    outs:
+    - checkpoints/walker2d-medium-expert/sdmb-rtg-noentropy/seed0/model.pt
+    - checkpoints/walker2d-medium-expert/sdmb-rtg-noentropy/seed0/history.json
+  evaluate-walker2d-medium-expert-sdmb-rtg-noentropy-seed0:
+    cmd: sdmb --profile mujoco evaluate walker2d-medium-expert sdmb-rtg-noentropy 0
+    deps:
+    - checkpoints/walker2d-medium-expert/sdmb-rtg-noentropy/seed0/model.pt
+    - checkpoints/walker2d-medium-expert/sdmb-rtg-noentropy/seed0/history.json
+    params:
+    - device
+    - profiles.quick.evaluation
+    outs:
+    - results/runs/walker2d-medium-expert/sdmb-rtg-noentropy/seed0/metrics.json:
+        cache: false
+  energy-walker2d-medium-expert-sdmb-rtg-noentropy-seed0:
+    cmd: sdmb --profile mujoco energy walker2d-medium-expert sdmb-rtg-noentropy 0
+    deps:
+    - checkpoints/walker2d-medium-expert/sdmb-rtg-noentropy/seed0/model.pt
+    - results/runs/walker2d-medium-expert/sdmb-rtg-noentropy/seed0/metrics.json
+    - sdmb/running/energy.py
+    params:
+    - device
+    - energy
+    outs:
+    - results/runs/walker2d-medium-expert/sdmb-rtg-noentropy/seed0/energy.json:
+        cache: false
+  train-walker2d-medium-expert-sdmb-rtg-noentropy-seed1:
+    cmd: sdmb --profile mujoco train walker2d-medium-expert sdmb-rtg-noentropy 1
+    deps:
+    - data/walker2d-medium-expert
+    - sdmb/running/training.py
+    - sdmb/running/trajectories.py
+    - sdmb/running/evaluation.py
+    - sdmb/models/methods.py
+    - sdmb/data/datasets.py
+    - baselines/pssa.py
+    - sdmb/models/spiking.py
+    - sdmb/method/bottleneck.py
+    - sdmb/method/information.py
+    params:
+    - device
+    - methods.sdmb-rtg-noentropy
+    - profiles.quick.train
+    - profiles.mujoco.overrides.sdmb-rtg-noentropy
+    outs:
+    - checkpoints/walker2d-medium-expert/sdmb-rtg-noentropy/seed1/model.pt
+    - checkpoints/walker2d-medium-expert/sdmb-rtg-noentropy/seed1/history.json
+  evaluate-walker2d-medium-expert-sdmb-rtg-noentropy-seed1:
+    cmd: sdmb --profile mujoco evaluate walker2d-medium-expert sdmb-rtg-noentropy 1
+    deps:
+    - checkpoints/walker2d-medium-expert/sdmb-rtg-noentropy/seed1/model.pt
+    - checkpoints/walker2d-medium-expert/sdmb-rtg-noentropy/seed1/history.json
+    params:
+    - device
+    - profiles.quick.evaluation
+    outs:
+    - results/runs/walker2d-medium-expert/sdmb-rtg-noentropy/seed1/metrics.json:
+        cache: false
+  energy-walker2d-medium-expert-sdmb-rtg-noentropy-seed1:
+    cmd: sdmb --profile mujoco energy walker2d-medium-expert sdmb-rtg-noentropy 1
+    deps:
+    - checkpoints/walker2d-medium-expert/sdmb-rtg-noentropy/seed1/model.pt
+    - results/runs/walker2d-medium-expert/sdmb-rtg-noentropy/seed1/metrics.json
+    - sdmb/running/energy.py
+    params:
+    - device
+    - energy
+    outs:
+    - results/runs/walker2d-medium-expert/sdmb-rtg-noentropy/seed1/energy.json:
+        cache: false
+  train-walker2d-medium-expert-sdmb-rtg-noentropy-seed2:
+    cmd: sdmb --profile mujoco train walker2d-medium-expert sdmb-rtg-noentropy 2
+    deps:
+    - data/walker2d-medium-expert
+    - sdmb/running/training.py
+    - sdmb/running/trajectories.py
+    - sdmb/running/evaluation.py
+    - sdmb/models/methods.py
+    - sdmb/data/datasets.py
+    - baselines/pssa.py
+    - sdmb/models/spiking.py
+    - sdmb/method/bottleneck.py
+    - sdmb/method/information.py
+    params:
+    - device
+    - methods.sdmb-rtg-noentropy
+    - profiles.quick.train
+    - profiles.mujoco.overrides.sdmb-rtg-noentropy
+    outs:
+    - checkpoints/walker2d-medium-expert/sdmb-rtg-noentropy/seed2/model.pt
+    - checkpoints/walker2d-medium-expert/sdmb-rtg-noentropy/seed2/history.json
+  evaluate-walker2d-medium-expert-sdmb-rtg-noentropy-seed2:
+    cmd: sdmb --profile mujoco evaluate walker2d-medium-expert sdmb-rtg-noentropy 2
+    deps:
+    - checkpoints/walker2d-medium-expert/sdmb-rtg-noentropy/seed2/model.pt
+    - checkpoints/walker2d-medium-expert/sdmb-rtg-noentropy/seed2/history.json
+    params:
+    - device
+    - profiles.quick.evaluation
+    outs:
+    - results/runs/walker2d-medium-expert/sdmb-rtg-noentropy/seed2/metrics.json:
+        cache: false
+  energy-walker2d-medium-expert-sdmb-rtg-noentropy-seed2:
+    cmd: sdmb --profile mujoco energy walker2d-medium-expert sdmb-rtg-noentropy 2
+    deps:
+    - checkpoints/walker2d-medium-expert/sdmb-rtg-noentropy/seed2/model.pt
+    - results/runs/walker2d-medium-expert/sdmb-rtg-noentropy/seed2/metrics.json
+    - sdmb/running/energy.py
+    params:
+    - device
+    - energy
+    outs:
+    - results/runs/walker2d-medium-expert/sdmb-rtg-noentropy/seed2/energy.json:
+        cache: false
+  train-halfcheetah-medium-expert-bc-seed0:
+    cmd: sdmb --profile mujoco train halfcheetah-medium-expert bc 0
+    deps:
+    - data/halfcheetah-medium-expert
+    - sdmb/running/training.py
+    - sdmb/running/trajectories.py
+    - sdmb/running/evaluation.py
+    - sdmb/models/methods.py
+    - sdmb/data/datasets.py
+    - baselines/bc.py
+    params:
+    - device
+    - methods.bc
+    - profiles.quick.train
+    outs:
+    - checkpoints/halfcheetah-medium-expert/bc/seed0/model.pt
+    - checkpoints/halfcheetah-medium-expert/bc/seed0/history.json
+  evaluate-halfcheetah-medium-expert-bc-seed0:
+    cmd: sdmb --profile mujoco evaluate halfcheetah-medium-expert bc 0
+    deps:
+    - checkpoints/halfcheetah-medium-expert/bc/seed0/model.pt
+    - checkpoints/halfcheetah-medium-expert/bc/seed0/history.json
+    params:
+    - device
+    - profiles.quick.evaluation
+    outs:
+    - results/runs/halfcheetah-medium-expert/bc/seed0/metrics.json:
+        cache: false
+  train-halfcheetah-medium-expert-bc-seed1:
+    cmd: sdmb --profile mujoco train halfcheetah-medium-expert bc 1
+    deps:
+    - data/halfcheetah-medium-expert
+    - sdmb/running/training.py
+    - sdmb/running/trajectories.py
+    - sdmb/running/evaluation.py
+    - sdmb/models/methods.py
+    - sdmb/data/datasets.py
+    - baselines/bc.py
+    params:
+    - device
+    - methods.bc
+    - profiles.quick.train
+    outs:
+    - checkpoints/halfcheetah-medium-expert/bc/seed1/model.pt
+    - checkpoints/halfcheetah-medium-expert/bc/seed1/history.json
+  evaluate-halfcheetah-medium-expert-bc-seed1:
+    cmd: sdmb --profile mujoco evaluate halfcheetah-medium-expert bc 1
+    deps:
+    - checkpoints/halfcheetah-medium-expert/bc/seed1/model.pt
+    - checkpoints/halfcheetah-medium-expert/bc/seed1/history.json
+    params:
+    - device
+    - profiles.quick.evaluation
+    outs:
+    - results/runs/halfcheetah-medium-expert/bc/seed1/metrics.json:
+        cache: false
+  train-halfcheetah-medium-expert-bc-seed2:
+    cmd: sdmb --profile mujoco train halfcheetah-medium-expert bc 2
+    deps:
+    - data/halfcheetah-medium-expert
+    - sdmb/running/training.py
+    - sdmb/running/trajectories.py
+    - sdmb/running/evaluation.py
+    - sdmb/models/methods.py
+    - sdmb/data/datasets.py
+    - baselines/bc.py
+    params:
+    - device
+    - methods.bc
+    - profiles.quick.train
+    outs:
+    - checkpoints/halfcheetah-medium-expert/bc/seed2/model.pt
+    - checkpoints/halfcheetah-medium-expert/bc/seed2/history.json
+  evaluate-halfcheetah-medium-expert-bc-seed2:
+    cmd: sdmb --profile mujoco evaluate halfcheetah-medium-expert bc 2
+    deps:
+    - checkpoints/halfcheetah-medium-expert/bc/seed2/model.pt
+    - checkpoints/halfcheetah-medium-expert/bc/seed2/history.json
+    params:
+    - device
+    - profiles.quick.evaluation
+    outs:
+    - results/runs/halfcheetah-medium-expert/bc/seed2/metrics.json:
+        cache: false
+  train-halfcheetah-medium-expert-dt-seed0:
+    cmd: sdmb --profile mujoco train halfcheetah-medium-expert dt 0
+    deps:
+    - data/halfcheetah-medium-expert
+    - sdmb/running/training.py
+    - sdmb/running/trajectories.py
+    - sdmb/running/evaluation.py
+    - sdmb/models/methods.py
+    - sdmb/data/datasets.py
+    - baselines/dt.py
+    params:
+    - device
+    - methods.dt
+    - profiles.quick.train
+    - profiles.mujoco.overrides.dt
+    - profiles.quick.overrides.dt
+    outs:
+    - checkpoints/halfcheetah-medium-expert/dt/seed0/model.pt
+    - checkpoints/halfcheetah-medium-expert/dt/seed0/history.json
+  evaluate-halfcheetah-medium-expert-dt-seed0:
+    cmd: sdmb --profile mujoco evaluate halfcheetah-medium-expert dt 0
+    deps:
+    - checkpoints/halfcheetah-medium-expert/dt/seed0/model.pt
+    - checkpoints/halfcheetah-medium-expert/dt/seed0/history.json
+    params:
+    - device
+    - profiles.quick.evaluation
+    outs:
+    - results/runs/halfcheetah-medium-expert/dt/seed0/metrics.json:
+        cache: false
+  energy-halfcheetah-medium-expert-dt-seed0:
+    cmd: sdmb --profile mujoco energy halfcheetah-medium-expert dt 0
+    deps:
+    - checkpoints/halfcheetah-medium-expert/dt/seed0/model.pt
+    - results/runs/halfcheetah-medium-expert/dt/seed0/metrics.json
+    - sdmb/running/energy.py
+    params:
+    - device
+    - energy
+    outs:
+    - results/runs/halfcheetah-medium-expert/dt/seed0/energy.json:
+        cache: false
+  train-halfcheetah-medium-expert-dt-seed1:
+    cmd: sdmb --profile mujoco train halfcheetah-medium-expert dt 1
+    deps:
+    - data/halfcheetah-medium-expert
+    - sdmb/running/training.py
+    - sdmb/running/trajectories.py
+    - sdmb/running/evaluation.py
+    - sdmb/models/methods.py
+    - sdmb/data/datasets.py
+    - baselines/dt.py
+    params:
+    - device
+    - methods.dt
+    - profiles.quick.train
+    - profiles.mujoco.overrides.dt
+    - profiles.quick.overrides.dt
+    outs:
+    - checkpoints/halfcheetah-medium-expert/dt/seed1/model.pt
+    - checkpoints/halfcheetah-medium-expert/dt/seed1/history.json
+  evaluate-halfcheetah-medium-expert-dt-seed1:
+    cmd: sdmb --profile mujoco evaluate halfcheetah-medium-expert dt 1
+    deps:
+    - checkpoints/halfcheetah-medium-expert/dt/seed1/model.pt
+    - checkpoints/halfcheetah-medium-expert/dt/seed1/history.json
+    params:
+    - device
+    - profiles.quick.evaluation
+    outs:
+    - results/runs/halfcheetah-medium-expert/dt/seed1/metrics.json:
+        cache: false
+  energy-halfcheetah-medium-expert-dt-seed1:
+    cmd: sdmb --profile mujoco energy halfcheetah-medium-expert dt 1
+    deps:
+    - checkpoints/halfcheetah-medium-expert/dt/seed1/model.pt
+    - results/runs/halfcheetah-medium-expert/dt/seed1/metrics.json
+    - sdmb/running/energy.py
+    params:
+    - device
+    - energy
+    outs:
+    - results/runs/halfcheetah-medium-expert/dt/seed1/energy.json:
+        cache: false
+  train-halfcheetah-medium-expert-dt-seed2:
+    cmd: sdmb --profile mujoco train halfcheetah-medium-expert dt 2
+    deps:
+    - data/halfcheetah-medium-expert
+    - sdmb/running/training.py
+    - sdmb/running/trajectories.py
+    - sdmb/running/evaluation.py
+    - sdmb/models/methods.py
+    - sdmb/data/datasets.py
+    - baselines/dt.py
+    params:
+    - device
+    - methods.dt
+    - profiles.quick.train
+    - profiles.mujoco.overrides.dt
+    - profiles.quick.overrides.dt
+    outs:
+    - checkpoints/halfcheetah-medium-expert/dt/seed2/model.pt
+    - checkpoints/halfcheetah-medium-expert/dt/seed2/history.json
+  evaluate-halfcheetah-medium-expert-dt-seed2:
+    cmd: sdmb --profile mujoco evaluate halfcheetah-medium-expert dt 2
+    deps:
+    - checkpoints/halfcheetah-medium-expert/dt/seed2/model.pt
+    - checkpoints/halfcheetah-medium-expert/dt/seed2/history.json
+    params:
+    - device
+    - profiles.quick.evaluation
+    outs:
+    - results/runs/halfcheetah-medium-expert/dt/seed2/metrics.json:
+        cache: false
+  energy-halfcheetah-medium-expert-dt-seed2:
+    cmd: sdmb --profile mujoco energy halfcheetah-medium-expert dt 2
+    deps:
+    - checkpoints/halfcheetah-medium-expert/dt/seed2/model.pt
+    - results/runs/halfcheetah-medium-expert/dt/seed2/metrics.json
+    - sdmb/running/energy.py
+    params:
+    - device
+    - energy
+    outs:
+    - results/runs/halfcheetah-medium-expert/dt/seed2/energy.json:
+        cache: false
+  train-halfcheetah-medium-expert-pssa-seed0:
+    cmd: sdmb --profile mujoco train halfcheetah-medium-expert pssa 0
+    deps:
+    - data/halfcheetah-medium-expert
+    - sdmb/running/training.py
+    - sdmb/running/trajectories.py
+    - sdmb/running/evaluation.py
+    - sdmb/models/methods.py
+    - sdmb/data/datasets.py
+    - baselines/pssa.py
+    - sdmb/models/spiking.py
+    params:
+    - device
+    - methods.pssa
+    - profiles.quick.train
+    - profiles.mujoco.overrides.pssa
+    - profiles.quick.overrides.pssa
+    outs:
+    - checkpoints/halfcheetah-medium-expert/pssa/seed0/model.pt
+    - checkpoints/halfcheetah-medium-expert/pssa/seed0/history.json
+  evaluate-halfcheetah-medium-expert-pssa-seed0:
+    cmd: sdmb --profile mujoco evaluate halfcheetah-medium-expert pssa 0
+    deps:
+    - checkpoints/halfcheetah-medium-expert/pssa/seed0/model.pt
+    - checkpoints/halfcheetah-medium-expert/pssa/seed0/history.json
+    params:
+    - device
+    - profiles.quick.evaluation
+    outs:
+    - results/runs/halfcheetah-medium-expert/pssa/seed0/metrics.json:
+        cache: false
+  energy-halfcheetah-medium-expert-pssa-seed0:
+    cmd: sdmb --profile mujoco energy halfcheetah-medium-expert pssa 0
+    deps:
+    - checkpoints/halfcheetah-medium-expert/pssa/seed0/model.pt
+    - results/runs/halfcheetah-medium-expert/pssa/seed0/metrics.json
+    - sdmb/running/energy.py
+    params:
+    - device
+    - energy
+    outs:
+    - results/runs/halfcheetah-medium-expert/pssa/seed0/energy.json:
+        cache: false
+  train-halfcheetah-medium-expert-pssa-seed1:
+    cmd: sdmb --profile mujoco train halfcheetah-medium-expert pssa 1
+    deps:
+    - data/halfcheetah-medium-expert
+    - sdmb/running/training.py
+    - sdmb/running/trajectories.py
+    - sdmb/running/evaluation.py
+    - sdmb/models/methods.py
+    - sdmb/data/datasets.py
+    - baselines/pssa.py
+    - sdmb/models/spiking.py
+    params:
+    - device
+    - methods.pssa
+    - profiles.quick.train
+    - profiles.mujoco.overrides.pssa
+    - profiles.quick.overrides.pssa
+    outs:
+    - checkpoints/halfcheetah-medium-expert/pssa/seed1/model.pt
+    - checkpoints/halfcheetah-medium-expert/pssa/seed1/history.json
+  evaluate-halfcheetah-medium-expert-pssa-seed1:
+    cmd: sdmb --profile mujoco evaluate halfcheetah-medium-expert pssa 1
+    deps:
+    - checkpoints/halfcheetah-medium-expert/pssa/seed1/model.pt
+    - checkpoints/halfcheetah-medium-expert/pssa/seed1/history.json
+    params:
+    - device
+    - profiles.quick.evaluation
+    outs:
+    - results/runs/halfcheetah-medium-expert/pssa/seed1/metrics.json:
+        cache: false
+  energy-halfcheetah-medium-expert-pssa-seed1:
+    cmd: sdmb --profile mujoco energy halfcheetah-medium-expert pssa 1
+    deps:
+    - checkpoints/halfcheetah-medium-expert/pssa/seed1/model.pt
+    - results/runs/halfcheetah-medium-expert/pssa/seed1/metrics.json
+    - sdmb/running/energy.py
+    params:
+    - device
+    - energy
+    outs:
+    - results/runs/halfcheetah-medium-expert/pssa/seed1/energy.json:
+        cache: false
+  train-halfcheetah-medium-expert-pssa-seed2:
+    cmd: sdmb --profile mujoco train halfcheetah-medium-expert pssa 2
+    deps:
+    - data/halfcheetah-medium-expert
+    - sdmb/running/training.py
+    - sdmb/running/trajectories.py
+    - sdmb/running/evaluation.py
+    - sdmb/models/methods.py
+    - sdmb/data/datasets.py
+    - baselines/pssa.py
+    - sdmb/models/spiking.py
+    params:
+    - device
+    - methods.pssa
+    - profiles.quick.train
+    - profiles.mujoco.overrides.pssa
+    - profiles.quick.overrides.pssa
+    outs:
+    - checkpoints/halfcheetah-medium-expert/pssa/seed2/model.pt
+    - checkpoints/halfcheetah-medium-expert/pssa/seed2/history.json
+  evaluate-halfcheetah-medium-expert-pssa-seed2:
+    cmd: sdmb --profile mujoco evaluate halfcheetah-medium-expert pssa 2
+    deps:
+    - checkpoints/halfcheetah-medium-expert/pssa/seed2/model.pt
+    - checkpoints/halfcheetah-medium-expert/pssa/seed2/history.json
+    params:
+    - device
+    - profiles.quick.evaluation
+    outs:
+    - results/runs/halfcheetah-medium-expert/pssa/seed2/metrics.json:
+        cache: false
+  energy-halfcheetah-medium-expert-pssa-seed2:
+    cmd: sdmb --profile mujoco energy halfcheetah-medium-expert pssa 2
+    deps:
+    - checkpoints/halfcheetah-medium-expert/pssa/seed2/model.pt
+    - results/runs/halfcheetah-medium-expert/pssa/seed2/metrics.json
+    - sdmb/running/energy.py
+    params:
+    - device
+    - energy
+    outs:
+    - results/runs/halfcheetah-medium-expert/pssa/seed2/energy.json:
+        cache: false
+  train-halfcheetah-medium-expert-sdmb-seed0:
+    cmd: sdmb --profile mujoco train halfcheetah-medium-expert sdmb 0
+    deps:
+    - data/halfcheetah-medium-expert
+    - sdmb/running/training.py
+    - sdmb/running/trajectories.py
+    - sdmb/running/evaluation.py
+    - sdmb/models/methods.py
+    - sdmb/data/datasets.py
+    - baselines/pssa.py
+    - sdmb/models/spiking.py
+    - sdmb/method/bottleneck.py
+    - sdmb/method/information.py
+    params:
+    - device
+    - methods.sdmb
+    - profiles.quick.train
+    - profiles.mujoco.overrides.sdmb
+    - profiles.quick.overrides.sdmb
+    outs:
+    - checkpoints/halfcheetah-medium-expert/sdmb/seed0/model.pt
+    - checkpoints/halfcheetah-medium-expert/sdmb/seed0/history.json
+  evaluate-halfcheetah-medium-expert-sdmb-seed0:
+    cmd: sdmb --profile mujoco evaluate halfcheetah-medium-expert sdmb 0
+    deps:
+    - checkpoints/halfcheetah-medium-expert/sdmb/seed0/model.pt
+    - checkpoints/halfcheetah-medium-expert/sdmb/seed0/history.json
+    params:
+    - device
+    - profiles.quick.evaluation
+    outs:
+    - results/runs/halfcheetah-medium-expert/sdmb/seed0/metrics.json:
+        cache: false
+  energy-halfcheetah-medium-expert-sdmb-seed0:
+    cmd: sdmb --profile mujoco energy halfcheetah-medium-expert sdmb 0
+    deps:
+    - checkpoints/halfcheetah-medium-expert/sdmb/seed0/model.pt
+    - results/runs/halfcheetah-medium-expert/sdmb/seed0/metrics.json
+    - sdmb/running/energy.py
+    params:
+    - device
+    - energy
+    outs:
+    - results/runs/halfcheetah-medium-expert/sdmb/seed0/energy.json:
+        cache: false
+  train-halfcheetah-medium-expert-sdmb-seed1:
+    cmd: sdmb --profile mujoco train halfcheetah-medium-expert sdmb 1
+    deps:
+    - data/halfcheetah-medium-expert
+    - sdmb/running/training.py
+    - sdmb/running/trajectories.py
+    - sdmb/running/evaluation.py
+    - sdmb/models/methods.py
+    - sdmb/data/datasets.py
+    - baselines/pssa.py
+    - sdmb/models/spiking.py
+    - sdmb/method/bottleneck.py
+    - sdmb/method/information.py
+    params:
+    - device
+    - methods.sdmb
+    - profiles.quick.train
+    - profiles.mujoco.overrides.sdmb
+    - profiles.quick.overrides.sdmb
+    outs:
+    - checkpoints/halfcheetah-medium-expert/sdmb/seed1/model.pt
+    - checkpoints/halfcheetah-medium-expert/sdmb/seed1/history.json
+  evaluate-halfcheetah-medium-expert-sdmb-seed1:
+    cmd: sdmb --profile mujoco evaluate halfcheetah-medium-expert sdmb 1
+    deps:
+    - checkpoints/halfcheetah-medium-expert/sdmb/seed1/model.pt
+    - checkpoints/halfcheetah-medium-expert/sdmb/seed1/history.json
+    params:
+    - device
+    - profiles.quick.evaluation
+    outs:
+    - results/runs/halfcheetah-medium-expert/sdmb/seed1/metrics.json:
+        cache: false
+  energy-halfcheetah-medium-expert-sdmb-seed1:
+    cmd: sdmb --profile mujoco energy halfcheetah-medium-expert sdmb 1
+    deps:
+    - checkpoints/halfcheetah-medium-expert/sdmb/seed1/model.pt
+    - results/runs/halfcheetah-medium-expert/sdmb/seed1/metrics.json
+    - sdmb/running/energy.py
+    params:
+    - device
+    - energy
+    outs:
+    - results/runs/halfcheetah-medium-expert/sdmb/seed1/energy.json:
+        cache: false
+  train-halfcheetah-medium-expert-sdmb-seed2:
+    cmd: sdmb --profile mujoco train halfcheetah-medium-expert sdmb 2
+    deps:
+    - data/halfcheetah-medium-expert
+    - sdmb/running/training.py
+    - sdmb/running/trajectories.py
+    - sdmb/running/evaluation.py
+    - sdmb/models/methods.py
+    - sdmb/data/datasets.py
+    - baselines/pssa.py
+    - sdmb/models/spiking.py
+    - sdmb/method/bottleneck.py
+    - sdmb/method/information.py
+    params:
+    - device
+    - methods.sdmb
+    - profiles.quick.train
+    - profiles.mujoco.overrides.sdmb
+    - profiles.quick.overrides.sdmb
+    outs:
+    - checkpoints/halfcheetah-medium-expert/sdmb/seed2/model.pt
+    - checkpoints/halfcheetah-medium-expert/sdmb/seed2/history.json
+  evaluate-halfcheetah-medium-expert-sdmb-seed2:
+    cmd: sdmb --profile mujoco evaluate halfcheetah-medium-expert sdmb 2
+    deps:
+    - checkpoints/halfcheetah-medium-expert/sdmb/seed2/model.pt
+    - checkpoints/halfcheetah-medium-expert/sdmb/seed2/history.json
+    params:
+    - device
+    - profiles.quick.evaluation
+    outs:
+    - results/runs/halfcheetah-medium-expert/sdmb/seed2/metrics.json:
+        cache: false
+  energy-halfcheetah-medium-expert-sdmb-seed2:
+    cmd: sdmb --profile mujoco energy halfcheetah-medium-expert sdmb 2
+    deps:
+    - checkpoints/halfcheetah-medium-expert/sdmb/seed2/model.pt
+    - results/runs/halfcheetah-medium-expert/sdmb/seed2/metrics.json
+    - sdmb/running/energy.py
+    params:
+    - device
+    - energy
+    outs:
+    - results/runs/halfcheetah-medium-expert/sdmb/seed2/energy.json:
+        cache: false
+  train-halfcheetah-medium-expert-sdmb-rtg-seed0:
+    cmd: sdmb --profile mujoco train halfcheetah-medium-expert sdmb-rtg 0
+    deps:
+    - data/halfcheetah-medium-expert
+    - sdmb/running/training.py
+    - sdmb/running/trajectories.py
+    - sdmb/running/evaluation.py
+    - sdmb/models/methods.py
+    - sdmb/data/datasets.py
+    - baselines/pssa.py
+    - sdmb/models/spiking.py
+    - sdmb/method/bottleneck.py
+    - sdmb/method/information.py
+    params:
+    - device
+    - methods.sdmb-rtg
+    - profiles.quick.train
+    - profiles.mujoco.overrides.sdmb-rtg
+    outs:
+    - checkpoints/halfcheetah-medium-expert/sdmb-rtg/seed0/model.pt
+    - checkpoints/halfcheetah-medium-expert/sdmb-rtg/seed0/history.json
+  evaluate-halfcheetah-medium-expert-sdmb-rtg-seed0:
+    cmd: sdmb --profile mujoco evaluate halfcheetah-medium-expert sdmb-rtg 0
+    deps:
+    - checkpoints/halfcheetah-medium-expert/sdmb-rtg/seed0/model.pt
+    - checkpoints/halfcheetah-medium-expert/sdmb-rtg/seed0/history.json
+    params:
+    - device
+    - profiles.quick.evaluation
+    outs:
+    - results/runs/halfcheetah-medium-expert/sdmb-rtg/seed0/metrics.json:
+        cache: false
+  energy-halfcheetah-medium-expert-sdmb-rtg-seed0:
+    cmd: sdmb --profile mujoco energy halfcheetah-medium-expert sdmb-rtg 0
+    deps:
+    - checkpoints/halfcheetah-medium-expert/sdmb-rtg/seed0/model.pt
+    - results/runs/halfcheetah-medium-expert/sdmb-rtg/seed0/metrics.json
+    - sdmb/running/energy.py
+    params:
+    - device
+    - energy
+    outs:
+    - results/runs/halfcheetah-medium-expert/sdmb-rtg/seed0/energy.json:
+        cache: false
+  train-halfcheetah-medium-expert-sdmb-rtg-seed1:
+    cmd: sdmb --profile mujoco train halfcheetah-medium-expert sdmb-rtg 1
+    deps:
+    - data/halfcheetah-medium-expert
+    - sdmb/running/training.py
+    - sdmb/running/trajectories.py
+    - sdmb/running/evaluation.py
+    - sdmb/models/methods.py
+    - sdmb/data/datasets.py
+    - baselines/pssa.py
+    - sdmb/models/spiking.py
+    - sdmb/method/bottleneck.py
+    - sdmb/method/information.py
+    params:
+    - device
+    - methods.sdmb-rtg
+    - profiles.quick.train
+    - profiles.mujoco.overrides.sdmb-rtg
+    outs:
+    - checkpoints/halfcheetah-medium-expert/sdmb-rtg/seed1/model.pt
+    - checkpoints/halfcheetah-medium-expert/sdmb-rtg/seed1/history.json
+  evaluate-halfcheetah-medium-expert-sdmb-rtg-seed1:
+    cmd: sdmb --profile mujoco evaluate halfcheetah-medium-expert sdmb-rtg 1
+    deps:
+    - checkpoints/halfcheetah-medium-expert/sdmb-rtg/seed1/model.pt
+    - checkpoints/halfcheetah-medium-expert/sdmb-rtg/seed1/history.json
+    params:
+    - device
+    - profiles.quick.evaluation
+    outs:
+    - results/runs/halfcheetah-medium-expert/sdmb-rtg/seed1/metrics.json:
+        cache: false
+  energy-halfcheetah-medium-expert-sdmb-rtg-seed1:
+    cmd: sdmb --profile mujoco energy halfcheetah-medium-expert sdmb-rtg 1
+    deps:
+    - checkpoints/halfcheetah-medium-expert/sdmb-rtg/seed1/model.pt
+    - results/runs/halfcheetah-medium-expert/sdmb-rtg/seed1/metrics.json
+    - sdmb/running/energy.py
+    params:
+    - device
+    - energy
+    outs:
+    - results/runs/halfcheetah-medium-expert/sdmb-rtg/seed1/energy.json:
+        cache: false
+  train-halfcheetah-medium-expert-sdmb-rtg-seed2:
+    cmd: sdmb --profile mujoco train halfcheetah-medium-expert sdmb-rtg 2
+    deps:
+    - data/halfcheetah-medium-expert
+    - sdmb/running/training.py
+    - sdmb/running/trajectories.py
+    - sdmb/running/evaluation.py
+    - sdmb/models/methods.py
+    - sdmb/data/datasets.py
+    - baselines/pssa.py
+    - sdmb/models/spiking.py
+    - sdmb/method/bottleneck.py
+    - sdmb/method/information.py
+    params:
+    - device
+    - methods.sdmb-rtg
+    - profiles.quick.train
+    - profiles.mujoco.overrides.sdmb-rtg
+    outs:
+    - checkpoints/halfcheetah-medium-expert/sdmb-rtg/seed2/model.pt
+    - checkpoints/halfcheetah-medium-expert/sdmb-rtg/seed2/history.json
+  evaluate-halfcheetah-medium-expert-sdmb-rtg-seed2:
+    cmd: sdmb --profile mujoco evaluate halfcheetah-medium-expert sdmb-rtg 2
+    deps:
+    - checkpoints/halfcheetah-medium-expert/sdmb-rtg/seed2/model.pt
+    - checkpoints/halfcheetah-medium-expert/sdmb-rtg/seed2/history.json
+    params:
+    - device
+    - profiles.quick.evaluation
+    outs:
+    - results/runs/halfcheetah-medium-expert/sdmb-rtg/seed2/metrics.json:
+        cache: false
+  energy-halfcheetah-medium-expert-sdmb-rtg-seed2:
+    cmd: sdmb --profile mujoco energy halfcheetah-medium-expert sdmb-rtg 2
+    deps:
+    - checkpoints/halfcheetah-medium-expert/sdmb-rtg/seed2/model.pt
+    - results/runs/halfcheetah-medium-expert/sdmb-rtg/seed2/metrics.json
+    - sdmb/running/energy.py
+    params:
+    - device
+    - energy
+    outs:
+    - results/runs/halfcheetah-medium-expert/sdmb-rtg/seed2/energy.json:
+        cache: false
+  train-halfcheetah-medium-expert-sdmb-noentropy-seed0:
+    cmd: sdmb --profile mujoco train halfcheetah-medium-expert sdmb-noentropy 0
+    deps:
+    - data/halfcheetah-medium-expert
+    - sdmb/running/training.py
+    - sdmb/running/trajectories.py
+    - sdmb/running/evaluation.py
+    - sdmb/models/methods.py
+    - sdmb/data/datasets.py
+    - baselines/pssa.py
+    - sdmb/models/spiking.py
+    - sdmb/method/bottleneck.py
+    - sdmb/method/information.py
+    params:
+    - device
+    - methods.sdmb-noentropy
+    - profiles.quick.train
+    - profiles.mujoco.overrides.sdmb-noentropy
+    - profiles.quick.overrides.sdmb-noentropy
+    outs:
+    - checkpoints/halfcheetah-medium-expert/sdmb-noentropy/seed0/model.pt
+    - checkpoints/halfcheetah-medium-expert/sdmb-noentropy/seed0/history.json
+  evaluate-halfcheetah-medium-expert-sdmb-noentropy-seed0:
+    cmd: sdmb --profile mujoco evaluate halfcheetah-medium-expert sdmb-noentropy 0
+    deps:
+    - checkpoints/halfcheetah-medium-expert/sdmb-noentropy/seed0/model.pt
+    - checkpoints/halfcheetah-medium-expert/sdmb-noentropy/seed0/history.json
+    params:
+    - device
+    - profiles.quick.evaluation
+    outs:
+    - results/runs/halfcheetah-medium-expert/sdmb-noentropy/seed0/metrics.json:
+        cache: false
+  energy-halfcheetah-medium-expert-sdmb-noentropy-seed0:
+    cmd: sdmb --profile mujoco energy halfcheetah-medium-expert sdmb-noentropy 0
+    deps:
+    - checkpoints/halfcheetah-medium-expert/sdmb-noentropy/seed0/model.pt
+    - results/runs/halfcheetah-medium-expert/sdmb-noentropy/seed0/metrics.json
+    - sdmb/running/energy.py
+    params:
+    - device
+    - energy
+    outs:
+    - results/runs/halfcheetah-medium-expert/sdmb-noentropy/seed0/energy.json:
+        cache: false
+  train-halfcheetah-medium-expert-sdmb-noentropy-seed1:
+    cmd: sdmb --profile mujoco train halfcheetah-medium-expert sdmb-noentropy 1
+    deps:
+    - data/halfcheetah-medium-expert
+    - sdmb/running/training.py
+    - sdmb/running/trajectories.py
+    - sdmb/running/evaluation.py
+    - sdmb/models/methods.py
+    - sdmb/data/datasets.py
+    - baselines/pssa.py
+    - sdmb/models/spiking.py
+    - sdmb/method/bottleneck.py
+    - sdmb/method/information.py
+    params:
+    - device
+    - methods.sdmb-noentropy
+    - profiles.quick.train
+    - profiles.mujoco.overrides.sdmb-noentropy
+    - profiles.quick.overrides.sdmb-noentropy
+    outs:
+    - checkpoints/halfcheetah-medium-expert/sdmb-noentropy/seed1/model.pt
+    - checkpoints/halfcheetah-medium-expert/sdmb-noentropy/seed1/history.json
+  evaluate-halfcheetah-medium-expert-sdmb-noentropy-seed1:
+    cmd: sdmb --profile mujoco evaluate halfcheetah-medium-expert sdmb-noentropy 1
+    deps:
+    - checkpoints/halfcheetah-medium-expert/sdmb-noentropy/seed1/model.pt
+    - checkpoints/halfcheetah-medium-expert/sdmb-noentropy/seed1/history.json
+    params:
+    - device
+    - profiles.quick.evaluation
+    outs:
+    - results/runs/halfcheetah-medium-expert/sdmb-noentropy/seed1/metrics.json:
+        cache: false
+  energy-halfcheetah-medium-expert-sdmb-noentropy-seed1:
+    cmd: sdmb --profile mujoco energy halfcheetah-medium-expert sdmb-noentropy 1
+    deps:
+    - checkpoints/halfcheetah-medium-expert/sdmb-noentropy/seed1/model.pt
+    - results/runs/halfcheetah-medium-expert/sdmb-noentropy/seed1/metrics.json
+    - sdmb/running/energy.py
+    params:
+    - device
+    - energy
+    outs:
+    - results/runs/halfcheetah-medium-expert/sdmb-noentropy/seed1/energy.json:
+        cache: false
+  train-halfcheetah-medium-expert-sdmb-noentropy-seed2:
+    cmd: sdmb --profile mujoco train halfcheetah-medium-expert sdmb-noentropy 2
+    deps:
+    - data/halfcheetah-medium-expert
+    - sdmb/running/training.py
+    - sdmb/running/trajectories.py
+    - sdmb/running/evaluation.py
+    - sdmb/models/methods.py
+    - sdmb/data/datasets.py
+    - baselines/pssa.py
+    - sdmb/models/spiking.py
+    - sdmb/method/bottleneck.py
+    - sdmb/method/information.py
+    params:
+    - device
+    - methods.sdmb-noentropy
+    - profiles.quick.train
+    - profiles.mujoco.overrides.sdmb-noentropy
+    - profiles.quick.overrides.sdmb-noentropy
+    outs:
+    - checkpoints/halfcheetah-medium-expert/sdmb-noentropy/seed2/model.pt
+    - checkpoints/halfcheetah-medium-expert/sdmb-noentropy/seed2/history.json
+  evaluate-halfcheetah-medium-expert-sdmb-noentropy-seed2:
+    cmd: sdmb --profile mujoco evaluate halfcheetah-medium-expert sdmb-noentropy 2
+    deps:
+    - checkpoints/halfcheetah-medium-expert/sdmb-noentropy/seed2/model.pt
+    - checkpoints/halfcheetah-medium-expert/sdmb-noentropy/seed2/history.json
+    params:
+    - device
+    - profiles.quick.evaluation
+    outs:
+    - results/runs/halfcheetah-medium-expert/sdmb-noentropy/seed2/metrics.json:
+        cache: false
+  energy-halfcheetah-medium-expert-sdmb-noentropy-seed2:
+    cmd: sdmb --profile mujoco energy halfcheetah-medium-expert sdmb-noentropy 2
+    deps:
+    - checkpoints/halfcheetah-medium-expert/sdmb-noentropy/seed2/model.pt
+    - results/runs/halfcheetah-medium-expert/sdmb-noentropy/seed2/metrics.json
+    - sdmb/running/energy.py
+    params:
+    - device
+    - energy
+    outs:
+    - results/runs/halfcheetah-medium-expert/sdmb-noentropy/seed2/energy.json:
+        cache: false
+  train-halfcheetah-medium-expert-sdmb-rtg-noentropy-seed0:
+    cmd: sdmb --profile mujoco train halfcheetah-medium-expert sdmb-rtg-noentropy 0
+    deps:
+    - data/halfcheetah-medium-expert
+    - sdmb/running/training.py
+    - sdmb/running/trajectories.py
+    - sdmb/running/evaluation.py
+    - sdmb/models/methods.py
+    - sdmb/data/datasets.py
+    - baselines/pssa.py
+    - sdmb/models/spiking.py
+    - sdmb/method/bottleneck.py
+    - sdmb/method/information.py
+    params:
+    - device
+    - methods.sdmb-rtg-noentropy
+    - profiles.quick.train
+    - profiles.mujoco.overrides.sdmb-rtg-noentropy
+    outs:
+    - checkpoints/halfcheetah-medium-expert/sdmb-rtg-noentropy/seed0/model.pt
+    - checkpoints/halfcheetah-medium-expert/sdmb-rtg-noentropy/seed0/history.json
+  evaluate-halfcheetah-medium-expert-sdmb-rtg-noentropy-seed0:
+    cmd: sdmb --profile mujoco evaluate halfcheetah-medium-expert sdmb-rtg-noentropy 0
+    deps:
+    - checkpoints/halfcheetah-medium-expert/sdmb-rtg-noentropy/seed0/model.pt
+    - checkpoints/halfcheetah-medium-expert/sdmb-rtg-noentropy/seed0/history.json
+    params:
+    - device
+    - profiles.quick.evaluation
+    outs:
+    - results/runs/halfcheetah-medium-expert/sdmb-rtg-noentropy/seed0/metrics.json:
+        cache: false
+  energy-halfcheetah-medium-expert-sdmb-rtg-noentropy-seed0:
+    cmd: sdmb --profile mujoco energy halfcheetah-medium-expert sdmb-rtg-noentropy 0
+    deps:
+    - checkpoints/halfcheetah-medium-expert/sdmb-rtg-noentropy/seed0/model.pt
+    - results/runs/halfcheetah-medium-expert/sdmb-rtg-noentropy/seed0/metrics.json
+    - sdmb/running/energy.py
+    params:
+    - device
+    - energy
+    outs:
+    - results/runs/halfcheetah-medium-expert/sdmb-rtg-noentropy/seed0/energy.json:
+        cache: false
+  train-halfcheetah-medium-expert-sdmb-rtg-noentropy-seed1:
+    cmd: sdmb --profile mujoco train halfcheetah-medium-expert sdmb-rtg-noentropy 1
+    deps:
+    - data/halfcheetah-medium-expert
+    - sdmb/running/training.py
+    - sdmb/running/trajectories.py
+    - sdmb/running/evaluation.py
+    - sdmb/models/methods.py
+    - sdmb/data/datasets.py
+    - baselines/pssa.py
+    - sdmb/models/spiking.py
+    - sdmb/method/bottleneck.py
+    - sdmb/method/information.py
+    params:
+    - device
+    - methods.sdmb-rtg-noentropy
+    - profiles.quick.train
+    - profiles.mujoco.overrides.sdmb-rtg-noentropy
+    outs:
+    - checkpoints/halfcheetah-medium-expert/sdmb-rtg-noentropy/seed1/model.pt
+    - checkpoints/halfcheetah-medium-expert/sdmb-rtg-noentropy/seed1/history.json
+  evaluate-halfcheetah-medium-expert-sdmb-rtg-noentropy-seed1:
+    cmd: sdmb --profile mujoco evaluate halfcheetah-medium-expert sdmb-rtg-noentropy 1
+    deps:
+    - checkpoints/halfcheetah-medium-expert/sdmb-rtg-noentropy/seed1/model.pt
+    - checkpoints/halfcheetah-medium-expert/sdmb-rtg-noentropy/seed1/history.json
+    params:
+    - device
+    - profiles.quick.evaluation
+    outs:
+    - results/runs/halfcheetah-medium-expert/sdmb-rtg-noentropy/seed1/metrics.json:
+        cache: false
+  energy-halfcheetah-medium-expert-sdmb-rtg-noentropy-seed1:
+    cmd: sdmb --profile mujoco energy halfcheetah-medium-expert sdmb-rtg-noentropy 1
+    deps:
+    - checkpoints/halfcheetah-medium-expert/sdmb-rtg-noentropy/seed1/model.pt
+    - results/runs/halfcheetah-medium-expert/sdmb-rtg-noentropy/seed1/metrics.json
+    - sdmb/running/energy.py
+    params:
+    - device
+    - energy
+    outs:
+    - results/runs/halfcheetah-medium-expert/sdmb-rtg-noentropy/seed1/energy.json:
+        cache: false
+  train-halfcheetah-medium-expert-sdmb-rtg-noentropy-seed2:
+    cmd: sdmb --profile mujoco train halfcheetah-medium-expert sdmb-rtg-noentropy 2
+    deps:
+    - data/halfcheetah-medium-expert
+    - sdmb/running/training.py
+    - sdmb/running/trajectories.py
+    - sdmb/running/evaluation.py
+    - sdmb/models/methods.py
+    - sdmb/data/datasets.py
+    - baselines/pssa.py
+    - sdmb/models/spiking.py
+    - sdmb/method/bottleneck.py
+    - sdmb/method/information.py
+    params:
+    - device
+    - methods.sdmb-rtg-noentropy
+    - profiles.quick.train
+    - profiles.mujoco.overrides.sdmb-rtg-noentropy
+    outs:
+    - checkpoints/halfcheetah-medium-expert/sdmb-rtg-noentropy/seed2/model.pt
+    - checkpoints/halfcheetah-medium-expert/sdmb-rtg-noentropy/seed2/history.json
+  evaluate-halfcheetah-medium-expert-sdmb-rtg-noentropy-seed2:
+    cmd: sdmb --profile mujoco evaluate halfcheetah-medium-expert sdmb-rtg-noentropy 2
+    deps:
+    - checkpoints/halfcheetah-medium-expert/sdmb-rtg-noentropy/seed2/model.pt
+    - checkpoints/halfcheetah-medium-expert/sdmb-rtg-noentropy/seed2/history.json
+    params:
+    - device
+    - profiles.quick.evaluation
+    outs:
+    - results/runs/halfcheetah-medium-expert/sdmb-rtg-noentropy/seed2/metrics.json:
+        cache: false
+  energy-halfcheetah-medium-expert-sdmb-rtg-noentropy-seed2:
+    cmd: sdmb --profile mujoco energy halfcheetah-medium-expert sdmb-rtg-noentropy 2
+    deps:
+    - checkpoints/halfcheetah-medium-expert/sdmb-rtg-noentropy/seed2/model.pt
+    - results/runs/halfcheetah-medium-expert/sdmb-rtg-noentropy/seed2/metrics.json
+    - sdmb/running/energy.py
+    params:
+    - device
+    - energy
+    outs:
+    - results/runs/halfcheetah-medium-expert/sdmb-rtg-noentropy/seed2/energy.json:
+        cache: false
   availability:
     cmd: sdmb --profile mujoco plan --output results/availability.json
     deps:
@@ -6387,6 +8157,48 @@ stages:
     - results/runs/hopper-medium-expert/sdmb-rtg-noentropy/seed0/metrics.json
     - results/runs/hopper-medium-expert/sdmb-rtg-noentropy/seed1/metrics.json
     - results/runs/hopper-medium-expert/sdmb-rtg-noentropy/seed2/metrics.json
+    - results/runs/walker2d-medium-expert/bc/seed0/metrics.json
+    - results/runs/walker2d-medium-expert/bc/seed1/metrics.json
+    - results/runs/walker2d-medium-expert/bc/seed2/metrics.json
+    - results/runs/walker2d-medium-expert/dt/seed0/metrics.json
+    - results/runs/walker2d-medium-expert/dt/seed1/metrics.json
+    - results/runs/walker2d-medium-expert/dt/seed2/metrics.json
+    - results/runs/walker2d-medium-expert/pssa/seed0/metrics.json
+    - results/runs/walker2d-medium-expert/pssa/seed1/metrics.json
+    - results/runs/walker2d-medium-expert/pssa/seed2/metrics.json
+    - results/runs/walker2d-medium-expert/sdmb/seed0/metrics.json
+    - results/runs/walker2d-medium-expert/sdmb/seed1/metrics.json
+    - results/runs/walker2d-medium-expert/sdmb/seed2/metrics.json
+    - results/runs/walker2d-medium-expert/sdmb-rtg/seed0/metrics.json
+    - results/runs/walker2d-medium-expert/sdmb-rtg/seed1/metrics.json
+    - results/runs/walker2d-medium-expert/sdmb-rtg/seed2/metrics.json
+    - results/runs/walker2d-medium-expert/sdmb-noentropy/seed0/metrics.json
+    - results/runs/walker2d-medium-expert/sdmb-noentropy/seed1/metrics.json
+    - results/runs/walker2d-medium-expert/sdmb-noentropy/seed2/metrics.json
+    - results/runs/walker2d-medium-expert/sdmb-rtg-noentropy/seed0/metrics.json
+    - results/runs/walker2d-medium-expert/sdmb-rtg-noentropy/seed1/metrics.json
+    - results/runs/walker2d-medium-expert/sdmb-rtg-noentropy/seed2/metrics.json
+    - results/runs/halfcheetah-medium-expert/bc/seed0/metrics.json
+    - results/runs/halfcheetah-medium-expert/bc/seed1/metrics.json
+    - results/runs/halfcheetah-medium-expert/bc/seed2/metrics.json
+    - results/runs/halfcheetah-medium-expert/dt/seed0/metrics.json
+    - results/runs/halfcheetah-medium-expert/dt/seed1/metrics.json
+    - results/runs/halfcheetah-medium-expert/dt/seed2/metrics.json
+    - results/runs/halfcheetah-medium-expert/pssa/seed0/metrics.json
+    - results/runs/halfcheetah-medium-expert/pssa/seed1/metrics.json
+    - results/runs/halfcheetah-medium-expert/pssa/seed2/metrics.json
+    - results/runs/halfcheetah-medium-expert/sdmb/seed0/metrics.json
+    - results/runs/halfcheetah-medium-expert/sdmb/seed1/metrics.json
+    - results/runs/halfcheetah-medium-expert/sdmb/seed2/metrics.json
+    - results/runs/halfcheetah-medium-expert/sdmb-rtg/seed0/metrics.json
+    - results/runs/halfcheetah-medium-expert/sdmb-rtg/seed1/metrics.json
+    - results/runs/halfcheetah-medium-expert/sdmb-rtg/seed2/metrics.json
+    - results/runs/halfcheetah-medium-expert/sdmb-noentropy/seed0/metrics.json
+    - results/runs/halfcheetah-medium-expert/sdmb-noentropy/seed1/metrics.json
+    - results/runs/halfcheetah-medium-expert/sdmb-noentropy/seed2/metrics.json
+    - results/runs/halfcheetah-medium-expert/sdmb-rtg-noentropy/seed0/metrics.json
+    - results/runs/halfcheetah-medium-expert/sdmb-rtg-noentropy/seed1/metrics.json
+    - results/runs/halfcheetah-medium-expert/sdmb-rtg-noentropy/seed2/metrics.json
     - results/runs/hopper-medium/dt/seed0/energy.json
     - results/runs/hopper-medium/dt/seed1/energy.json
     - results/runs/hopper-medium/dt/seed2/energy.json
@@ -6513,11 +8325,46 @@ stages:
     - results/runs/hopper-medium-expert/sdmb-rtg-noentropy/seed0/energy.json
     - results/runs/hopper-medium-expert/sdmb-rtg-noentropy/seed1/energy.json
     - results/runs/hopper-medium-expert/sdmb-rtg-noentropy/seed2/energy.json
+    - results/runs/walker2d-medium-expert/dt/seed0/energy.json
+    - results/runs/walker2d-medium-expert/dt/seed1/energy.json
+    - results/runs/walker2d-medium-expert/dt/seed2/energy.json
+    - results/runs/walker2d-medium-expert/pssa/seed0/energy.json
+    - results/runs/walker2d-medium-expert/pssa/seed1/energy.json
+    - results/runs/walker2d-medium-expert/pssa/seed2/energy.json
+    - results/runs/walker2d-medium-expert/sdmb/seed0/energy.json
+    - results/runs/walker2d-medium-expert/sdmb/seed1/energy.json
+    - results/runs/walker2d-medium-expert/sdmb/seed2/energy.json
+    - results/runs/walker2d-medium-expert/sdmb-rtg/seed0/energy.json
+    - results/runs/walker2d-medium-expert/sdmb-rtg/seed1/energy.json
+    - results/runs/walker2d-medium-expert/sdmb-rtg/seed2/energy.json
+    - results/runs/walker2d-medium-expert/sdmb-noentropy/seed0/energy.json
+    - results/runs/walker2d-medium-expert/sdmb-noentropy/seed1/energy.json
+    - results/runs/walker2d-medium-expert/sdmb-noentropy/seed2/energy.json
+    - results/runs/walker2d-medium-expert/sdmb-rtg-noentropy/seed0/energy.json
+    - results/runs/walker2d-medium-expert/sdmb-rtg-noentropy/seed1/energy.json
+    - results/runs/walker2d-medium-expert/sdmb-rtg-noentropy/seed2/energy.json
+    - results/runs/halfcheetah-medium-expert/dt/seed0/energy.json
+    - results/runs/halfcheetah-medium-expert/dt/seed1/energy.json
+    - results/runs/halfcheetah-medium-expert/dt/seed2/energy.json
+    - results/runs/halfcheetah-medium-expert/pssa/seed0/energy.json
+    - results/runs/halfcheetah-medium-expert/pssa/seed1/energy.json
+    - results/runs/halfcheetah-medium-expert/pssa/seed2/energy.json
+    - results/runs/halfcheetah-medium-expert/sdmb/seed0/energy.json
+    - results/runs/halfcheetah-medium-expert/sdmb/seed1/energy.json
+    - results/runs/halfcheetah-medium-expert/sdmb/seed2/energy.json
+    - results/runs/halfcheetah-medium-expert/sdmb-rtg/seed0/energy.json
+    - results/runs/halfcheetah-medium-expert/sdmb-rtg/seed1/energy.json
+    - results/runs/halfcheetah-medium-expert/sdmb-rtg/seed2/energy.json
+    - results/runs/halfcheetah-medium-expert/sdmb-noentropy/seed0/energy.json
+    - results/runs/halfcheetah-medium-expert/sdmb-noentropy/seed1/energy.json
+    - results/runs/halfcheetah-medium-expert/sdmb-noentropy/seed2/energy.json
+    - results/runs/halfcheetah-medium-expert/sdmb-rtg-noentropy/seed0/energy.json
+    - results/runs/halfcheetah-medium-expert/sdmb-rtg-noentropy/seed1/energy.json
+    - results/runs/halfcheetah-medium-expert/sdmb-rtg-noentropy/seed2/energy.json
     - sdmb/reports
     - paper/reported.csv
     params:
     - profiles.quick.bootstrap_reps
-    - profiles.mujoco-next.tasks
     outs:
     - results/tables.md:
         cache: false
@@ -6571,7 +8418,6 @@ stages:
     - profiles.quick
     - generation.defaults
     - profiles.quick.generation.domains.hopper
-    - profiles.mujoco-next.tasks
     outs:
     - paper/appendix.tex:
         cache: false
@@ -6588,6 +8434,8 @@ stages:
     - data/halfcheetah-medium
     - data/halfcheetah-medium-replay
     - data/hopper-medium-expert
+    - data/walker2d-medium-expert
+    - data/halfcheetah-medium-expert
     - checkpoints/hopper-medium/bc/seed0/model.pt
     - checkpoints/hopper-medium/bc/seed0/history.json
     - results/runs/hopper-medium/bc/seed0/metrics.json
@@ -7155,6 +9003,168 @@ stages:
     - checkpoints/hopper-medium-expert/sdmb-rtg-noentropy/seed2/history.json
     - results/runs/hopper-medium-expert/sdmb-rtg-noentropy/seed2/metrics.json
     - results/runs/hopper-medium-expert/sdmb-rtg-noentropy/seed2/energy.json
+    - checkpoints/walker2d-medium-expert/bc/seed0/model.pt
+    - checkpoints/walker2d-medium-expert/bc/seed0/history.json
+    - results/runs/walker2d-medium-expert/bc/seed0/metrics.json
+    - checkpoints/walker2d-medium-expert/bc/seed1/model.pt
+    - checkpoints/walker2d-medium-expert/bc/seed1/history.json
+    - results/runs/walker2d-medium-expert/bc/seed1/metrics.json
+    - checkpoints/walker2d-medium-expert/bc/seed2/model.pt
+    - checkpoints/walker2d-medium-expert/bc/seed2/history.json
+    - results/runs/walker2d-medium-expert/bc/seed2/metrics.json
+    - checkpoints/walker2d-medium-expert/dt/seed0/model.pt
+    - checkpoints/walker2d-medium-expert/dt/seed0/history.json
+    - results/runs/walker2d-medium-expert/dt/seed0/metrics.json
+    - results/runs/walker2d-medium-expert/dt/seed0/energy.json
+    - checkpoints/walker2d-medium-expert/dt/seed1/model.pt
+    - checkpoints/walker2d-medium-expert/dt/seed1/history.json
+    - results/runs/walker2d-medium-expert/dt/seed1/metrics.json
+    - results/runs/walker2d-medium-expert/dt/seed1/energy.json
+    - checkpoints/walker2d-medium-expert/dt/seed2/model.pt
+    - checkpoints/walker2d-medium-expert/dt/seed2/history.json
+    - results/runs/walker2d-medium-expert/dt/seed2/metrics.json
+    - results/runs/walker2d-medium-expert/dt/seed2/energy.json
+    - checkpoints/walker2d-medium-expert/pssa/seed0/model.pt
+    - checkpoints/walker2d-medium-expert/pssa/seed0/history.json
+    - results/runs/walker2d-medium-expert/pssa/seed0/metrics.json
+    - results/runs/walker2d-medium-expert/pssa/seed0/energy.json
+    - checkpoints/walker2d-medium-expert/pssa/seed1/model.pt
+    - checkpoints/walker2d-medium-expert/pssa/seed1/history.json
+    - results/runs/walker2d-medium-expert/pssa/seed1/metrics.json
+    - results/runs/walker2d-medium-expert/pssa/seed1/energy.json
+    - checkpoints/walker2d-medium-expert/pssa/seed2/model.pt
+    - checkpoints/walker2d-medium-expert/pssa/seed2/history.json
+    - results/runs/walker2d-medium-expert/pssa/seed2/metrics.json
+    - results/runs/walker2d-medium-expert/pssa/seed2/energy.json
+    - checkpoints/walker2d-medium-expert/sdmb/seed0/model.pt
+    - checkpoints/walker2d-medium-expert/sdmb/seed0/history.json
+    - results/runs/walker2d-medium-expert/sdmb/seed0/metrics.json
+    - results/runs/walker2d-medium-expert/sdmb/seed0/energy.json
+    - checkpoints/walker2d-medium-expert/sdmb/seed1/model.pt
+    - checkpoints/walker2d-medium-expert/sdmb/seed1/history.json
+    - results/runs/walker2d-medium-expert/sdmb/seed1/metrics.json
+    - results/runs/walker2d-medium-expert/sdmb/seed1/energy.json
+    - checkpoints/walker2d-medium-expert/sdmb/seed2/model.pt
+    - checkpoints/walker2d-medium-expert/sdmb/seed2/history.json
+    - results/runs/walker2d-medium-expert/sdmb/seed2/metrics.json
+    - results/runs/walker2d-medium-expert/sdmb/seed2/energy.json
+    - checkpoints/walker2d-medium-expert/sdmb-rtg/seed0/model.pt
+    - checkpoints/walker2d-medium-expert/sdmb-rtg/seed0/history.json
+    - results/runs/walker2d-medium-expert/sdmb-rtg/seed0/metrics.json
+    - results/runs/walker2d-medium-expert/sdmb-rtg/seed0/energy.json
+    - checkpoints/walker2d-medium-expert/sdmb-rtg/seed1/model.pt
+    - checkpoints/walker2d-medium-expert/sdmb-rtg/seed1/history.json
+    - results/runs/walker2d-medium-expert/sdmb-rtg/seed1/metrics.json
+    - results/runs/walker2d-medium-expert/sdmb-rtg/seed1/energy.json
+    - checkpoints/walker2d-medium-expert/sdmb-rtg/seed2/model.pt
+    - checkpoints/walker2d-medium-expert/sdmb-rtg/seed2/history.json
+    - results/runs/walker2d-medium-expert/sdmb-rtg/seed2/metrics.json
+    - results/runs/walker2d-medium-expert/sdmb-rtg/seed2/energy.json
+    - checkpoints/walker2d-medium-expert/sdmb-noentropy/seed0/model.pt
+    - checkpoints/walker2d-medium-expert/sdmb-noentropy/seed0/history.json
+    - results/runs/walker2d-medium-expert/sdmb-noentropy/seed0/metrics.json
+    - results/runs/walker2d-medium-expert/sdmb-noentropy/seed0/energy.json
+    - checkpoints/walker2d-medium-expert/sdmb-noentropy/seed1/model.pt
+    - checkpoints/walker2d-medium-expert/sdmb-noentropy/seed1/history.json
+    - results/runs/walker2d-medium-expert/sdmb-noentropy/seed1/metrics.json
+    - results/runs/walker2d-medium-expert/sdmb-noentropy/seed1/energy.json
+    - checkpoints/walker2d-medium-expert/sdmb-noentropy/seed2/model.pt
+    - checkpoints/walker2d-medium-expert/sdmb-noentropy/seed2/history.json
+    - results/runs/walker2d-medium-expert/sdmb-noentropy/seed2/metrics.json
+    - results/runs/walker2d-medium-expert/sdmb-noentropy/seed2/energy.json
+    - checkpoints/walker2d-medium-expert/sdmb-rtg-noentropy/seed0/model.pt
+    - checkpoints/walker2d-medium-expert/sdmb-rtg-noentropy/seed0/history.json
+    - results/runs/walker2d-medium-expert/sdmb-rtg-noentropy/seed0/metrics.json
+    - results/runs/walker2d-medium-expert/sdmb-rtg-noentropy/seed0/energy.json
+    - checkpoints/walker2d-medium-expert/sdmb-rtg-noentropy/seed1/model.pt
+    - checkpoints/walker2d-medium-expert/sdmb-rtg-noentropy/seed1/history.json
+    - results/runs/walker2d-medium-expert/sdmb-rtg-noentropy/seed1/metrics.json
+    - results/runs/walker2d-medium-expert/sdmb-rtg-noentropy/seed1/energy.json
+    - checkpoints/walker2d-medium-expert/sdmb-rtg-noentropy/seed2/model.pt
+    - checkpoints/walker2d-medium-expert/sdmb-rtg-noentropy/seed2/history.json
+    - results/runs/walker2d-medium-expert/sdmb-rtg-noentropy/seed2/metrics.json
+    - results/runs/walker2d-medium-expert/sdmb-rtg-noentropy/seed2/energy.json
+    - checkpoints/halfcheetah-medium-expert/bc/seed0/model.pt
+    - checkpoints/halfcheetah-medium-expert/bc/seed0/history.json
+    - results/runs/halfcheetah-medium-expert/bc/seed0/metrics.json
+    - checkpoints/halfcheetah-medium-expert/bc/seed1/model.pt
+    - checkpoints/halfcheetah-medium-expert/bc/seed1/history.json
+    - results/runs/halfcheetah-medium-expert/bc/seed1/metrics.json
+    - checkpoints/halfcheetah-medium-expert/bc/seed2/model.pt
+    - checkpoints/halfcheetah-medium-expert/bc/seed2/history.json
+    - results/runs/halfcheetah-medium-expert/bc/seed2/metrics.json
+    - checkpoints/halfcheetah-medium-expert/dt/seed0/model.pt
+    - checkpoints/halfcheetah-medium-expert/dt/seed0/history.json
+    - results/runs/halfcheetah-medium-expert/dt/seed0/metrics.json
+    - results/runs/halfcheetah-medium-expert/dt/seed0/energy.json
+    - checkpoints/halfcheetah-medium-expert/dt/seed1/model.pt
+    - checkpoints/halfcheetah-medium-expert/dt/seed1/history.json
+    - results/runs/halfcheetah-medium-expert/dt/seed1/metrics.json
+    - results/runs/halfcheetah-medium-expert/dt/seed1/energy.json
+    - checkpoints/halfcheetah-medium-expert/dt/seed2/model.pt
+    - checkpoints/halfcheetah-medium-expert/dt/seed2/history.json
+    - results/runs/halfcheetah-medium-expert/dt/seed2/metrics.json
+    - results/runs/halfcheetah-medium-expert/dt/seed2/energy.json
+    - checkpoints/halfcheetah-medium-expert/pssa/seed0/model.pt
+    - checkpoints/halfcheetah-medium-expert/pssa/seed0/history.json
+    - results/runs/halfcheetah-medium-expert/pssa/seed0/metrics.json
+    - results/runs/halfcheetah-medium-expert/pssa/seed0/energy.json
+    - checkpoints/halfcheetah-medium-expert/pssa/seed1/model.pt
+    - checkpoints/halfcheetah-medium-expert/pssa/seed1/history.json
+    - results/runs/halfcheetah-medium-expert/pssa/seed1/metrics.json
+    - results/runs/halfcheetah-medium-expert/pssa/seed1/energy.json
+    - checkpoints/halfcheetah-medium-expert/pssa/seed2/model.pt
+    - checkpoints/halfcheetah-medium-expert/pssa/seed2/history.json
+    - results/runs/halfcheetah-medium-expert/pssa/seed2/metrics.json
+    - results/runs/halfcheetah-medium-expert/pssa/seed2/energy.json
+    - checkpoints/halfcheetah-medium-expert/sdmb/seed0/model.pt
+    - checkpoints/halfcheetah-medium-expert/sdmb/seed0/history.json
+    - results/runs/halfcheetah-medium-expert/sdmb/seed0/metrics.json
+    - results/runs/halfcheetah-medium-expert/sdmb/seed0/energy.json
+    - checkpoints/halfcheetah-medium-expert/sdmb/seed1/model.pt
+    - checkpoints/halfcheetah-medium-expert/sdmb/seed1/history.json
+    - results/runs/halfcheetah-medium-expert/sdmb/seed1/metrics.json
+    - results/runs/halfcheetah-medium-expert/sdmb/seed1/energy.json
+    - checkpoints/halfcheetah-medium-expert/sdmb/seed2/model.pt
+    - checkpoints/halfcheetah-medium-expert/sdmb/seed2/history.json
+    - results/runs/halfcheetah-medium-expert/sdmb/seed2/metrics.json
+    - results/runs/halfcheetah-medium-expert/sdmb/seed2/energy.json
+    - checkpoints/halfcheetah-medium-expert/sdmb-rtg/seed0/model.pt
+    - checkpoints/halfcheetah-medium-expert/sdmb-rtg/seed0/history.json
+    - results/runs/halfcheetah-medium-expert/sdmb-rtg/seed0/metrics.json
+    - results/runs/halfcheetah-medium-expert/sdmb-rtg/seed0/energy.json
+    - checkpoints/halfcheetah-medium-expert/sdmb-rtg/seed1/model.pt
+    - checkpoints/halfcheetah-medium-expert/sdmb-rtg/seed1/history.json
+    - results/runs/halfcheetah-medium-expert/sdmb-rtg/seed1/metrics.json
+    - results/runs/halfcheetah-medium-expert/sdmb-rtg/seed1/energy.json
+    - checkpoints/halfcheetah-medium-expert/sdmb-rtg/seed2/model.pt
+    - checkpoints/halfcheetah-medium-expert/sdmb-rtg/seed2/history.json
+    - results/runs/halfcheetah-medium-expert/sdmb-rtg/seed2/metrics.json
+    - results/runs/halfcheetah-medium-expert/sdmb-rtg/seed2/energy.json
+    - checkpoints/halfcheetah-medium-expert/sdmb-noentropy/seed0/model.pt
+    - checkpoints/halfcheetah-medium-expert/sdmb-noentropy/seed0/history.json
+    - results/runs/halfcheetah-medium-expert/sdmb-noentropy/seed0/metrics.json
+    - results/runs/halfcheetah-medium-expert/sdmb-noentropy/seed0/energy.json
+    - checkpoints/halfcheetah-medium-expert/sdmb-noentropy/seed1/model.pt
+    - checkpoints/halfcheetah-medium-expert/sdmb-noentropy/seed1/history.json
+    - results/runs/halfcheetah-medium-expert/sdmb-noentropy/seed1/metrics.json
+    - results/runs/halfcheetah-medium-expert/sdmb-noentropy/seed1/energy.json
+    - checkpoints/halfcheetah-medium-expert/sdmb-noentropy/seed2/model.pt
+    - checkpoints/halfcheetah-medium-expert/sdmb-noentropy/seed2/history.json
+    - results/runs/halfcheetah-medium-expert/sdmb-noentropy/seed2/metrics.json
+    - results/runs/halfcheetah-medium-expert/sdmb-noentropy/seed2/energy.json
+    - checkpoints/halfcheetah-medium-expert/sdmb-rtg-noentropy/seed0/model.pt
+    - checkpoints/halfcheetah-medium-expert/sdmb-rtg-noentropy/seed0/history.json
+    - results/runs/halfcheetah-medium-expert/sdmb-rtg-noentropy/seed0/metrics.json
+    - results/runs/halfcheetah-medium-expert/sdmb-rtg-noentropy/seed0/energy.json
+    - checkpoints/halfcheetah-medium-expert/sdmb-rtg-noentropy/seed1/model.pt
+    - checkpoints/halfcheetah-medium-expert/sdmb-rtg-noentropy/seed1/history.json
+    - results/runs/halfcheetah-medium-expert/sdmb-rtg-noentropy/seed1/metrics.json
+    - results/runs/halfcheetah-medium-expert/sdmb-rtg-noentropy/seed1/energy.json
+    - checkpoints/halfcheetah-medium-expert/sdmb-rtg-noentropy/seed2/model.pt
+    - checkpoints/halfcheetah-medium-expert/sdmb-rtg-noentropy/seed2/history.json
+    - results/runs/halfcheetah-medium-expert/sdmb-rtg-noentropy/seed2/metrics.json
+    - results/runs/halfcheetah-medium-expert/sdmb-rtg-noentropy/seed2/energy.json
     - results/availability.json
     - results/tables.md
     - results/tables.csv
@@ -7192,7 +9202,6 @@ stages:
     - methods.sdmb-rtg-noentropy
     - profiles.mujoco.overrides.sdmb-rtg-noentropy
     - profiles.quick.bootstrap_reps
-    - profiles.mujoco-next.tasks
     - profiles.mujoco
     - profiles.quick
     outs:

@@ -108,12 +108,11 @@ profiles:
     bootstrap_reps: 2000
 
   mujoco:       # default and frozen (issues 23, 26, 27): table 1 at the CPU scale -- every method, both readings of
-    # SDMB, D4RL-sized data, float32. Built across sessions (docs/MUJOCO.md: the plan, the order, the commands); a task
-    # joins `tasks` once its 21 runs are recorded, so that a fresh clone's `snakemake -n` plans nothing. Still to come,
-    # in this order: walker2d-medium-expert, halfcheetah-medium-expert (table 1 lists them as not yet run).
+    # SDMB, D4RL-sized data, float32. Built across sessions (docs/MUJOCO.md: the plan, the order, the commands); each
+    # task joined `tasks` once its 21 runs were recorded, so that a fresh clone's `snakemake -n` plans nothing.
     base: quick
     tasks: [hopper-medium, hopper-medium-replay, walker2d-medium, walker2d-medium-replay, halfcheetah-medium,
-            halfcheetah-medium-replay, hopper-medium-expert]
+            halfcheetah-medium-replay, hopper-medium-expert, walker2d-medium-expert, halfcheetah-medium-expert]
     methods: [bc, dt, pssa, sdmb, sdmb-rtg, sdmb-noentropy, sdmb-rtg-noentropy]
     generation:
       domains:   # PPO, as quick (docs/DECISIONS.md: PPO against SAC); D4RL's 1M transitions per medium / expert set
@@ -154,8 +153,9 @@ profiles:
   mujoco-next:  # the frozen profile's next tasks, built across sessions into out/mujoco-next/ (its records committed as
     # they land, docs/MUJOCO.md); a task moves to mujoco.tasks once its 21 runs are recorded. Its settings are mujoco's
     # own (`base: mujoco`), so its stamps, and so its runs' records, are the ones the frozen tree would hold.
+    # Empty since all seven tasks it made joined mujoco (2026-12-24); the frozen runs it made name it as their profile.
     base: mujoco
-    tasks: [walker2d-medium-expert, halfcheetah-medium-expert]
+    tasks: []
 
   # ---- studies (issue 11; docs/STUDIES.md has the commands and the CPU-time estimates) ----------------
   # Scale: the quick profile's CPU sizes (embed 64, 2 blocks, K 10; DT embed 64, 2 layers), 4000 steps,

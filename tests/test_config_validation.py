@@ -194,12 +194,12 @@ def test_resolved_settings_are_unchanged_for_every_profile_and_method():
     assert found == json.loads((ROOT / "tests" / "data" / "resolved_settings.json").read_text())
 
 
-def test_every_table_1_task_is_frozen_or_being_built_for_the_frozen_profile():
-    """Table 1 whole (issue 27): the frozen profile's tasks and those of the profiles growing it cover the paper's nine."""
+def test_every_table_1_task_is_in_the_frozen_profile():
+    """Table 1 whole (issue 27): the frozen profile runs the paper's nine MuJoCo tasks, and nothing grows it now."""
     from sdmb.data.tasks import TASKS
     from sdmb.pipeline.config import growing_profiles
 
     frozen = PARAMS["paths"]["frozen_profile"]
-    covered = set(get_profile(PARAMS, frozen).tasks) | {t for ts in growing_profiles(PARAMS, frozen).values() for t in ts}
     table_1 = {name for name, task in TASKS.items() if task.paper_table == 1}
-    assert len(table_1) == 9 and table_1 <= covered
+    assert len(table_1) == 9 and table_1 <= set(get_profile(PARAMS, frozen).tasks)
+    assert growing_profiles(PARAMS, frozen) == {}
