@@ -8,7 +8,7 @@ with nothing to show is empty, and one footnote per table says why, grouped by r
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -153,8 +153,7 @@ def score_grid(table: ScoreTable, protocol: str, n_protocols: int, index: int) -
         columns += [Column("ours", name), Column("paper", name)] if paired[method] else [Column(name)]
     empty, partial = _Empty(), []
     rows: list[list[Cell] | Section] = []
-    measured = [t for t in tasks if any((row := table.row(t, m)) and row.summary(protocol) for m in methods)]
-    mean_label = _mean_label(tasks, measured)
+    mean_label = _mean_label(tasks, [t for t in tasks if t in _scored_tasks(table, (protocol,))])
     for task in tasks + [MEAN_ROW]:
         label = mean_label if task == MEAN_ROW else task
         cells = [Cell(label)]
@@ -192,6 +191,11 @@ def score_grid(table: ScoreTable, protocol: str, n_protocols: int, index: int) -
                f"Normalised score, mean ± std over seeds{_seeds(table)}; best per task in bold. {_data_source(table)}")
     return Grid(number, f"{table.title} (protocol: {PROTOCOL_LABELS[protocol]})", caption, columns, rows,
                 rules={len(rows) - 1}, footnotes=footnotes, key=f"table{table.key}-{protocol}")
+
+
+def _scored_tasks(table: ScoreTable, protocols: Sequence[str]) -> set[str]:
+    """The tasks with a run scored under any of the protocols; the others' rows hold the paper's numbers only."""
+    return {r.task for r in table.rows if not r.is_mean for p in protocols if r.summary(p) is not None}
 
 
 def _mean_label(tasks: list[str], measured: list[str]) -> str:
@@ -274,7 +278,7 @@ def score_grids(table: ScoreTable, protocols: list[str]) -> list[Grid]:
     grids = [score_grid(table, p, len(protocols), i) for i, p in enumerate(protocols)]
     first = grids[0]
     # Tasks the profile did not run have the same (paper-only) row under every protocol: shown once.
-    unrun = {t for t in table.tasks if all(r.summary(p) is None for r in table.rows if r.task == t for p in protocols)}
+    unrun = set(table.tasks) - _scored_tasks(table, protocols)
     for grid, protocol in zip(grids[1:], protocols[1:]):
         grid.caption = (f"As table {first.number}, under protocol {PROTOCOL_LABELS[protocol]!r}: "
                         f"{PROTOCOL_TEXT[protocol]}")
