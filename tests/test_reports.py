@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import math
 import re
 import shutil
 from pathlib import Path
@@ -12,6 +13,8 @@ import numpy as np
 import pandas as pd
 import pytest
 from rliable import metrics as rly
+from scipy.stats import norm
+from scipy.stats import t as student_t
 
 from sdmb.core.io import read_json, sha256_of, write_json
 from sdmb.core.layout import Paths
@@ -51,10 +54,13 @@ def test_iqm_mean_median_by_hand():
 
 
 def test_bootstrap_interval_bounds_by_hand():
-    # Two runs, one task: a resampled mean is 0, 5 or 10 with probability 1/4, 1/2, 1/4, so the
-    # 2.5% and 97.5% percentiles of 200 replicates are the extremes.
+    # Two runs, one task: the adjusted runs are 5 -+ 5 sqrt(2) (residuals times sqrt(n / (n - 1))), a resampled
+    # mean is either of them or 5 with probability 1/4, 1/2, 1/4, so the 2.5% and 97.5% percentiles of 200
+    # replicates are the extremes; with 1 degree of freedom the half-widths are widened by t_1 / z.
     estimates = interval_estimates(np.array([[0.0], [10.0]]), reps=REPS)
-    assert (estimates["Mean"].point, estimates["Mean"].low, estimates["Mean"].high) == (5.0, 0.0, 10.0)
+    half = 5 * math.sqrt(2) * student_t.ppf(0.975, 1) / norm.ppf(0.975)
+    assert estimates["Mean"].point == 5.0
+    assert (estimates["Mean"].low, estimates["Mean"].high) == pytest.approx((5 - half, 5 + half))
 
 
 def test_optimality_gap_uses_the_0_100_scale():
@@ -536,7 +542,7 @@ def test_a_smoke_sized_report_with_a_plugin_method_and_an_empty_one(tmp_path):
     row = _pivot(md, "Ea")[TASK_SMOKE]
     assert (row["DT"], row["newmethod"]) == ("40.0 ± 0.0", "40.0 ± 0.0")  # a tie: nothing in bold
     assert _pivot(md, "Eb")[TASK_SMOKE]["DT"] == "43.0 ± 0.0"
-    assert "| DT | 1 | 40.0 [40.0, 40.0] |" in _section(md, "Aggregate statistics")
+    assert "| DT | 1 | 40.0 (one run per task: no CI) |" in _section(md, "Aggregate statistics")
     assert "No task of this table is in the profile." in _section(md, "Table 1")
     assert "Missing energy.json (see tables.csv): column DT" in _footnotes(md, "4")  # dt is an energy method
     empty_tree = Paths(tmp_path / "empty")

@@ -3,6 +3,7 @@ folded away, the long format (one row per task and method, with every note and d
 
 from __future__ import annotations
 
+import math
 from sdmb.data.tasks import d4rl_figures, get_task
 from sdmb.reports.collect import PROTOCOL_LABELS, PROTOCOLS
 from sdmb.reports.figures import Figure
@@ -184,12 +185,17 @@ def _score_section(table: ScoreTable) -> str:
 
 
 # ----------------------------------------------------------------------------------- aggregates
-def interval_text(interval) -> str:
-    return f"{interval.point:.1f} [{interval.low:.1f}, {interval.high:.1f}]"
+NO_INTERVAL = "(one run per task: no CI)"
+
+
+def interval_text(interval, digits: int = 1) -> str:
+    if math.isnan(interval.low):  # one seed leaves no degrees of freedom (sdmb/reports/statistics.py `widened`)
+        return f"{interval.point:.{digits}f} {NO_INTERVAL}"
+    return f"{interval.point:.{digits}f} [{interval.low:.{digits}f}, {interval.high:.{digits}f}]"
 
 
 def improvement_text(interval) -> str:
-    return f"{interval.point:.2f} [{interval.low:.2f}, {interval.high:.2f}]"
+    return interval_text(interval, 2)
 
 
 def _aggregate_section(report: Report) -> str:

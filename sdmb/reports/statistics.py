@@ -2,11 +2,20 @@
 
 The estimators are rliable's (`rliable.metrics`: IQM, mean, median, optimality gap, probability
 of improvement; Agarwal et al. 2021). The bootstrap is rliable's stratified bootstrap (runs
-resampled with replacement within each task, percentile 95% intervals), written here in numpy
-and vectorised over replicates: `rliable.library` needs `arch`, whose 7.x does not import under
-pandas 3 and whose 8.x no longer accepts the `random_state` rliable 1.2.0 passes it; and a
-Python loop of Mann-Whitney tests costs minutes at 10^4 replicates. tests/test_reports.py checks
-that each vectorised statistic equals rliable's on the same scores.
+resampled with replacement within each task, percentile 95% intervals), written here in numpy and
+vectorised over replicates (a Python loop of Mann-Whitney tests costs minutes at 10^4 replicates;
+tests/test_reports.py checks that each vectorised statistic equals rliable's on the same scores),
+with the two small-sample corrections rliable lacks, since a task here has 3 seeds:
+
+- resampling n runs gives the variance of a mean times (n - 1) / n, intervals sqrt(2/3) (~18%) too narrow
+  at n = 3: the runs are drawn from each task's mean plus its residuals scaled by sqrt(n / (n - 1))
+  (Davison & Hinkley 1997, sec. 3.3, adjusted residuals), whose bootstrap variance is the unbiased one;
+- a percentile interval has normal tails, too short with few degrees of freedom: its half-widths are
+  widened by t_df / z (df = the within-task degrees of freedom, tasks x (runs - 1)), which turns the
+  interval of a mean into the stratified Student-t one.
+
+This is the one interval method of the reports: tables.md's aggregates and P(X > Y), summary.json and
+the claims ledger's paired effects (sdmb/reports/effects.py) all use `adjusted` and `widened`.
 
 Scores are on the normalised 0-100 scale, so the optimality gap uses gamma = 100 (rliable's
 default gamma = 1 assumes 0-1 scores and would clip every score above 1).
@@ -21,6 +30,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import pandas as pd
 from rliable import metrics as rly
+from scipy.stats import norm
 from scipy.stats import t as student_t
 from scipy.stats import trim_mean
 
@@ -100,24 +110,47 @@ def improvement_batch(x: np.ndarray, y: np.ndarray) -> np.ndarray:
     return (greater + 0.5 * ties).mean(axis=1)
 
 
-def _resample(scores: np.ndarray, reps: int, rng: np.random.Generator) -> np.ndarray:
-    """Stratified bootstrap: resample runs with replacement within each task. [reps, runs, tasks]"""
-    runs, tasks = scores.shape
-    rows = rng.integers(0, runs, size=(reps, runs, tasks))
-    return scores[rows, np.arange(tasks)]
+def adjusted(values: np.ndarray, axis: int = 0) -> np.ndarray:
+    """Runs as their task's mean plus residuals scaled by sqrt(n / (n - 1)) along `axis` (n < 2: as they are)."""
+    values = np.asarray(values, dtype=float)
+    n = values.shape[axis]
+    if n < 2:
+        return values
+    mean = values.mean(axis=axis, keepdims=True)
+    return mean + math.sqrt(n / (n - 1)) * (values - mean)
 
 
-def _percentile_interval(point: float, replicates: np.ndarray, size: float = CONFIDENCE) -> Interval:
+def widened(point: float, replicates: np.ndarray, df: int, bounds: tuple[float, float] | None = None,
+            size: float = CONFIDENCE) -> Interval:
+    """The percentile interval of `replicates` about `point`, its half-widths times t_df / z (df < 1: no interval)."""
+    if df < 1:
+        return Interval(float(point), math.nan, math.nan)
     tail = 100 * (1 - size) / 2
     low, high = np.percentile(replicates, [tail, 100 - tail])
+    factor = float(student_t.ppf(0.5 + size / 2, df) / norm.ppf(0.5 + size / 2))
+    low, high = point - factor * (point - low), point + factor * (high - point)
+    if bounds is not None:
+        low, high = max(bounds[0], low), min(bounds[1], high)
     return Interval(float(point), float(low), float(high))
+
+
+def _resample(scores: np.ndarray, reps: int, rng: np.random.Generator) -> np.ndarray:
+    """Stratified bootstrap of the adjusted runs: resampled with replacement within each task. [reps, runs, tasks]"""
+    runs, tasks = scores.shape
+    rows = rng.integers(0, runs, size=(reps, runs, tasks))
+    return adjusted(scores)[rows, np.arange(tasks)]
+
+
+def _df(scores: np.ndarray) -> int:
+    runs, tasks = scores.shape
+    return tasks * (runs - 1)
 
 
 def interval_estimates(scores: np.ndarray, reps: int = DEFAULT_REPS, seed: int = DEFAULT_SEED) -> dict[str, Interval]:
     """Every aggregate of one method's scores [runs, tasks] with its 95% stratified-bootstrap CI."""
     scores = np.asarray(scores, dtype=float)
     samples = _resample(scores, reps, np.random.default_rng(seed))
-    return {name: _percentile_interval(point(scores), batch(samples)) for name, (point, batch) in AGGREGATES.items()}
+    return {name: widened(point(scores), batch(samples), _df(scores)) for name, (point, batch) in AGGREGATES.items()}
 
 
 def probability_of_improvement(x: np.ndarray, y: np.ndarray, reps: int = DEFAULT_REPS, seed: int = DEFAULT_SEED) -> Interval:
@@ -125,7 +158,7 @@ def probability_of_improvement(x: np.ndarray, y: np.ndarray, reps: int = DEFAULT
     x, y = np.asarray(x, dtype=float), np.asarray(y, dtype=float)
     rng = np.random.default_rng(seed)
     replicates = improvement_batch(_resample(x, reps, rng), _resample(y, reps, rng))
-    return _percentile_interval(rly.probability_of_improvement(x, y), replicates)
+    return widened(rly.probability_of_improvement(x, y), replicates, min(_df(x), _df(y)), bounds=(0.0, 1.0))
 
 
 def performance_profile(scores: np.ndarray, taus: np.ndarray, reps: int = DEFAULT_REPS, seed: int = DEFAULT_SEED):
