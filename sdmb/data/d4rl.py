@@ -6,13 +6,19 @@ trains on Minari datasets. Importing splits the arrays into episodes exactly as 
 `sequence_dataset` does, checks the file against D4RL's published figures for the task
 (sdmb/data/tasks.py `D4RL_DATASETS`), and writes one Minari dataset plus dataset.json, so the data
 load through `sdmb.data.datasets.load_dataset` like those of every other source. The file is read
-with h5py as plain arrays: nothing is unpickled.
+with h5py as plain arrays (nothing is unpickled), and only as arrays the file holds itself, of the
+task's shapes and numeric dtypes, checked finite chunk by chunk: an imported file is trusted no more
+than data the harness makes.
 """
 
 from __future__ import annotations
 
+import errno
 import math
 import os
+import shutil
+import stat
+from collections import Counter
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -106,32 +112,189 @@ def task_of_file(path: Path) -> Task:
     return names[Path(path).name]
 
 
-def read_file(path: Path, task: Task, observation_dim: int, action_dim: int) -> dict[str, np.ndarray]:
-    """The file's flat arrays, refused with one sentence unless they have D4RL's keys and the task's shapes."""
+def read_file(path: Path, task: Task, observation_space: Any, action_space: Any) -> dict[str, np.ndarray]:
+    """The file's flat arrays as the import stores them, refused with one sentence unless they are D4RL's.
+
+    Nothing is read before the file's layout is known to be plain: each array a dataset of the file itself
+    (no external link, external raw storage or virtual dataset, so every byte read lies in the file the
+    import hashes), of a numeric dtype (terminals and timeouts boolean or integer), of the task's shapes
+    with one row count, and within READ_CAP_BYTES once read. The values are then read READ_ROWS rows
+    at a time, each chunk checked: finite in the dtype it is stored as, flags 0 or 1.
+    """
     import h5py
 
     path = Path(path)
-    if not path.is_file():
-        raise UserError(f"{path} does not exist: give the path of a D4RL v2 file (e.g. ~/.d4rl/datasets/{file_name(task)}).")
+    _regular_file(path, task)
+    stored = {"observations": observation_space.dtype, "next_observations": observation_space.dtype,
+              "actions": action_space.dtype, "rewards": np.dtype(np.float64), "terminals": np.dtype(bool),
+              "timeouts": np.dtype(bool)}
+    widths = {"observations": observation_space.shape[0], "next_observations": observation_space.shape[0],
+              "actions": action_space.shape[0]}
     try:
         with h5py.File(path, "r") as handle:
-            missing = [key for key in REQUIRED_KEYS if key not in handle]
+            missing = [key for key in REQUIRED_KEYS if _link(handle, key) is None]
             if missing:
                 raise UserError(f"{path} is not a D4RL v2 dataset (it lacks the keys {', '.join(missing)}): "
                                 f"give the original file D4RL publishes for {task.name}.")
-            arrays = {key: np.asarray(handle[key][()]) for key in (*REQUIRED_KEYS, "next_observations") if key in handle}
+            keys = [key for key in (*REQUIRED_KEYS, "next_observations") if _link(handle, key) is not None]
+            datasets = {key: _plain_dataset(handle, key, path, task) for key in keys}
+            rows = _rows(datasets, widths, path, task)
+            _within_cap(datasets, widths, stored, rows, path, task)
+            return {key: _read_checked(dataset, key, stored[key], (rows, widths[key]) if key in widths else (rows,), path, task)
+                    for key, dataset in datasets.items()}
     except OSError as error:
         raise UserError(f"{path} cannot be read as HDF5 ({error}): give the original D4RL file, re-downloaded if truncated.") from error
-    rows = len(arrays["rewards"])
-    expected = {"observations": (rows, observation_dim), "next_observations": (rows, observation_dim),
-                "actions": (rows, action_dim), "rewards": (rows,), "terminals": (rows,), "timeouts": (rows,)}
-    for key, array in arrays.items():
-        if array.ndim == 2 and array.shape[1] == 1 and expected[key] == (rows,):
-            arrays[key] = array = array[:, 0]  # D4RL accepts [N, 1] rewards and terminals (d4rl/offline_env.py:108-113)
-        if array.shape != expected[key]:
-            raise UserError(f"{path} does not fit {task.name}: its '{key}' has shape {array.shape}, {task.env_id} needs "
-                            f"{expected[key]}: give D4RL's file of this task, or name the right one with `--task`.")
-    return arrays
+
+
+FLAG_KEYS = ("terminals", "timeouts")  # boolean, or integers 0 and 1
+READ_ROWS = 65536  # rows read and checked at a time
+# The most the arrays of one file may take once read (the import holds them about three times over while it
+# cuts and writes episodes): D4RL's largest MuJoCo file (a medium-expert, 2M rows of 17 + 17 observation
+# values and 6 actions, stored as float64 and float32) takes about 0.6 GiB.
+READ_CAP_BYTES = 2 << 30
+MAX_LINK_HOPS = 8  # soft links followed to reach one array
+
+
+def _regular_file(path: Path, task: Task) -> None:
+    """Refuse a path that is missing, or a folder, device or FIFO, saying which it is (not that it does not exist)."""
+    if not path.exists():
+        raise UserError(f"{path} does not exist: give the path of a D4RL v2 file (e.g. ~/.d4rl/datasets/{file_name(task)}).")
+    if not path.is_file():
+        mode = path.stat().st_mode
+        kind = ("a folder" if stat.S_ISDIR(mode) else "a FIFO" if stat.S_ISFIFO(mode)
+                else "a device" if stat.S_ISCHR(mode) or stat.S_ISBLK(mode) else "a socket" if stat.S_ISSOCK(mode) else "not a file")
+        raise UserError(f"{path} is {kind}, not a regular HDF5 file: give the path of a D4RL v2 file "
+                        f"(e.g. ~/.d4rl/datasets/{file_name(task)}).")
+
+
+def _refusal(path: Path, task: Task, key: str, what: str) -> UserError:
+    return UserError(f"{path} is not a plain D4RL v2 file (its '{key}' {what}): give the original file D4RL publishes for {task.name}.")
+
+
+def _link(group: Any, name: str) -> Any:
+    """The link `name` of `group` (h5py's HardLink, SoftLink, ExternalLink; USER_LINK for another kind), None if absent.
+
+    Read with HDF5's link calls, which follow nothing: h5py's `in` and `get` would open an external link's file.
+    """
+    import h5py
+    from h5py import h5l
+
+    encoded = name.encode()
+    if not group.id.links.exists(encoded):
+        return None
+    kind = group.id.links.get_info(encoded).type
+    if kind == h5l.TYPE_HARD:
+        return h5py.HardLink()
+    if kind == h5l.TYPE_SOFT:
+        return h5py.SoftLink(group.id.links.get_val(encoded).decode("utf-8", "replace"))
+    if kind == h5l.TYPE_EXTERNAL:
+        file, target = group.id.links.get_val(encoded)
+        return h5py.ExternalLink(file.decode("utf-8", "replace"), target.decode("utf-8", "replace"))
+    return USER_LINK
+
+
+USER_LINK = "user-defined"
+
+
+def _plain_dataset(handle: Any, key: str, path: Path, task: Task) -> Any:
+    """The dataset at `key`, refused unless it lies in this file and holds a numeric array."""
+    import h5py
+
+    node = _follow(handle, key, path, task, key, hops=0)
+    if not isinstance(node, h5py.Dataset):
+        raise _refusal(path, task, key, f"is {'a group' if isinstance(node, h5py.Group) else 'not a dataset'}, where D4RL's file holds an array")
+    if node.is_virtual:
+        raise _refusal(path, task, key, "is a virtual dataset, whose bytes lie in other files")
+    if node.external:
+        raise _refusal(path, task, key, f"keeps its bytes outside the file, in {', '.join(str(f[0]) for f in node.external)}")
+    if node.shape is None or node.ndim == 0:
+        raise _refusal(path, task, key, "is a scalar, where D4RL's file holds an array")
+    dtype = node.dtype
+    kinds = "biu" if key in FLAG_KEYS else "fiu"
+    if dtype.kind not in kinds or dtype.names is not None or dtype.subdtype is not None:
+        wanted = "boolean or integer 0/1" if key in FLAG_KEYS else "numeric (float or integer)"
+        raise _refusal(path, task, key, f"has dtype {_dtype_name(dtype)}, not a {wanted} one")
+    return node
+
+
+def _dtype_name(dtype: np.dtype) -> str:
+    import h5py
+
+    if h5py.check_string_dtype(dtype) is not None or dtype.kind in "SU":
+        return "string"
+    return "compound" if dtype.names is not None else str(dtype)
+
+
+def _follow(handle: Any, name: str, path: Path, task: Task, key: str, hops: int) -> Any:
+    """The object at `name`, reached through hard links and soft links inside the file only (never another file)."""
+    import h5py
+
+    node = handle["/"]
+    for part in [p for p in name.split("/") if p]:
+        if not isinstance(node, h5py.Group):
+            raise _refusal(path, task, key, f"is a link to {name}, which does not exist")
+        link = _link(node, part)
+        if isinstance(link, h5py.ExternalLink):
+            raise _refusal(path, task, key, f"is an external link to {link.filename}:{link.path}, another file")
+        if isinstance(link, h5py.SoftLink):
+            if hops >= MAX_LINK_HOPS:
+                raise _refusal(path, task, key, f"is a chain of more than {MAX_LINK_HOPS} soft links")
+            target = link.path if link.path.startswith("/") else f"{node.name.rstrip('/')}/{link.path}"
+            node = _follow(handle, target, path, task, key, hops + 1)
+        elif isinstance(link, h5py.HardLink):
+            node = node[part]
+        else:
+            raise _refusal(path, task, key, f"is a link to {name}, which does not exist" if link is None
+                           else "is a user-defined link, which HDF5 resolves by code of its own")
+    return node
+
+
+def _rows(datasets: dict[str, Any], widths: dict[str, int], path: Path, task: Task) -> int:
+    """The one row count of the arrays (that of most of them), each declared shape checked against the task's before any is read."""
+    lengths = Counter(dataset.shape[0] for dataset in datasets.values())  # observations first: it wins a tie
+    rows = lengths.most_common(1)[0][0]
+    for key, dataset in datasets.items():
+        needed = (rows, widths[key]) if key in widths else (rows,)
+        shape = tuple(dataset.shape)
+        if shape != needed and not (key not in widths and shape == (rows, 1)):  # D4RL accepts [N, 1] rewards and flags
+            # (d4rl/offline_env.py:108-113)
+            others = "" if len(lengths) == 1 or shape[0] == rows else " (the rows of the other arrays)"
+            raise UserError(f"{path} does not fit {task.name}: its '{key}' has shape {shape}, {task.env_id} needs "
+                            f"{needed}{others}: give D4RL's file of this task, or name the right one with `--task`.")
+    return rows
+
+
+def _within_cap(datasets: dict[str, Any], widths: dict[str, int], stored: dict[str, np.dtype], rows: int, path: Path, task: Task) -> None:
+    """Refuse, before reading, arrays too large to hold, or an uncompressed one whose declared rows the file does not store."""
+    total = sum(rows * widths.get(key, 1) * stored[key].itemsize for key in datasets)
+    if total > READ_CAP_BYTES:
+        raise UserError(f"{path} declares {rows:,} rows, {total / 2**30:,.1f} GiB once read, more than the {READ_CAP_BYTES / 2**30:.0f} GiB "
+                        f"an imported file may take (D4RL's largest takes 0.6 GiB): give the original file D4RL publishes for {task.name}.")
+    for key, dataset in datasets.items():
+        declared, kept = dataset.size * dataset.dtype.itemsize, dataset.id.get_storage_size()
+        if dataset.id.get_create_plist().get_nfilters() == 0 and kept < declared:  # unfiltered: every byte is stored
+            raise _refusal(path, task, key, f"declares {declared:,} bytes but the file stores {kept:,} of them")
+
+
+def _read_checked(dataset: Any, key: str, dtype: np.dtype, shape: tuple[int, ...], path: Path, task: Task) -> np.ndarray:
+    """The array read READ_ROWS rows at a time into `dtype`, refused at the first row that is not finite (flags: not 0 or 1)."""
+    array = np.empty(shape, dtype)
+    for start in range(0, shape[0], READ_ROWS):
+        chunk = np.asarray(dataset[start:start + READ_ROWS]).reshape(-1, *shape[1:])
+        if key in FLAG_KEYS:
+            bad = (chunk != 0) & (chunk != 1)
+            converted = chunk.astype(bool)
+        else:
+            with np.errstate(over="ignore", invalid="ignore"):  # a float64 beyond float32's range becomes inf: refused below
+                converted = chunk.astype(dtype)
+            bad = ~np.isfinite(converted)
+        if bad.any():
+            row = int(np.flatnonzero(bad.reshape(len(bad), -1).any(axis=1))[0])
+            what = ("a value other than 0 or 1" if key in FLAG_KEYS else "NaN or inf" if not np.isfinite(chunk[row]).all()
+                    else f"a value beyond the range of {dtype}, the dtype it is stored as,")
+            raise _refusal(path, task, key, f"holds {what} at row {start + row:,}")
+        array[start:start + len(chunk)] = converted
+    return array
 
 
 def split_episodes(arrays: dict[str, np.ndarray]) -> SplitFile:
@@ -191,7 +354,14 @@ def import_into(path: Path, task_name: str | None, data_root: Path) -> dict[str,
 
 
 def import_file(path: Path, task: Task, folder: Path) -> dict[str, Any]:
-    """Convert the D4RL file at `path` into `folder` (the task's data folder, replaced whole); return dataset.json."""
+    """Convert the D4RL file at `path` into `folder` (the task's data folder, replaced whole); return dataset.json.
+
+    dataset.json's `origin.sha256` is the file's own: it covers every byte the import reads, since
+    read_file refuses external links, external raw storage and virtual datasets, the only ways an
+    HDF5 file's arrays take bytes from elsewhere, and a file changed while it is read is refused.
+    Nothing is written before the data are checked and the device has room for them; the temporary
+    folder beside `folder` goes on every exit (sdmb.core.io.atomic_path).
+    """
     # Minari and the environments load here, not at import: plan() reads this module's tables at every
     # Snakefile parse.
     import minari
@@ -202,33 +372,66 @@ def import_file(path: Path, task: Task, folder: Path) -> dict[str, Any]:
 
     env = make_env(task)
     env.close()  # only its spaces and spec are needed
-    arrays = read_file(path, task, env.observation_space.shape[0], env.action_space.shape[0])
+    _regular_file(Path(path), task)
+    seen = _identity(path)
+    arrays = read_file(path, task, env.observation_space, env.action_space)
+    sha256 = sha256_of(path)
+    if _identity(path) != seen:
+        raise UserError(f"{path} changed while it was imported: import it again once nothing writes it.")
     split = split_episodes(arrays)
+    del arrays
     if not split.episodes:
         raise UserError(f"{path} holds no finished episode (no row is a terminal or a timeout): give the original D4RL file.")
+    returns = [float(episode["rewards"].sum()) for episode in split.episodes]
+    if not np.all(np.isfinite(returns)):
+        raise _refusal(path, task, "rewards", f"sum to an infinite return in episode {int(np.flatnonzero(~np.isfinite(returns))[0])}")
     check = check_published(task, split, path)
-    spaces = {"observations": env.observation_space.dtype, "actions": env.action_space.dtype}
-    buffers = [EpisodeBuffer(id=k, **{key: value.astype(spaces[key]) if key in spaces else value for key, value in e.items()})
-               for k, e in enumerate(split.episodes)]
+    _room_for(split, Path(folder), path)
+    buffers = [EpisodeBuffer(id=k, **episode) for k, episode in enumerate(split.episodes)]  # already in the spaces' dtypes
     dataset_id = f"{ORIGIN}/{task.domain}/{task.quality}-v2"
-    origin = {"kind": ORIGIN, "file": Path(path).name, "sha256": sha256_of(path), "transitions": split.transitions,
+    origin = {"kind": ORIGIN, "file": Path(path).name, "sha256": sha256, "transitions": split.transitions,
               "dropped_partial_episode_steps": split.dropped_steps,
               "last_next_observation": "the file's next_observations" if split.next_observations else "the last observation, repeated"}
-    own_reference = None if publishes(task) else _episode_return_range(split)
-    with atomic_path(folder) as tmp:
-        with minari_root(tmp):
-            minari.create_dataset_from_buffers(
-                dataset_id, buffers, env=env.spec, eval_env=env.spec, observation_space=env.observation_space, action_space=env.action_space,
-                algorithm_name=f"D4RL {task.name}-v2", author="D4RL (Fu et al. 2020), converted by sdmb-bench",
-                author_email="none", code_permalink="sdmb/data/d4rl.py",
-                description=f"D4RL's {Path(path).name} (sha256 {origin['sha256']}) split into episodes as d4rl.sequence_dataset",
-            )
-        info = record_dataset(task, tmp, [dataset_id], SOURCE, own_reference,
-                              extra={"origin": origin, "d4rl_check": check, "d4rl_data": True})
+    # a task D4RL gives no reference returns (the smoke task) is normalised by the file's lowest and highest episode return
+    own_reference = None if publishes(task) else (min(returns), max(returns))
+    try:
+        with atomic_path(folder) as tmp:
+            with minari_root(tmp):
+                minari.create_dataset_from_buffers(
+                    dataset_id, buffers, env=env.spec, eval_env=env.spec, observation_space=env.observation_space,
+                    action_space=env.action_space, algorithm_name=f"D4RL {task.name}-v2",
+                    author="D4RL (Fu et al. 2020), converted by sdmb-bench", author_email="none", code_permalink="sdmb/data/d4rl.py",
+                    description=f"D4RL's {Path(path).name} (sha256 {sha256}) split into episodes as d4rl.sequence_dataset",
+                )
+            info = record_dataset(task, tmp, [dataset_id], SOURCE, own_reference,
+                                  extra={"origin": origin, "d4rl_check": check, "d4rl_data": True})
+    except OSError as error:
+        if error.errno != errno.ENOSPC:
+            raise
+        raise UserError(f"no space left on device at {Path(folder).parent} while writing {task.name}'s dataset "
+                        f"(nothing was kept): free space and rerun.") from error
     return info
 
 
-def _episode_return_range(split: SplitFile) -> tuple[float, float]:
-    """A task D4RL gives no reference returns (the smoke task) is normalised by the file's lowest and highest episode return."""
-    returns = [float(episode["rewards"].sum()) for episode in split.episodes]
-    return min(returns), max(returns)
+def _identity(path: Path) -> tuple[int, ...]:
+    """What changes when a file is replaced or written: device, inode, size, modification time."""
+    found = os.stat(path)
+    return found.st_dev, found.st_ino, found.st_size, found.st_mtime_ns
+
+
+# What Minari writes for a dataset, measured (InvertedPendulum, 40k steps): 1.3x the arrays' bytes, plus 14.5 KiB per
+# episode for its HDF5 groups and chunks. The import asks for more: 1.5x, 16 KiB per episode and 1 MiB.
+OUTPUT_FACTOR, OUTPUT_PER_EPISODE, OUTPUT_MARGIN = 1.5, 16 << 10, 1 << 20
+
+
+def _room_for(split: SplitFile, folder: Path, path: Path) -> None:
+    """Refuse, before writing, a dataset the device cannot hold: HDF5 that runs out of space mid-write can crash the process."""
+    arrays = sum(value.nbytes for episode in split.episodes for value in episode.values())
+    needed = int(OUTPUT_FACTOR * arrays) + OUTPUT_PER_EPISODE * len(split.episodes) + OUTPUT_MARGIN
+    place = folder
+    while not place.exists():
+        place = place.parent
+    free = shutil.disk_usage(place).free
+    if free < needed:
+        raise UserError(f"no space left on device at {place} for {Path(path).name}'s {len(split.episodes):,} episodes "
+                        f"(about {needed / 1e6:,.1f} MB needed, {free / 1e6:,.1f} MB free): free space and rerun.")

@@ -280,6 +280,7 @@ def load_dataset(task: Task | str, data_root: Path, remake: str | None = None) -
                 raise UserError(f"the dataset of task '{task.name}' is incomplete ({error}): {restore}.") from error
             spaces.append((data.observation_space, data.action_space))
             trajectories.extend(_episode_arrays(episode) for episode in data.iterate_episodes())
+    _refuse_non_finite(task, folder, info, trajectories, remake)
     observation_space, action_space = spaces[0]
     if any(s != spaces[0] for s in spaces[1:]):
         raise ValueError(f"the Minari datasets of {task.name} have different spaces: {spaces}")
@@ -291,6 +292,24 @@ def load_dataset(task: Task | str, data_root: Path, remake: str | None = None) -
         action_low=np.asarray(action_space.low),
         action_high=np.asarray(action_space.high),
     )
+
+
+FINITE_KEYS = ("observations", "actions", "rewards")
+
+
+def _refuse_non_finite(task: Task, folder: Path, info: dict[str, Any], trajectories: list[dict[str, np.ndarray]], remake: str) -> None:
+    """Refuse data holding NaN or inf, whatever their source: one NaN reward makes every score NaN, silently."""
+    reference = info.get("reference")
+    if not (isinstance(reference, list) and len(reference) == 2 and all(isinstance(r, (int, float)) and np.isfinite(r) for r in reference)):
+        raise UserError(f"the dataset of task '{task.name}' ({folder}) records the reference returns {reference}, not two finite "
+                        f"numbers: remake it from finite data with `{remake}`.")
+    for number, trajectory in enumerate(trajectories):
+        for key in FINITE_KEYS:
+            finite = np.isfinite(trajectory[key])
+            if not finite.all():
+                step = int(np.flatnonzero(~finite.reshape(len(finite), -1).all(axis=1))[0])
+                raise UserError(f"the dataset of task '{task.name}' ({folder}) holds NaN or inf in its '{key}' (episode {number}, "
+                                f"step {step}): remake it from finite data with `{remake}`.")
 
 
 def _episode_arrays(episode: minari.EpisodeData) -> dict[str, np.ndarray]:
