@@ -43,7 +43,8 @@ methods:
     train: &spiking_train {batch_size: 64, lr: 1.0e-4, weight_decay: 1.0e-4, schedule: cosine, warmup_fraction: 0.1,
                            grad_clip: 0.25,
                            bf16: auto}   # bf16 autocast where the CPU (AVX512-BF16 / AMX) or GPU runs it natively; the `precision` profile checks it
-  sdmb:        # PSSA + the bottleneck (eqs. 6-11); the paper gives none of these coefficients: docs/SDMB.md
+  sdmb:        # PSSA + the bottleneck (eqs. 6-11), the paper as written in every profile: R_t = the per-step reward,
+    # Algorithm 1's trained neuron parameters; the paper gives none of the coefficients: docs/SDMB.md
     model: &sdmb_model
       <<: *pssa_model
       alpha: 2.0                              # Renyi order (2: no eigendecomposition)
@@ -54,7 +55,8 @@ methods:
       bottleneck_tokens: null                 # null: the last real token of each window (n = batch size)
       input_width: 1.0                        # Gaussian kernel width for [s, a], times sqrt(dim)
       rate_width: 0.25                        # Gaussian kernel width for firing rates, times sqrt(dim)
-      reward_target: return_to_go
+      reward_target: reward                   # R_t of eq. 11: the per-step reward r_t (sdmb-rtg reads it as the return-to-go)
+      train_neurons: true                     # Algorithm 1 updates the neuron parameters (tau, threshold) with the weights
     train: {<<: *spiking_train}
   sdmb-noentropy:   # table 3's ablation: SDMB with lam = 0, nothing else changed
     model:
@@ -62,11 +64,11 @@ methods:
       lam: 0.0
     train: {<<: *spiking_train}
   sdmb-rtg:          # SDMB with R_t read as the token's return-to-go (figure 1's input; pinned: docs/SDMB.md)
-    model: {<<: *sdmb_model}
+    model: &sdmb_rtg_model {<<: *sdmb_model, reward_target: return_to_go}
     train: {<<: *spiking_train}
   sdmb-rtg-noentropy:   # its table 3 ablation: lam = 0
     model:
-      <<: *sdmb_model
+      <<: *sdmb_rtg_model
       lam: 0.0
     train: {<<: *spiking_train}
 

@@ -52,3 +52,28 @@ def test_each_reading_is_compared_with_pssa_dt_and_its_own_ablation():
     methods = ["bc", "dt", "pssa", "sdmb", "sdmb-rtg", "sdmb-noentropy", "sdmb-rtg-noentropy"]
     assert comparison_pairs(methods) == [("sdmb", "pssa"), ("sdmb", "dt"), ("sdmb", "sdmb-noentropy"),
                                          ("sdmb-rtg", "pssa"), ("sdmb-rtg", "dt"), ("sdmb-rtg", "sdmb-rtg-noentropy")]
+
+
+def test_every_profiles_sdmb_is_the_paper_as_written_and_sdmb_rtg_the_return_to_go_reading():
+    """One meaning per name (issue 40): `sdmb` resolves to R_t = the per-step reward with trained neuron
+    parameters in every profile that runs it, as in the frozen profile; `sdmb-rtg` to the return-to-go reading."""
+    import yaml
+
+    from sdmb.pipeline.config import get_profile, training_settings
+    from sdmb.reports.readings import reading_label
+
+    params = yaml.safe_load(open("params.yaml"))
+    frozen = params["paths"]["frozen_profile"]
+    expected = {name: reading_label(training_settings(params, get_profile(params, frozen), name)["model"])
+                for name in ("sdmb", "sdmb-rtg")}
+    assert expected == {"sdmb": "R_t = per-step reward r_t, trained neuron parameters",
+                        "sdmb-rtg": "R_t = return-to-go, trained neuron parameters"}
+    seen = set()
+    for name in params["profiles"]:
+        profile = get_profile(params, name)
+        for method in set(profile.methods) & set(expected) | {m for m in profile.methods if m.startswith("sdmb-noentropy")}:
+            base = "sdmb" if method.startswith("sdmb-noentropy") else method
+            model = training_settings(params, profile, method)["model"]
+            assert reading_label(model) == expected[base], (name, method)
+            seen.add(name)
+    assert {"smoke", "quick", "paper", "paper-mini", "sensitivity", "noise", frozen} <= seen

@@ -26,7 +26,7 @@ from torch import nn
 
 from baselines.pssa import PSSA, PSSAConfig, lif_layer_names
 from sdmb.core.errors import UserError
-from sdmb.core.schema import Count, Integer, NonNegative, Text
+from sdmb.core.schema import Bool, Count, Integer, NonNegative, Text
 from sdmb.method.information import gram_matrix, joint_renyi_entropy, renyi_entropy, scaled_width
 from sdmb.models.helpers import eval_mode
 from sdmb.models.methods import Batch, Dims, MethodSpec, register
@@ -49,10 +49,12 @@ class SDMBConfig(PSSAConfig):
     bottleneck_tokens: Integer | None = None  # n: None = the last real token of each window (n = batch size)
     input_width: NonNegative = 1.0  # sigma_x = input_width * sqrt(dim [s, a]): states are standardised
     rate_width: NonNegative = 0.25  # sigma_z = rate_width * sqrt(dim Z): rates are in [0, 1] and sparse
-    reward_target: Text = "return_to_go"  # R_t: the token's scaled return-to-go, or "reward" r_t (docs/SDMB.md)
+    reward_target: Text = "reward"  # R_t: the per-step reward r_t (the paper as written), or "return_to_go" (docs/SDMB.md)
+    train_neurons: Bool = True  # Algorithm 1 trains each LIF layer's decay and threshold (PSSA keeps DSFormer's constants)
     reward_head_hidden: Count = 128  # p(R_t | Z_t): Linear(dim Z, hidden) - ReLU - Linear(hidden, 1)
     # A named reading or ablation is its name's promise: (method, what it is, the settings it fixes); a config that
-    # breaks one is refused. SDMB itself fixes none: its readings are settings.
+    # breaks one is refused. SDMB itself fixes none: a variant that reads it otherwise carries its change in its name
+    # (`sdmb@train_neurons=false`), and every profile's `sdmb` resolves to these defaults (tests/test_readings.py).
     PINNED: ClassVar[Pins] = ("sdmb", "SDMB", {})
 
     def __post_init__(self) -> None:
