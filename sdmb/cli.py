@@ -11,6 +11,7 @@ import sys
 from pathlib import Path
 
 from sdmb.core.errors import UserError
+from sdmb.core.schema import SEED_LIMIT
 
 
 class _Parser(argparse.ArgumentParser):
@@ -31,6 +32,8 @@ def _seed(text: str) -> int:
         seed = -1
     if seed < 0:
         raise argparse.ArgumentTypeError(f"the seed must be a non-negative integer, not {text!r}")
+    if seed >= SEED_LIMIT:  # numpy's global seed takes [0, 2^32), as params.yaml's seeds do
+        raise argparse.ArgumentTypeError(f"the seed must be less than 2^32 = {SEED_LIMIT}, not {text!r}")
     return seed
 
 
@@ -40,7 +43,9 @@ def _parser() -> argparse.ArgumentParser:
     parser.add_argument("--profile", default=None,
                         help="any profile of the params file, e.g. smoke, quick, paper (default: its 'profile'; `sdmb plan` with a wrong name lists them all)")
     parser.add_argument("--root", default=None,
-                        help="the profile's artifact tree (default: the repository root for the frozen profile, else out/<profile>)")
+                        help="the profile's artifact tree, a folder of its own: never a system folder, the home folder, a folder "
+                             "holding the repository, its .git or another profile's tree (default: the repository root "
+                             "for the frozen profile, else out/<profile>)")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
     def add(name: str, help: str, *positionals: str) -> argparse.ArgumentParser:
@@ -88,7 +93,7 @@ def _parser() -> argparse.ArgumentParser:
                            "mujoco-next) into this profile's tree, with their records, instead of training them again")
     borrow.add_argument("domains", nargs="+", metavar="DOMAIN")
     reproduce = add("reproduce", "rerun the profile from nothing into its own tree and compare it with the frozen results")
-    reproduce.add_argument("--into", default=None, help="the rerun's tree (default: reproductions/<profile>)")
+    reproduce.add_argument("--into", default=None, help="the rerun's tree, a folder of its own as for --root (default: reproductions/<profile>)")
     reproduce.add_argument("--cores", type=int, default=2)
     reproduce.add_argument("--compare-only", action="store_true", help="compare an existing rerun without running anything")
     dvc = add("dvc-yaml", "write dvc.yaml for a profile (the stages of `dvc repro`)")
@@ -106,6 +111,10 @@ def _parser() -> argparse.ArgumentParser:
                                            "them into the DVC cache, and run `dvc checkout`; nothing enters the cache unchecked.")
     bring.add_argument("bundle", help="a bundle folder, its tarball, or a URL DVC can read (a remote folder, or a tarball)")
     bring.add_argument("--profile", dest="artifacts_profile", default=None, metavar="PROFILE", help="the profile whose artifacts to import")
+    bring.add_argument("--timeout", type=float, default=None, metavar="SECONDS",
+                       help="refuse a download that moves less than 64 KiB in this many seconds (default 30)")
+    bring.add_argument("--max-bytes", type=int, default=None, metavar="BYTES",
+                       help="refuse a bundle that downloads or unpacks to more than this (default 64 GiB)")
     return parser
 
 
@@ -132,7 +141,11 @@ def run(argv: list[str] | None = None) -> int:
     params = load_params(args.params)
     profile, paths = pipeline.resolve(params, getattr(args, "artifacts_profile", None) or args.profile, args.root)
     if args.command == "plan":
-        planned = pipeline.plan(profile, paths).with_unavailable(pipeline.unavailable_tasks(profile, paths)).as_json()
+        from sdmb.pipeline.plan_summary import plan_summary
+
+        made = pipeline.plan(profile, paths).with_unavailable(pipeline.unavailable_tasks(profile, paths))
+        print(plan_summary(params, profile, made), file=sys.stderr)
+        planned = made.as_json()
         if args.output:
             from sdmb.core.io import write_json
 
@@ -213,9 +226,10 @@ def run(argv: list[str] | None = None) -> int:
 
         write_dvc_yaml(params, profile, paths, args.output)
     elif args.command == "artifacts" and args.action == "import":
-        from sdmb.pipeline.artifacts import import_bundle
+        from sdmb.pipeline.artifacts import Limits, import_bundle
 
-        summary = import_bundle(profile, paths, args.bundle)
+        given = {"timeout": args.timeout, "max_bytes": args.max_bytes}
+        summary = import_bundle(profile, paths, args.bundle, Limits(**{k: v for k, v in given.items() if v is not None}))
         print(f"imported {args.bundle}: {summary['outputs']} outputs checked against dvc.lock and checked out"
               + (f" ({summary['moved']} new objects in the DVC cache)" if summary["remote"] is None
                  else f" (fetched through the DVC remote '{summary['remote']}', verify = true)"))

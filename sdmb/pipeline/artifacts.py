@@ -11,6 +11,12 @@ beside a tarball is replaced by whoever replaces the tarball): every object is c
 that dvc.lock, committed to git, records (a folder output through its `.dir` listing, itself checked
 against its md5 name) in a private folder beside the DVC cache before it is moved in; a tarball is
 read member by member, and anything but plain files and folders inside the bundle is refused.
+
+An import is bounded (`Limits`): a tarball at an HTTP(S) address is streamed here, refused once it stalls
+(no 64 KiB for `timeout` seconds, connecting included) or passes its declared size or `max_bytes`; a
+tarball is refused once its unpacked bytes would pass `max_bytes`, before they are written; a remote is
+given DVC's own connect and read timeouts. A failed import, SIGTERM included (turned into an exception for
+its duration), leaves nothing: its staging folder is removed and `.dvc/config.local` restored as it was.
 """
 
 from __future__ import annotations
@@ -20,12 +26,21 @@ import hashlib
 import json
 import os
 import re
+import contextlib
 import shutil
+import signal
+import socket
 import subprocess
 import tarfile
 import tempfile
+import threading
+import time
+import urllib.error
+import urllib.request
 import zlib
+from collections.abc import Iterator
 from dataclasses import dataclass
+from urllib.parse import urlsplit
 from pathlib import Path, PurePosixPath
 
 import yaml
@@ -40,6 +55,16 @@ OBJECT_NAME = re.compile(r"files/md5/[0-9a-f]{2}/[0-9a-f]{30}(\.dir)?")
 SUMS = "SHA256SUMS"
 REMOTE = "bundle"  # the name `import` gives a bundle it reads as a DVC remote
 TARBALL = (".tar.gz", ".tgz", ".tar")
+LOCAL_CONFIG = Path(".dvc/config.local")  # where `import` names a remote bundle; restored when the import fails
+PROGRESS = 64 * 1024  # a download that moves fewer bytes than this in `timeout` seconds has stalled
+
+
+@dataclass(frozen=True)
+class Limits:
+    """What an import may take: seconds a download may stall, bytes it may download and unpack."""
+
+    timeout: float = 30.0
+    max_bytes: int = 64 * 2**30
 
 
 @dataclass(frozen=True)
@@ -215,31 +240,72 @@ def export(params: dict, profile, paths, dest: Path, tar: bool = False) -> dict:
 
 
 # ------------------------------------------------------------------------------------------ import
-def import_bundle(profile, paths, source: str) -> dict:
+def import_bundle(profile, paths, source: str, limits: Limits = Limits()) -> dict:
     """`sdmb artifacts import`: the profile's objects from a bundle into the DVC cache, checked, then checked out."""
     _check_lock_is_committed()
     outputs = profile_outputs(profile, paths)
     cache = dvc_cache_dir()
-    if "://" in source and not source.endswith(TARBALL):
-        _dvc("remote", "add", "--local", "--force", "--default", REMOTE, source)
-        _dvc("remote", "modify", "--local", REMOTE, "verify", "true")  # DVC re-hashes every object it downloads
-        _dvc("fetch", "--remote", REMOTE, *(o.path for o in outputs))  # quiet about objects the remote lacks
-        try:
-            objects_of(outputs, cache)
-        except UserError as missing:
-            raise UserError(f"{source} did not supply every object dvc.lock records (`dvc fetch` left some out of the "
-                            "DVC cache): check the bundle's address, or export the bundle again at this commit.") from missing
-        moved = None
-    else:
-        cache.parent.mkdir(parents=True, exist_ok=True)
-        staging = Path(tempfile.mkdtemp(prefix=".sdmb-import-", dir=cache.parent))  # same file system: moves are renames
-        try:
-            bundle = _stage(source, staging)
-            moved = _move_into(cache, bundle, verified_objects(bundle, outputs, source))
-        finally:
-            shutil.rmtree(staging, ignore_errors=True)
-    _dvc("checkout", *(o.path for o in outputs))
+    with _terminate_raises():
+        if "://" in source and not source.endswith(TARBALL):
+            with _config_restored_on_failure(LOCAL_CONFIG):
+                _fetch_remote(source, outputs, cache, limits)
+            moved = None
+        else:
+            cache.parent.mkdir(parents=True, exist_ok=True)
+            staging = Path(tempfile.mkdtemp(prefix=".sdmb-import-", dir=cache.parent))  # same file system: moves are renames
+            try:
+                bundle = _stage(source, staging, limits)
+                moved = _move_into(cache, bundle, verified_objects(bundle, outputs, source))
+            finally:
+                shutil.rmtree(staging, ignore_errors=True)
+        _dvc("checkout", *(o.path for o in outputs))
     return {"outputs": len(outputs), "moved": moved, "remote": REMOTE if moved is None else None}
+
+
+def _fetch_remote(source: str, outputs: list[Output], cache: Path, limits: Limits) -> None:
+    _dvc("remote", "add", "--local", "--force", "--default", REMOTE, source)
+    _dvc("remote", "modify", "--local", REMOTE, "verify", "true")  # DVC re-hashes every object it downloads
+    if urlsplit(source).scheme in ("http", "https"):
+        for option in ("connect_timeout", "read_timeout"):
+            _dvc("remote", "modify", "--local", REMOTE, option, str(int(max(1, limits.timeout))))
+    _dvc("fetch", "--remote", REMOTE, *(o.path for o in outputs))  # quiet about objects the remote lacks
+    try:
+        objects_of(outputs, cache)
+    except UserError as missing:
+        raise UserError(f"{source} did not supply every object dvc.lock records (`dvc fetch` left some out of the "
+                        "DVC cache): check the bundle's address, or export the bundle again at this commit.") from missing
+
+
+@contextlib.contextmanager
+def _config_restored_on_failure(config: Path) -> Iterator[None]:
+    """`config` as it was (or absent, as it was) when the block fails."""
+    before = config.read_bytes() if config.is_file() else None
+    try:
+        yield
+    except BaseException:
+        if before is None:
+            config.unlink(missing_ok=True)
+        else:
+            with atomic_path(config) as tmp:
+                tmp.write_bytes(before)
+        raise
+
+
+@contextlib.contextmanager
+def _terminate_raises() -> Iterator[None]:
+    """SIGTERM as an exception while the block runs, so that its cleanups run (the main thread only)."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def terminated(signum, frame):
+        raise UserError("the import was stopped (SIGTERM) before it finished; run it again to complete it.")
+
+    previous = signal.signal(signal.SIGTERM, terminated)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
 
 
 def _check_lock_is_committed() -> None:
@@ -259,15 +325,18 @@ def _dvc(*args: str) -> None:
         raise UserError(f"`dvc {' '.join(args[:2])}` failed ({last}): check the bundle's address and run it again.")
 
 
-def _stage(source: str, staging: Path) -> Path:
+def _stage(source: str, staging: Path, limits: Limits = Limits()) -> Path:
     """A private copy of the bundle in `staging` (downloaded, unpacked or copied); return the folder holding SHA256SUMS."""
-    if "://" in source:  # a tarball at a URL DVC can read (a Zenodo record, a GitHub release)
-        _dvc("get-url", source, str(staging / "download.tar"))
-        _extract(staging / "download.tar", staging / "bundle", source)
+    if "://" in source:  # a tarball at a URL (a Zenodo record, a GitHub release)
+        if urlsplit(source).scheme in ("http", "https"):
+            download(source, staging / "download.tar", limits)
+        else:  # another scheme DVC can read (s3://, gs://, ...), its own timeouts
+            _dvc("get-url", source, str(staging / "download.tar"))
+        _extract(staging / "download.tar", staging / "bundle", source, limits)
     elif Path(source).is_dir():
         _copy_folder(Path(source), staging / "bundle")
     elif Path(source).is_file():
-        _extract(Path(source), staging / "bundle", source)
+        _extract(Path(source), staging / "bundle", source, limits)
     else:
         raise UserError(f"{source} does not exist: give a bundle folder, its tarball, or a URL (see docs/ARTIFACTS.md).")
     found = sorted(staging.glob(f"bundle/{SUMS}")) + sorted(staging.glob(f"bundle/*/{SUMS}"))
@@ -277,9 +346,65 @@ def _stage(source: str, staging: Path) -> Path:
     return found[0].parent
 
 
-def _extract(tarball: Path, into: Path, source: str) -> None:
-    """Unpack plain files and folders only, each checked to land inside `into` (tarfile's own filter is not relied on)."""
-    seen = set()
+class _HttpOnly(urllib.request.HTTPRedirectHandler):
+    """Redirects to HTTP(S) only (urllib's default also follows ftp://), at most urllib's 10 hops, loops refused."""
+
+    def redirect_request(self, req, fp, code, msg, headers, newurl):
+        if urlsplit(newurl).scheme not in ("http", "https"):
+            raise urllib.error.HTTPError(newurl, code, f"redirect to {urlsplit(newurl).scheme}: is refused", headers, fp)
+        return super().redirect_request(req, fp, code, msg, headers, newurl)
+
+
+def download(url: str, target: Path, limits: Limits = Limits()) -> None:
+    """Stream `url` into `target`, refused once it stalls (fewer than PROGRESS bytes in `limits.timeout` seconds)
+    or passes its declared size or `limits.max_bytes`."""
+    def refused(why: str) -> UserError:
+        return UserError(f"{url} is refused: {why}: check the address, or download the bundle by hand and import the file.")
+
+    try:
+        with urllib.request.build_opener(_HttpOnly).open(url, timeout=limits.timeout) as response:
+            declared = response.headers.get("Content-Length")
+            declared = int(declared) if declared and declared.isdigit() else None
+            if declared is not None and declared > limits.max_bytes:
+                raise refused(f"it declares {declared} bytes, more than the {limits.max_bytes} allowed (--max-bytes)")
+            cap = min(limits.max_bytes, declared) if declared is not None else limits.max_bytes
+            received, since, mark = 0, time.monotonic(), 0
+            with open(target, "xb") as out:
+                while True:
+                    left = limits.timeout - (time.monotonic() - since)
+                    if left <= 0:
+                        raise socket.timeout
+                    _read_timeout(response, left)
+                    chunk = response.read1(PROGRESS)
+                    if not chunk:
+                        break
+                    received += len(chunk)
+                    if received > cap:
+                        raise refused(f"it sends more than {'its declared' if cap == declared else 'the allowed'} "
+                                      f"{cap} bytes (--max-bytes)")
+                    out.write(chunk)
+                    if received - mark >= PROGRESS:
+                        since, mark = time.monotonic(), received
+            if declared is not None and received != declared:
+                raise refused(f"it ended after {received} of its declared {declared} bytes")
+    except (socket.timeout, TimeoutError):
+        raise refused(f"it sent less than {PROGRESS // 1024} KiB in {limits.timeout:g} s (--timeout)") from None
+    except (urllib.error.URLError, OSError, ValueError) as error:
+        raise refused(f"{type(error).__name__}: {getattr(error, 'reason', error)}") from None
+
+
+def _read_timeout(response, seconds: float) -> None:
+    """The socket's timeout for the next read: what is left of the stall allowance (http.client keeps the socket
+    as `fp.raw._sock`; where it does not, each read waits at most the whole allowance)."""
+    sock = getattr(getattr(getattr(response, "fp", None), "raw", None), "_sock", None)
+    if sock is not None:
+        sock.settimeout(max(seconds, 0.01))
+
+
+def _extract(tarball: Path, into: Path, source: str, limits: Limits = Limits()) -> None:
+    """Unpack plain files and folders only, each checked to land inside `into` (tarfile's own filter is not relied on),
+    refused before the unpacked bytes would pass `limits.max_bytes`."""
+    seen, unpacked = set(), 0
     try:
         with tarfile.open(tarball, "r:*") as archive:
             for member in archive:
@@ -293,9 +418,17 @@ def _extract(tarball: Path, into: Path, source: str) -> None:
                 if member.isdir():
                     target.mkdir(parents=True, exist_ok=True)
                     continue
+                if unpacked + member.size > limits.max_bytes:
+                    raise UserError(f"{source} is refused: it unpacks to more than {limits.max_bytes} bytes (--max-bytes; "
+                                    f"at '{member.name}'): check that it is the bundle, or raise --max-bytes.")
                 target.parent.mkdir(parents=True, exist_ok=True)
                 with archive.extractfile(member) as src, open(target, "xb") as dst:
-                    shutil.copyfileobj(src, dst)
+                    for chunk in iter(lambda: src.read(1 << 20), b""):
+                        unpacked += len(chunk)
+                        if unpacked > limits.max_bytes:  # not trusting the header's size
+                            raise UserError(f"{source} is refused: it unpacks to more than {limits.max_bytes} bytes "
+                                            "(--max-bytes): check that it is the bundle, or raise --max-bytes.")
+                        dst.write(chunk)
     except (tarfile.TarError, EOFError, OSError, zlib.error) as error:
         raise UserError(f"{source} is not a readable tarball ({type(error).__name__}: {error}), e.g. truncated in the "
                         "download: download it again.") from error

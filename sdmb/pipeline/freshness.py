@@ -30,6 +30,7 @@ from pathlib import Path
 
 from sdmb.core.io import read_json, sha256_of, write_json, write_text
 from sdmb.core.layout import Paths
+from sdmb.core.staging import recover_tables
 from sdmb.pipeline.jobs import Graph
 
 BASE = 978_307_200  # 2001-01-01T00:00:00Z: settled artifacts are dated BASE + their depth in the DAG
@@ -148,6 +149,7 @@ def settle(graph: Graph) -> dict:
     changed and no recorded output reads it; every other stamp is dated BASE.
     """
     paths = graph.paths
+    recover_tables(paths)  # a killed `sdmb tables`: its set whole or not at all (sdmb/core/staging.py), before it is judged
     changed = set(write_stamps(graph))
     steps, rec = dag(graph), read_record(paths)
     depth, hashes = _depths(steps), _Hashes(rec)

@@ -7,7 +7,9 @@
                       is installed
 
 Both take the tree (sdmb.core.layout.Paths, the one authority on where each file lives), the plan and
-the report's settings.
+the report's settings. build_tables writes its files as one set (sdmb/core/staging.py): into a staging copy
+of the tree, then renamed in under a journal, so that a kill leaves the old tables or the new ones, never a
+mix; both entry points first finish or discard a set a killed run left staged.
 """
 
 from __future__ import annotations
@@ -21,6 +23,7 @@ import pandas as pd
 
 from sdmb.core.io import atomic_path, write_text
 from sdmb.core.layout import Paths
+from sdmb.core.staging import TABLES, recover_tables, staged
 from sdmb.core.plan import Plan
 from sdmb.models.variants import parse as parse_variant
 from sdmb.reports.appendix import compile_pdf, render_appendix
@@ -96,27 +99,31 @@ def reading_defaults(report) -> dict[str, dict]:
 
 
 def build_tables(paths: Paths, plan: Plan, settings: ReportSettings, studies: Sequence[str] = ()) -> TablesOutput:
-    """Aggregate every planned run of the tree into its tables, per-seed CSV, figures and manifest.
+    """Aggregate every planned run of the tree into its tables, per-seed CSV, figures and manifest, as one set.
 
     studies: the study reports written beside tables.md (sdmb/reports/sensitivity.py), which it links to.
     """
-    report = assemble_report(paths, plan, settings)
-    sources = {name: study_source(paths, name) for name in studies}  # each published study's source.json, read once
-    figures = write_figures(report, paths.figures)
-    written = TablesOutput(paths.tables_md, paths.tables_csv, paths.runs_csv, paths.manifest,
-                           [f.path(paths.figures, fmt) for f in figures for fmt in ("png", "pdf")], report)
-    _write_csv(runs_frame(report.records), paths.runs_csv)
-    _write_csv(tables_frame(report.tables, report.energy, report.aggregates), paths.tables_csv)
-    write_text(paths.tables_md, render_markdown(report, figures, paths.figures.name) + _study_links(sources))
-    summary = write_summary(report, paths.summary)
-    metrics = write_method_metrics(summary, paths, plan.methods)
-    views = write_plot_views(report, paths.views)
-    claims = write_claims(claim_sources(report, paths, sources), reading_defaults(report), report.profile_name,
-                          paths.claims_md, paths.claims_csv)
-    # The manifest last: it hashes the outputs above as well as the inputs.
-    update_manifest(paths, report, outputs=[paths.tables_md, paths.tables_csv, paths.runs_csv, *written.figures,
-                                            paths.summary, *metrics, *views, *claims])
-    return written
+    recover_tables(paths)  # stray temporary folders of an earlier version; `staged` recovers its own set
+    with staged(paths.root, TABLES, whole=[paths.views]) as staging:
+        report = assemble_report(paths, plan, settings)
+        sources = {name: study_source(paths, name) for name in studies}  # each published study's source.json, read once
+        out = Paths(staging)  # where each file is written; `paths` is where it lands, and where the inputs are read
+        figures = write_figures(report, out.figures)
+        _write_csv(runs_frame(report.records), out.runs_csv)
+        _write_csv(tables_frame(report.tables, report.energy, report.aggregates), out.tables_csv)
+        write_text(out.tables_md, render_markdown(report, figures, paths.figures.name) + _study_links(sources))
+        summary = write_summary(report, out.summary)
+        metrics = write_method_metrics(summary, out, plan.methods)
+        views = write_plot_views(report, out.views)
+        claims = write_claims(claim_sources(report, paths, sources), reading_defaults(report), report.profile_name,
+                              out.claims_md, out.claims_csv)
+        staged_figures = [f.path(out.figures, fmt) for f in figures for fmt in ("png", "pdf")]
+        # The manifest last: it hashes the outputs above as well as the inputs, each under the path it lands at.
+        written = [out.tables_md, out.tables_csv, out.runs_csv, *staged_figures, out.summary, *metrics, *views, *claims]
+        update_manifest(paths, report, outputs={paths.root / f.relative_to(staging): f for f in written},
+                        into=out.manifest)
+    return TablesOutput(paths.tables_md, paths.tables_csv, paths.runs_csv, paths.manifest,
+                        [f.path(paths.figures, fmt) for f in figures for fmt in ("png", "pdf")], report)
 
 
 def build_appendix(paths: Paths, plan: Plan, settings: ReportSettings, params: Mapping[str, Any] | None = None,
@@ -127,6 +134,7 @@ def build_appendix(paths: Paths, plan: Plan, settings: ReportSettings, params: M
     from the tree's figures (build_tables writes them); one not yet built is marked as such.
     build_pdf: also run pdflatex, skipped silently when it is not installed.
     """
+    recover_tables(paths)  # the tables and figures it reads: the old set or the new, whole
     report = assemble_report(paths, plan, settings)
     figures = [figure for figure, _ in figure_plan(report)]
     # The files the text points a reader to (build_tables writes them all).

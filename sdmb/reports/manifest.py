@@ -18,7 +18,7 @@ import json
 import logging
 import os
 import subprocess
-from collections.abc import Iterable
+from collections.abc import Iterable, Mapping
 from importlib import metadata
 from pathlib import Path
 
@@ -61,13 +61,26 @@ def git_state(repo: str | os.PathLike | None = None) -> dict[str, object]:
     return {"commit": commit, "dirty": None if status is None else bool(status)}
 
 
-def update_manifest(paths: Paths, report, outputs: Iterable[str | os.PathLike] = ()) -> dict:
-    """Write the report's manifest into the tree, keeping the records of the one there (see the module's docstring)."""
+Outputs = Iterable[str | os.PathLike] | Mapping[str | os.PathLike, str | os.PathLike]
+
+
+def update_manifest(paths: Paths, report, outputs: Outputs = (), into: str | os.PathLike | None = None) -> dict:
+    """Write the report's manifest, keeping the records of the one in the tree (see the module's docstring).
+
+    outputs: the files it records, or {path recorded: file holding its content} for a set written elsewhere
+    before it lands (sdmb/core/staging.py); into: where to write it (default: the tree's manifest), only
+    when its records changed."""
     previous = read_json(paths.manifest) if paths.manifest.exists() else {}
     manifest = build_manifest(report, paths, outputs, previous=previous)
     if _records(manifest) != _records(previous):
-        write_json(paths.manifest, manifest)
+        write_json(into or paths.manifest, manifest)
     return manifest
+
+
+def _content_files(outputs: Outputs) -> list[tuple[Path, Path]]:
+    """(path recorded, file to hash) of each output."""
+    pairs = outputs.items() if isinstance(outputs, Mapping) else ((p, p) for p in outputs)
+    return [(Path(p), Path(f)) for p, f in pairs]
 
 
 def _records(manifest: dict) -> dict:
@@ -109,7 +122,7 @@ def _kept(path: Path, previous: dict | None, entry_of) -> dict | None:
 def build_manifest(
     report,
     paths: Paths,
-    outputs: Iterable[str | os.PathLike] = (),
+    outputs: Outputs = (),
     now: dt.datetime | None = None,
     previous: dict | None = None,
 ) -> dict:
@@ -149,5 +162,5 @@ def build_manifest(
         "bootstrap": {"reps": report.bootstrap_reps, "seed": report.bootstrap_seed},
         "datasets": datasets,
         "runs": runs,
-        "outputs": {str(p): sha256_of(p) for p in map(Path, outputs) if p.exists()},
+        "outputs": {str(p): sha256_of(f) for p, f in _content_files(outputs) if f.exists()},
     }
