@@ -25,7 +25,7 @@ from sdmb.models.variants import parse
 # How a run's learning curve becomes one score (every table, statistic and CSV row names its protocol):
 #   last   the final evaluation at the primary (first) target
 #   best   the maximum over evaluation points and targets (DSFormer's published protocol)
-#   last3  the mean of the last LAST_K evaluation points at the primary target (TD3+BC's and CORL's)
+#   last3  the mean of the last LAST_K evaluation points at the primary target (a smoothed `last`)
 PROTOCOLS = ("last", "best", "last3")
 LAST_K = 3
 PROTOCOL_LABELS = {"last": "last", "best": "best", "last3": f"mean of last {LAST_K}"}
