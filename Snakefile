@@ -6,7 +6,7 @@
 #   snakemake --workflow-profile profiles/slurm --config profile=paper      # on a SLURM cluster (docs/CLUSTER.md)
 # Paths come from sdmb/core/layout.py; sdmb/pipeline/freshness.py keeps Snakemake's view true to content (see its docstring).
 import re
-
+import shlex
 import sys
 
 from sdmb.core.errors import UserError
@@ -30,7 +30,9 @@ try:
 except UserError as error:  # one sentence, as from the sdmb command, not a traceback
     print(f"sdmb: error: {error}", file=sys.stderr)
     sys.exit(2)
-SDMB = f"sdmb --params {workflow.configfiles[0]} --profile {PROFILE.name}" + (f" --root {ROOT}" if ROOT else "")
+# Every job's command is built from quoted words: a root, a path or a wildcard is data, never shell (issue 41).
+SDMB = shlex.join(["sdmb", "--params", str(workflow.configfiles[0]), "--profile", PROFILE.name,
+                   *(["--root", str(PATHS.root)] if ROOT else [])])
 RUN = ("{task}", "{method}", "{seed}")
 RES = ProfileResources(config, PROFILE, PLAN.generated_tasks)  # threads, mem_mb, runtime, gpu of every job
 
@@ -82,7 +84,7 @@ checkpoint availability:  # which tasks' data can be had now (network included):
         mem_mb=RES.check().mem_mb,
         runtime=RES.check().runtime_min,
     shell:
-        "{SDMB} plan --output {output} 2> {log}"
+        "{SDMB} plan --output {output:q} 2> {log:q}"
 
 
 rule tables:
@@ -97,7 +99,7 @@ rule tables:
         mem_mb=RES.report().mem_mb,
         runtime=RES.report().runtime_min,
     shell:
-        "{SDMB} tables 2> {log}"
+        "{SDMB} tables 2> {log:q}"
 
 
 rule appendix:
@@ -112,7 +114,7 @@ rule appendix:
         mem_mb=RES.report().mem_mb,
         runtime=RES.report().runtime_min,
     shell:
-        "{SDMB} appendix 2> {log}"
+        "{SDMB} appendix 2> {log:q}"
 
 
 rule behaviour:
@@ -129,7 +131,7 @@ rule behaviour:
         mem_mb=lambda w: RES.behaviour(w.domain).mem_mb,
         runtime=lambda w: RES.behaviour(w.domain).runtime_min,
     shell:
-        "SDMB_THREADS={threads} {SDMB} behaviour {wildcards.domain} 2> {log}"
+        "SDMB_THREADS={threads} {SDMB} behaviour {wildcards.domain:q} 2> {log:q}"
 
 
 rule download:  # a published dataset: fails offline with the command that fetches it
@@ -146,7 +148,7 @@ rule download:  # a published dataset: fails offline with the command that fetch
         mem_mb=lambda w: RES.dataset(w.task).mem_mb,
         runtime=lambda w: RES.dataset(w.task).runtime_min,
     shell:
-        "{SDMB} dataset {wildcards.task} 2> {log}"
+        "{SDMB} dataset {wildcards.task:q} 2> {log:q}"
 
 
 rule dataset:
@@ -165,7 +167,7 @@ rule dataset:
         mem_mb=lambda w: RES.dataset(w.task).mem_mb,
         runtime=lambda w: RES.dataset(w.task).runtime_min,
     shell:
-        "{SDMB} dataset {wildcards.task} 2> {log}"
+        "{SDMB} dataset {wildcards.task:q} 2> {log:q}"
 
 
 rule noisy_dataset:  # a clean dataset with Gaussian noise, derived deterministically (sdmb/data/noise.py)
@@ -182,7 +184,7 @@ rule noisy_dataset:  # a clean dataset with Gaussian noise, derived deterministi
         mem_mb=lambda w: RES.dataset(get_task(w.task).parent).mem_mb,
         runtime=lambda w: RES.dataset(get_task(w.task).parent).runtime_min,
     shell:
-        "{SDMB} dataset {wildcards.task} 2> {log}"
+        "{SDMB} dataset {wildcards.task:q} 2> {log:q}"
 
 
 rule train:
@@ -201,7 +203,7 @@ rule train:
         runtime=lambda w: RES.train(w.task, w.method).runtime_min,
         gpu=lambda w: RES.train(w.task, w.method).gpu,
     shell:
-        "SDMB_THREADS={threads} {SDMB} train {wildcards.task} {wildcards.method} {wildcards.seed} 2> {log}"
+        "SDMB_THREADS={threads} {SDMB} train {wildcards.task:q} {wildcards.method:q} {wildcards.seed:q} 2> {log:q}"
 
 
 rule evaluate:
@@ -218,7 +220,7 @@ rule evaluate:
         mem_mb=lambda w: RES.evaluate(w.task, w.method).mem_mb,
         runtime=lambda w: RES.evaluate(w.task, w.method).runtime_min,
     shell:
-        "SDMB_THREADS={threads} {SDMB} evaluate {wildcards.task} {wildcards.method} {wildcards.seed} 2> {log}"
+        "SDMB_THREADS={threads} {SDMB} evaluate {wildcards.task:q} {wildcards.method:q} {wildcards.seed:q} 2> {log:q}"
 
 
 rule energy:
@@ -235,4 +237,4 @@ rule energy:
         mem_mb=lambda w: RES.evaluate(w.task, w.method).mem_mb,
         runtime=lambda w: RES.evaluate(w.task, w.method).runtime_min,
     shell:
-        "SDMB_THREADS={threads} {SDMB} energy {wildcards.task} {wildcards.method} {wildcards.seed} 2> {log}"
+        "SDMB_THREADS={threads} {SDMB} energy {wildcards.task:q} {wildcards.method:q} {wildcards.seed:q} 2> {log:q}"

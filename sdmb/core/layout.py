@@ -13,12 +13,29 @@ repository root, because its outputs are committed and DVC-tracked:
 Every other profile gets the same tree under `out/<profile>/` (params.yaml
 `paths.profiles_root`), and a reproduction or any other run can be pointed at its own root,
 so no command of one profile can touch another's files.
+
+No tree leaves its place (`profile_folder`, `tree_root`, `profiles_root`):
+
+- a profile's name is one safe folder name, `PROFILE_NAME`: lower-case letters, digits, '.', '_'
+  and '-', starting with a letter or digit, at most 64 characters (never '.', '..', a '/', an
+  absolute path, a name longer than a file system allows, nor one a case-insensitive disk would
+  merge with another);
+- `paths.profiles_root` is a relative folder inside the repository (the working folder: sdmb and
+  Snakemake run at its root), with no '..', not the repository itself, not inside .git or .dvc;
+- a root of `--root`, `--into` or Snakemake's `root=` is a folder the user names: text without
+  control characters or braces (Snakemake would read `{...}` as a wildcard), never a system folder
+  (`/etc`, `/usr`, ... and everything in them; `/`, `/tmp`, `/home` themselves), never the home
+  folder itself, never a folder that holds the repository, never inside its .git or .dvc (a folder
+  inside the repository is fine wherever the repository lives). It is resolved as given (symbolic
+  links followed), so a link cannot lead around the rule.
+  Another profile's tree is refused by sdmb.pipeline.ownership.
 """
 
 from __future__ import annotations
 
+import re
 from dataclasses import dataclass
-from pathlib import Path
+from pathlib import Path, PurePosixPath
 
 from sdmb.core.errors import UserError
 
@@ -28,6 +45,82 @@ HISTORY = "history.json"  # its training record (and model.pt's sha256)
 BEHAVIOUR_RECORD = "training.json"  # a behaviour folder's record of its learner and policies
 DATASET_INFO = "dataset.json"  # a dataset folder's record of where its data came from
 
+PROFILE_NAME = re.compile(r"[a-z0-9][a-z0-9._-]{0,63}")  # one folder name, the same on every file system
+REPOSITORY_OWN = (".git", ".dvc")  # the repository's own records, which no tree may enter
+# The system's folders: no tree inside these (the first) nor at these (the second; a folder inside them is fine).
+SYSTEM_TREES = ("/etc", "/usr", "/bin", "/sbin", "/lib", "/lib32", "/lib64", "/boot", "/dev", "/proc", "/sys",
+                "/System", "/Library", "/private/etc")
+SYSTEM_FOLDERS = ("/", "/tmp", "/var", "/var/tmp", "/opt", "/srv", "/mnt", "/media", "/home", "/root", "/Users",
+                  "/private", "/private/tmp", "/private/var")
+ROOT_FIX = "name a folder of its own with --root, --into or Snakemake's root= (e.g. reproductions/<profile>)"
+
+
+def profile_folder(name: object) -> str:
+    """`name` where it is one safe folder name (`PROFILE_NAME`), else a UserError saying the rule."""
+    if isinstance(name, str) and PROFILE_NAME.fullmatch(name):
+        return name
+    shown = repr(name if not isinstance(name, str) or len(name) <= 70 else name[:70] + "...")
+    raise UserError(f"params.yaml profiles: {shown} is not a safe profile name, and a profile's name is the folder of "
+                    f"its tree: use one of at most 64 lower-case letters, digits, '.', '_' and '-', starting with a "
+                    f"letter or digit (the pattern {PROFILE_NAME.pattern}), and rename it.")
+
+
+def _unfit(text: str) -> str | None:
+    """Why a path's text cannot be a tree's folder, or None: control characters, Snakemake's wildcard braces, or a
+    folder name longer than file systems allow (255 bytes)."""
+    if any(ord(c) < 32 or ord(c) == 127 for c in text):
+        return "holds a control character (a newline?)"
+    if "{" in text or "}" in text:
+        return "holds a brace, which Snakemake reads as a wildcard"
+    if any(len(part.encode()) > 255 for part in PurePosixPath(text).parts):
+        return "holds a folder name longer than 255 bytes"
+    return None
+
+
+def profiles_root(value: str) -> Path:
+    """`paths.profiles_root` where it is a relative folder inside the repository, else a UserError."""
+    parts = PurePosixPath(value).parts
+    why = (_unfit(value) or ("is an absolute path" if PurePosixPath(value).is_absolute() else None)
+           or ("climbs out with '..'" if ".." in parts else None)
+           or ("is the repository itself" if all(part == "." for part in parts) else None)
+           or (f"lies inside the repository's {parts[0]}" if parts[0] in REPOSITORY_OWN else None))
+    if why:
+        raise UserError(f"params.yaml paths.profiles_root {value!r} {why}: it must be a relative folder inside the "
+                        "repository, such as the default out, so that every profile's tree stays in the clone.")
+    return Path(value)
+
+
+def tree_root(root: object) -> Path:
+    """A root the user named (`--root`, `--into`, `root=`), where it may hold a tree, else a UserError (the rules
+    in this module's docstring)."""
+    if not isinstance(root, (str, Path)):
+        raise UserError(f"the root {root!r} is not a folder's path (Snakemake reads root=123, root=true or root=[a] as "
+                        "a number, a truth value or a list): write it as a path, e.g. root=./NAME.")
+    shown = repr(str(root))
+    why = _unfit(str(root))
+    if why:
+        raise UserError(f"the root {shown} {why}: {ROOT_FIX}.")
+    try:
+        where, repository, home = Path(root).resolve(), Path.cwd().resolve(), Path.home().resolve()
+    except (OSError, RuntimeError):  # a loop of symbolic links
+        raise UserError(f"the root {shown} cannot be resolved (a loop of symbolic links?): {ROOT_FIX}.") from None
+    inside = lambda folders: next((f for f in folders if where.is_relative_to(Path(f).resolve())), None)  # noqa: E731
+    if where.is_relative_to(repository):  # the repository may live anywhere, even under /usr: only its records are barred
+        own = inside([repository / name for name in REPOSITORY_OWN])
+        why = None if own is None else f"lies in the repository's own {Path(own).name}"
+    elif (system := inside(SYSTEM_TREES)) is not None:
+        why = f"lies in the system folder {system}"
+    elif where in {Path(f).resolve() for f in SYSTEM_FOLDERS}:
+        why = f"is the system folder {where}"
+    elif where == home:
+        why = "is your home folder itself"
+    elif repository.is_relative_to(where):
+        why = f"holds the repository ({repository})"
+    if why:
+        raise UserError(f"the root {shown} {why}, where a profile's data/, checkpoints/ and results/ do not belong: "
+                        f"{ROOT_FIX}.")
+    return Path(root)
+
 
 @dataclass(frozen=True)
 class Paths:
@@ -35,16 +128,18 @@ class Paths:
 
     @classmethod
     def for_profile(cls, params: dict, profile_name: str, root: str | Path | None = None) -> "Paths":
-        """The tree of `profile_name`: `root` when given, the repository root for the frozen profile, else out/<profile>."""
+        """The tree of `profile_name`: `root` when given, the repository root for the frozen profile, else out/<profile>;
+        each checked against the rules of this module's docstring."""
+        profile_folder(profile_name)
         if root not in (None, ""):
-            return cls(Path(root))
+            return cls(tree_root(root))
         layout = params.get("paths") or {}
         for key in ("frozen_profile", "profiles_root"):
             if not isinstance(layout.get(key), str) or not layout[key]:
                 raise UserError(f"params.yaml paths.{key} must be a non-empty string: restore it from the repository's params.yaml.")
         if profile_name == layout["frozen_profile"]:
             return cls(Path("."))
-        return cls(Path(layout["profiles_root"]) / profile_name)
+        return cls(profiles_root(layout["profiles_root"]) / profile_name)
 
     @property
     def data(self) -> Path:

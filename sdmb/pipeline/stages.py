@@ -11,8 +11,9 @@ from dataclasses import replace
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+from sdmb.core.errors import UserError
 from sdmb.core.io import read_json, write_json
-from sdmb.core.layout import Paths
+from sdmb.core.layout import Paths, profile_folder
 from sdmb.core.plan import Plan, PlannedRun
 from sdmb.core.schema import Energy
 from sdmb.core.validation import validate
@@ -196,8 +197,13 @@ def stage_evaluate(params: dict, profile: Profile, task_name: str, method: str, 
 
 
 def resolve(params: dict, profile_name: str | None, root: str | Path | None = None) -> tuple[Profile, Paths]:
-    """The profile and its tree, refused where the tree belongs to another profile (sdmb.pipeline.ownership)."""
+    """The profile and its tree, refused where the tree belongs to another profile (sdmb.pipeline.ownership), where
+    any profile's name is not one safe folder name, or where the tree would leave its place (sdmb.core.layout)."""
+    if profile_name is not None and not isinstance(profile_name, str):  # Snakemake reads profile=1 as a number
+        raise UserError(f"the profile {profile_name!r} is not a profile's name: pass one of {', '.join(params['profiles'])}.")
     profile = get_profile(params, profile_name)
+    for name in params["profiles"]:  # every one: the others' trees are computed to keep out of them
+        profile_folder(name)
     paths = Paths.for_profile(params, profile.name, root)
     check_owner(params, profile.name, paths)
     return profile, paths
