@@ -183,6 +183,18 @@ profiles:
     tasks: [hopper-medium, hopper-medium-replay]
     methods: [sdmb@train_neurons=false, sdmb-rtg@train_neurons=false]
 
+  ladder:       # issue 40: each baseline's score against its training budget and learning-rate schedule on the frozen
+    # profile's data (docs/STUDIES.md "Budget ladder"): steps and schedule are variant settings, so one tree and one copy
+    # of the data hold every point; the 4000-step points with each method's own schedule are the frozen runs. DT's
+    # reference keeps lr 1e-4 after its warm-up (linear-warmup); PSSA's anneals it to 0 at the budget (cosine); each is
+    # also run with the other's. One seed first, 3 at the points that decide; ~4.3 h of a core per task (measured costs).
+    base: mujoco
+    tasks: [hopper-medium, walker2d-medium, halfcheetah-medium]
+    seeds: [0]
+    methods: [dt@schedule=cosine, dt@steps=16000, dt@steps=16000@schedule=cosine, dt@steps=50000,
+              dt@steps=50000@schedule=cosine, pssa@schedule=linear-warmup, pssa@steps=16000, pssa@steps=50000,
+              bc@steps=16000, bc@steps=50000]
+    train: {eval_every: 2000}
   noise:        # dataset noise at 0.1, 0.2, 0.5 of each dimension's std (0 = the clean task)
     # observations at every level, actions at 0.2: the issue's minimum, what 2 CPU cores allowed
     # (~1.7 h); add hopper-medium+act0.1 and +act0.5 for the full action axis (~50 min more)
