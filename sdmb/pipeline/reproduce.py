@@ -19,10 +19,12 @@ from __future__ import annotations
 
 import csv
 import math
+import sys
 from pathlib import Path
 
 from scipy import stats
 
+from sdmb.core.cpu import CPU_SENSITIVE, kind, this_cpu
 from sdmb.core.errors import UserError
 from sdmb.core.io import read_json, sha256_of, write_json, write_text
 from sdmb.core.layout import Paths
@@ -40,10 +42,26 @@ def reproduce(params_file: str, params: dict, profile: str, reference: Paths, in
     rerun = resolve(params, profile, into or f"reproductions/{profile}")[1]
     _check_distinct(reference, rerun)
     _check_reference(reference, profile)  # up front: the rerun takes minutes to hours
+    print(cpu_note(reference), file=sys.stderr)
     if not compare_only:
         Pipeline(params_file, profile, rerun.root, cores)(on_failure=f"the reproduction of profile '{profile}' failed: see "
                                                                     "the Snakemake log above; rerun the same command to resume.")
     return write_comparison(reference, rerun)
+
+
+def recorded_cpus(tree: Paths) -> set[str]:
+    """The CPUs the tree's runs record (metrics.json `cpu`); runs made before they recorded it add none."""
+    return {cpu for run in tree.finished_runs() if (cpu := read_json(tree.metrics(*run)).get("cpu"))}
+
+
+def cpu_note(reference: Paths) -> str:
+    """Where the rerun runs, where the tree was made, and which stages may then differ."""
+    here, there = this_cpu(), recorded_cpus(reference)
+    made = ", ".join(sorted(there)) if there else "not recorded by its runs (the README names it)"
+    if there and {kind(c) for c in there} == {kind(here)}:
+        return f"sdmb: reproducing on {here}, the CPU kind the tree was made on ({made})."
+    return (f"sdmb: reproducing on {here}; the tree was made on {made}. Across CPU kinds these may differ: "
+            f"{CPU_SENSITIVE}.")
 
 
 def _check_distinct(frozen: Paths, rerun: Paths) -> None:
@@ -147,7 +165,9 @@ def compare(frozen: Paths, rerun: Paths) -> dict:
             continue
         cells.append({**dict(zip(CELL_KEYS, key)), "frozen": _float(old.get("mean")), "rerun": value,
                       "low": interval[0], "high": interval[1], "inside": interval[0] - 1e-9 <= value <= interval[1] + 1e-9})
-    return {"frozen_root": str(frozen.root), "rerun_root": str(rerun.root), "datasets": datasets, "runs": runs,
+    return {"frozen_root": str(frozen.root), "rerun_root": str(rerun.root), "cpu": {
+                "frozen": sorted(recorded_cpus(frozen)), "rerun": sorted(recorded_cpus(rerun))},
+            "datasets": datasets, "runs": runs,
             "cells": cells, "verdict": _verdict(datasets, runs, cells)}
 
 
@@ -176,7 +196,10 @@ def render(result: dict) -> str:
     lines = [f"# Reproduction: the rerun in `{result['rerun_root']}` against the frozen tree `{result['frozen_root']}`", "",
              "Frozen hashes come from the files where they are present, else from the frozen tree's "
              "results/manifest.json (a fresh clone before `dvc pull` has the records, not the files).", "",
-             f"**Verdict:** {result['verdict']}", "", "## Datasets", "", "| task | frozen sha256 | rerun sha256 | equal |",
+             f"**Verdict:** {result['verdict']}", "",
+             f"CPUs: frozen {', '.join(result['cpu']['frozen']) or 'not recorded'}; rerun "
+             f"{', '.join(result['cpu']['rerun']) or 'not recorded'} (sdmb/core/cpu.py: which stages follow the CPU kind).",
+             "", "## Datasets", "", "| task | frozen sha256 | rerun sha256 | equal |",
              "|---|---|---|---|"]
     lines += [f"| {t} | `{(d['frozen'] or '')[:12]}` | `{(d['rerun'] or '')[:12]}` | {'yes' if d['equal'] else 'no'} |"
               for t, d in result["datasets"].items()]

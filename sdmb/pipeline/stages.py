@@ -11,6 +11,7 @@ from dataclasses import replace
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+from sdmb.core.cpu import this_cpu
 from sdmb.core.errors import UserError
 from sdmb.core.io import read_json, write_json
 from sdmb.core.layout import Paths, profile_folder
@@ -190,6 +191,7 @@ def stage_evaluate(params: dict, profile: Profile, task_name: str, method: str, 
         "config": payload["meta"]["settings"],
         "versions": versions(),
         "device": str(device),
+        "cpu": this_cpu(),  # the float32 and bf16 kernels' code path follows the CPU kind (sdmb/core/cpu.py)
     }
     out = paths.metrics(task.name, method, seed)
     write_json(out, metrics)
