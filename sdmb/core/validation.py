@@ -22,11 +22,13 @@ from typing import Any, Union
 import annotated_types
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, create_model
 
+from sdmb.core.bounds import key_path
 from sdmb.core.errors import UserError
 from sdmb.core.schema import Invalid
 
 UNIONS = (Union, types.UnionType)  # `Optional[int]` and `int | None`
 UNKNOWN_KEY = ("extra_forbidden", "unexpected_keyword_argument")
+PAST_BOUND = ("too_long", "less_than", "less_than_equal")  # upper bounds: the ranges' lower bounds are in `describe`
 FIELDS_CONFIG = ConfigDict(extra="forbid", strict=True, allow_inf_nan=False)  # as sdmb.core.schema.Section's
 
 
@@ -88,13 +90,33 @@ def _sentence(schema: Any, values: Any, error: ValidationError, where: str) -> s
         return f"{path}: missing; add it (see the repository's params.yaml)."
     if first["type"] == "too_short":
         return f"{path}: expected a non-empty list, got {value!r}."
+    if first["type"] in PAST_BOUND:
+        return _past_bound(path, first["type"], first.get("ctx", {}), value)
     refusal = first.get("ctx", {}).get("error")
     if isinstance(refusal, Invalid):
         return f"{_path(path, (refusal.key,)) if refusal.key else path}: {refusal.sentence}."
     if isinstance(refusal, (ValueError, AssertionError)):  # a config dataclass's own __post_init__ check
         return f"{path}: {refusal}; fix it in params.yaml."
     hint_text = " (YAML reads a number like 1e-4 as text: write 1.0e-4)" if _reads_as_number(value) else ""
-    return f"{path}: expected {describe(hint)}, got {value!r}{hint_text}."
+    return f"{path}: expected {describe(hint)}, got {shown(value)}{hint_text}."
+
+
+def _past_bound(path: str, kind: str, ctx: dict, value: Any) -> str:
+    """A value beyond its field's upper bound or a list beyond its length (sdmb/core/schema.py): the bound,
+    which the field's description (`a positive integer`) does not say."""
+    if kind == "too_long":
+        return f"{path}: lists {ctx['actual_length']:,} entries, more than the {ctx['max_length']:,} allowed; list fewer."
+    bound = f"at most {ctx['le']:,}" if kind == "less_than_equal" else f"less than {ctx['lt']:,}"
+    return f"{path}: expected {bound}, got {shown(value)}."
+
+
+def shown(value: Any, limit: int = 80) -> str:
+    """`value!r` for a message, cut short: a 100k-entry list or a 4000-digit number is not read whole."""
+    try:
+        text = repr(value)
+    except ValueError:  # an integer past Python's 4300 digits of conversion
+        return "a number of thousands of digits"
+    return text if len(text) <= limit else f"{text[:limit - 20]}... ({len(text):,} characters)"
 
 
 def _locate(schema: Any, loc: tuple, type_error: bool) -> tuple[tuple, Any]:
@@ -172,10 +194,7 @@ def _field_hints(model: type[BaseModel]) -> dict[str, Any]:
 
 
 def _path(where: str, loc: tuple) -> str:
-    path = where
-    for key in loc:
-        path = f"{path}[{key}]" if isinstance(key, int) else f"{path}.{key}" if path else str(key)
-    return path
+    return functools.reduce(key_path, loc, where)
 
 
 def _reads_as_number(value: Any) -> bool:

@@ -22,6 +22,7 @@ from typing import Any
 import yaml
 
 from sdmb.core.errors import UserError
+from sdmb.core.validation import validate_fields
 
 SEPARATOR = "@"
 _KEY = re.compile(r"[a-z_][a-z0-9_]*")
@@ -66,7 +67,7 @@ def parse(name: str) -> Variant:
         key, eq, token = part.partition("=")
         if not eq or not _KEY.fullmatch(key) or not _VALUE.fullmatch(token):
             raise UserError(
-                f"method variant '{name}' has a malformed part '{part}': write base@key=value with a lowercase key "
+                f"method variant {name!r} has a malformed part {part!r}: write base@key=value with a lowercase key "
                 "and a value of letters, digits and _ . + - (for the last block's layer use blocks.-1...)."
             )
         if key in dict(changes):
@@ -84,7 +85,8 @@ def apply(settings: dict, variant: Variant, config_cls: type, train_cls: type) -
     `config_cls` and `train_cls` are the method's and the trainer's config classes).
 
     A key that neither the method's config nor the trainer knows stops with a sentence naming the
-    base method's settings; a float setting given as an integer (`beta=0`) stays a float.
+    base method's settings, and a value its field refuses (`batch_size=1e20`, text to YAML) with the
+    field's sentence; a float setting given as an integer (`beta=0`) stays a float.
     """
     if not variant.is_variant:
         return settings
@@ -98,9 +100,11 @@ def apply(settings: dict, variant: Variant, config_cls: type, train_cls: type) -
                 f"use one of its model settings ({', '.join(sorted(known['model']))}) "
                 f"or training settings ({', '.join(sorted(known['train']))})."
             )
-        current = settings[section].get(key, _default(config_cls if section == "model" else train_cls, key))
+        cls = config_cls if section == "model" else train_cls
+        current = settings[section].get(key, _default(cls, key))
         if isinstance(current, float) and isinstance(value, int) and not isinstance(value, bool):
             value = float(value)
+        validate_fields(cls, {key: value}, f"methods.{variant.name}.{section}")  # before anything sizes a job by it
         settings[section][key] = value
     return settings
 

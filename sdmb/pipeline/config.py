@@ -17,6 +17,7 @@ and Minari.
 
 from __future__ import annotations
 
+import collections
 import copy
 import functools
 import hashlib
@@ -27,6 +28,7 @@ from typing import Any
 
 import yaml
 
+from sdmb.core.bounds import MAX_BASE_DEPTH, MAX_LIST, check_shape, load_yaml
 from sdmb.core.errors import UserError, unknown
 from sdmb.core.schema import Evaluation, Generation, MethodEntry, Params, ProfileSettings
 from sdmb.core.validation import validate, validate_fields
@@ -47,13 +49,15 @@ def load_params(path: str | Path = DEFAULT_PARAMS) -> dict:
     if not path.is_file():
         raise UserError(f"{path} is not a file: pass --params the path of a params.yaml.")
     try:
-        params = yaml.safe_load(path.read_text())
+        params = load_yaml(path.read_text(), str(path))
     except UnicodeDecodeError:
         raise UserError(f"{path} is not a text file (not UTF-8): pass --params the path of a params.yaml.") from None
     except yaml.YAMLError as error:
         line = getattr(getattr(error, "problem_mark", None), "line", None)
         where = f" near line {line + 1}" if line is not None else ""
         raise UserError(f"{path} is not valid YAML{where}: fix the syntax there.") from None
+    except ValueError:  # an integer of thousands of digits (Python reads at most 4300)
+        raise UserError(f"{path} holds a number too long to read: write it with fewer digits.") from None
     if not isinstance(params, dict):
         raise UserError(f"{path} must be a mapping of settings: see the README's params.yaml section.")
     for key in ("profile", "profiles", "methods", "paths"):
@@ -92,30 +96,38 @@ def get_profile(params: dict, name: str | None = None) -> Profile:
         raise unknown("profile", name, profiles, " (params.yaml 'profiles')")
     raw = resolve_profile(profiles, name)
     methods = list(raw["methods"]) + _swept_methods(params, name, raw)
+    if len(methods) > MAX_LIST:
+        raise UserError(f"profile '{name}' runs {len(methods):,} methods (listed and swept), more than {MAX_LIST:,}: "
+                        "split the study into several profiles.")
     if len(set(methods)) != len(methods):
-        twice = sorted({m for m in methods if methods.count(m) > 1})
+        twice = sorted(m for m, times in collections.Counter(methods).items() if times > 1)
         raise UserError(f"profile '{name}' runs {', '.join(twice)} twice (listed and swept?): list each method once.")
     sources = validate(ProfileSettings, raw, f"profiles.{name}").dataset_sources
     return Profile(name, tuple(raw["tasks"]), tuple(methods), tuple(raw["seeds"]), tuple(sources), raw)
 
 
-def resolve_profile(profiles: dict, name: str, seen: tuple[str, ...] = ()) -> Any:
-    """A profile's own keys deep-merged over its `base` profile's (recursively).
+def resolve_profile(profiles: dict, name: str) -> Any:
+    """A profile's own keys deep-merged over its `base` profile's, and so on down its chain of bases.
 
     Study profiles inherit the quick profile's data, models and protocol this way rather than
     through YAML aliases, which `dvc exp run -S` cannot edit (it rewrites only one of the nodes
-    an alias shares).
+    an alias shares). The chain is read in a loop and at most MAX_BASE_DEPTH long.
     """
-    raw = profiles[name]
-    if not isinstance(raw, dict) or "base" not in raw:
-        return raw
-    base = raw["base"]
-    if base not in profiles:
-        raise UserError(f"profiles.{name}.base: '{base}' is not a profile: use one of {', '.join(profiles)}.")
-    if base == name or base in seen:
-        raise UserError(f"profiles.{name}.base: '{base}' leads back to '{name}': profiles cannot inherit in a circle.")
-    own = {k: v for k, v in raw.items() if k != "base"}
-    return deep_merge(resolve_profile(profiles, base, (*seen, name)), own)
+    chain = [name]  # the profile, then its bases, nearest first
+    while isinstance(profiles[chain[-1]], dict) and "base" in profiles[chain[-1]]:
+        child, base = chain[-1], profiles[chain[-1]]["base"]
+        if not isinstance(base, str) or base not in profiles:
+            raise UserError(f"profiles.{child}.base: '{base}' is not a profile: use one of {', '.join(map(str, profiles))}.")
+        if base in chain:
+            raise UserError(f"profiles.{child}.base: '{base}' leads back to '{child}': profiles cannot inherit in a circle.")
+        if len(chain) > MAX_BASE_DEPTH:
+            raise UserError(f"profiles.{name}.base: its chain of bases is more than {MAX_BASE_DEPTH} profiles long; "
+                            "base it on a profile nearer the start of the chain.")
+        chain.append(base)
+    merged = profiles[chain[-1]]
+    for child in reversed(chain[:-1]):
+        merged = deep_merge(merged, {k: v for k, v in profiles[child].items() if k != "base"})
+    return merged
 
 
 def profile_bases(profiles: dict, name: str) -> list[str]:
@@ -232,6 +244,7 @@ def validate_params(params: dict) -> Params:
     the config dataclasses check the hyperparameters, each value alone where it is written and
     then, with their own cross-field checks, the settings each profile's runs merge.
     """
+    check_shape(params)  # first: aliases and nesting bounded before anything walks the settings (sdmb/core/bounds.py)
     from sdmb.data.behaviour import GenerationConfig  # defers Stable-Baselines3 and Minari to the commands that check params
 
     valid = validate(Params, params)

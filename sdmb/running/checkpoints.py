@@ -8,7 +8,9 @@ in the run's history.json and checked before it is read.
 
 from __future__ import annotations
 
+import errno
 import hashlib
+import os
 import pickle
 from dataclasses import asdict
 from pathlib import Path
@@ -23,6 +25,8 @@ from sdmb.core.layout import HISTORY, MODEL
 from sdmb.models.methods import Dims, PolicyModel, build_config, get_method
 from sdmb.running.trajectories import Normalization
 
+WRITE_FAILURES = (errno.ENOSPC, errno.EDQUOT, errno.EFBIG, errno.EIO)  # a full disk or quota, a too-large file
+TORCH_WRITE_FAILURES = ("file write failed", "PytorchStreamWriter failed", "unexpected pos")  # torch's words for them
 
 
 def save_checkpoint(path: Path, method: str, model: PolicyModel, model_config, dims: Dims,
@@ -36,11 +40,26 @@ def save_checkpoint(path: Path, method: str, model: PolicyModel, model_config, d
         "state_dict": {k: v.detach().cpu() for k, v in model.state_dict().items()},
         "meta": meta,
     }
-    with atomic_path(path) as tmp:
-        torch.save(payload, tmp)
-        digest = file_hash(tmp)
+    digest = save_plain(payload, path)
     note_made_hash(digest)  # made here: later stages accept it even where it differs from git's record
     return digest
+
+
+def save_plain(payload: dict, path: Path) -> str:
+    """torch.save to `path` atomically; return its sha256. A write that fails (a full disk: torch's
+    RuntimeError or an OSError) is one UserError, and atomic_path leaves no partial file behind."""
+    try:
+        with atomic_path(path) as tmp:
+            torch.save(payload, tmp)
+            return file_hash(tmp)
+    except (RuntimeError, OSError) as error:
+        if isinstance(error, OSError) and error.errno not in WRITE_FAILURES:
+            raise
+        if isinstance(error, RuntimeError) and not any(sign in str(error) for sign in TORCH_WRITE_FAILURES):
+            raise
+        reason = os.strerror(error.errno) if isinstance(error, OSError) else "torch could not write it, as on a full disk"
+        raise UserError(f"cannot save {path} ({reason}): free space on its disk (or pass another --root) "
+                        "and run the command again.") from None
 
 
 def load_plain(path: Path, map_location="cpu", restore: str = "restore it with `dvc pull`") -> dict:

@@ -23,10 +23,9 @@ import torch
 from tqdm import tqdm
 
 from sdmb.core.errors import UserError
-from sdmb.core.io import atomic_path
-from sdmb.core.schema import Bool, Count, NonNegative, Text
+from sdmb.core.schema import BatchSize, Bool, Count, NonNegative, Text
 from sdmb.models.methods import PolicyModel
-from sdmb.running.checkpoints import load_plain
+from sdmb.running.checkpoints import load_plain, save_plain
 from sdmb.running.runtime import bf16_supported
 from sdmb.running.trajectories import TrajectorySampler
 
@@ -38,7 +37,7 @@ SCHEDULES = ("constant", "linear-warmup", "cosine")
 @dataclass
 class TrainConfig:
     steps: Count = 100_000
-    batch_size: Count = 64
+    batch_size: BatchSize = 64
     lr: NonNegative = 1e-4
     weight_decay: NonNegative = 1e-4
     warmup_fraction: NonNegative = 0.1  # DT: 10k of 100k steps; DSFormer: 10% of training
@@ -183,8 +182,7 @@ def _save_state(path, model, optimizer, scheduler, generator, history, step, run
         "running": running,
         "fingerprint": fingerprint,
     }
-    with atomic_path(path) as tmp:
-        torch.save(state, tmp)
+    save_plain(state, path)
 
 
 def _load_state(path: Path) -> dict | None:
