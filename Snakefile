@@ -12,11 +12,19 @@ import sys
 from sdmb.core.errors import UserError
 from sdmb.core.io import read_json
 from sdmb.data.tasks import get_task
+from sdmb.pipeline.config import load_params
 from sdmb.pipeline.dvc_stages import commit_for_dvc
 from sdmb.pipeline.freshness import record, settle
 from sdmb.pipeline.jobs import Graph
 from sdmb.pipeline.resources import ProfileResources
 from sdmb.pipeline.stages import plan, resolve
+
+
+try:  # sdmb's own loader first: it bounds nesting and aliases while reading, where Snakemake's would recurse or copy
+    load_params("params.yaml")
+except UserError as error:
+    print(f"sdmb: error: {error}", file=sys.stderr)
+    sys.exit(2)
 
 
 configfile: "params.yaml"

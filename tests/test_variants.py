@@ -23,7 +23,7 @@ SWEPT = [
     "sdmb@beta=0", "sdmb@beta=0.001", "sdmb@beta=0.1", "sdmb@beta=1",
     "sdmb@lam=0", "sdmb@lam=0.01", "sdmb@lam=0.1",
     "sdmb@reward_weight=0", "sdmb@reward_weight=0.1",
-    "sdmb@reward_target=reward",
+    "sdmb@reward_target=return_to_go",  # the default is the paper as written, R_t = the reward
     "sdmb@bottleneck_layer=blocks.-1.attn.attn_lif", "sdmb@bottleneck_layer=blocks.-1.attn.q_lif",
 ]
 
