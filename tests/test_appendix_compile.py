@@ -36,6 +36,14 @@ def test_frozen_default_profile_appendix_compiles_in_six_pages(tmp_path):
     _check(compile_pdf(paths.paper / "appendix.tex", tmp_path / "appendix.pdf"), MAX_PAGES_FROZEN)
 
 
+def test_frozen_appendix_compiles_from_the_repository_root(tmp_path):
+    """As a reader runs it from a clone's root (`pdflatex -output-directory=... paper/appendix.tex`): the figure
+    paths hold wherever pdflatex runs from the .tex's folder or any folder above it up to the root."""
+    params = load_params(ROOT / "params.yaml")
+    paths = Paths(ROOT / Paths.for_profile(params, get_profile(params).name).root)
+    _check(compile_pdf(paths.paper / "appendix.tex", tmp_path / "appendix.pdf", run_from=ROOT), MAX_PAGES_FROZEN)
+
+
 @pytest.mark.slow
 def test_smoke_profile_appendix_compiles(smoke_made_by_snakemake, tmp_path):
     params = load_params(smoke_made_by_snakemake / "params.yaml")

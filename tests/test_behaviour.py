@@ -310,3 +310,42 @@ def test_a_normalising_learner_keeps_each_policys_scaling_and_its_rollouts_check
     (home / "medium.scaling.json").write_text(json.dumps(scaling))
     with pytest.raises(CorruptArtifact, match="medium.scaling.json"):
         prepare_dataset("pendulum-medium", tmp_path / "other", SOURCES, normalised, tmp_path / "behaviour")
+
+
+# ------------------------------------------------------------------------------ the progress bar
+def test_the_bars_total_is_the_steps_the_learner_really_takes(tmp_path):
+    """SB3 collects whole rollouts until it has total_timesteps: PPO's 384-step rollouts make 1000 steps 1152, and
+    the bar's total says so from the start (it ran to 30720/30000 on the smoke domain)."""
+    import sdmb.data.behaviour as behaviour
+
+    totals = []
+    update = behaviour.tqdm.update
+
+    def watched(bar, n=1):  # the total the bar shows at each update
+        totals.append(bar.total)
+        return update(bar, n)
+
+    generation = dataclasses.replace(TINY, total_timesteps=1000, eval_every=10_000, eval_episodes=1,
+                                     calibration_episodes=2, hyperparameters={"n_steps": 384, "batch_size": 128,
+                                                                              "n_epochs": 1})
+    with pytest.MonkeyPatch.context() as patch, minari_root(tmp_path / "minari"):  # the replay is written there
+        patch.setattr(behaviour.tqdm, "update", watched)
+        run = behaviour._learn(get_task("pendulum-medium"), tmp_path, generation, target=1.0)
+    assert run.num_timesteps == 1152 and run.bar.n == 1152
+    assert set(totals) == {1152}
+
+
+@pytest.mark.parametrize("algorithm, settings, total, taken", [
+    ("ppo", {"n_steps": 64, "batch_size": 32, "n_epochs": 1}, 300, 320),
+    ("sac", {"train_freq": (7, "step"), "learning_starts": 1_000}, 300, 301),
+    ("sac", {"learning_starts": 1_000}, 300, 300),
+])
+def test_learner_steps_equal_what_sb3_takes(algorithm, settings, total, taken):
+    import gymnasium as gym
+
+    from sdmb.data.behaviour import ALGORITHMS, learner_steps
+
+    model = ALGORITHMS[algorithm]("MlpPolicy", gym.make("Pendulum-v1"), device="cpu", seed=0, **settings)
+    assert learner_steps(model, total) == taken
+    model.learn(total)
+    assert model.num_timesteps == taken

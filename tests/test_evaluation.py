@@ -118,3 +118,14 @@ def test_context_windows_are_left_padded_and_returns_to_go_decrease():
     # InvertedPendulum pays 1 per step alive: the return-to-go drops by 1/100 per step.
     assert rtg2[0, :, 0].tolist() == pytest.approx([1.5, 1.49, 1.48])
     assert torch.all(actions2[:, -1] == 0)  # the current step's action is not known yet
+
+
+def test_evaluation_shows_a_bar_over_its_episodes_on_stderr(capsys):
+    """Every (target, episode) is counted once it ends, cut episodes included; the bar names the run."""
+    model = _small_model("bc")
+    settings = EvalSettings(episodes=3, seed=0, max_episode_steps=3)  # every episode cut at 3 steps: still counted
+    rollout(model, TASK, _normalization(), [None, None], settings, REFERENCE, run="pendulum-medium/bc/seed0")
+    bar = capsys.readouterr().err.replace("\r", "\n").strip().splitlines()[-1]
+    assert "evaluate pendulum-medium/bc/seed0" in bar and "6/6" in bar and "episode" in bar and "step 3/3" in bar
+    rollout(model, TASK, _normalization(), [None], settings, REFERENCE, show_progress=False)
+    assert capsys.readouterr().err == ""

@@ -358,11 +358,13 @@ def test_energy_table_has_components_in_rows_and_methods_in_columns(workspace):
     table = _pivot(md, "4")
     assert table["total"]["SDMB"] == "50.0 ± 0.0" and table["total"]["SDMB paper"] == "48.3"
     assert table["total"]["DT"] == "400.0 ± 0.0" and table["total"]["DT paper"] == "410.5"
-    assert table["SDMB below PSSA (%)"]["SDMB"] == "50.0 ± 0.0" and table["SDMB below PSSA (%)"]["SDMB paper"] == "49.7"
+    saving = table["SDMB total vs PSSA's"]
+    assert saving["SDMB"] == "50.0 ± 0.0% below" and saving["SDMB paper"] == "49.7% below"
     assert table["embedding"]["SDMB w/o entropy"] == "" and "SDMB w/o entropy paper" not in table["embedding"]
     assert "Missing energy.json (see tables.csv): column SDMB w/o entropy" in _footnotes(md, "4")
     long = _section(md, "Detail")
-    assert "Total energy below PSSA's: SDMB 50.0% ± 0.0 (n=3), Δ +0.3 points (paper: SDMB 49.7%; 49.7% from its table 4)." in long
+    assert ("Total energy against PSSA's: SDMB 50.0 ± 0.0% below (n = 3), saving Δ +0.3 points against the paper's "
+            "(paper: SDMB 49.7% below; 49.7% below from its table 4).") in long
     assert "| total | 400.0 ± 0.0 | 410.5 | -10.5 |" in long
 
 
@@ -375,11 +377,11 @@ def test_energy_totals_have_a_row_per_task_and_the_papers_row_last(workspace):
     grid = energy_totals_grid([first, other])
     labels = [f"{c.group} {c.label}".strip() for c in grid.columns]
     assert labels[:4] == ["Task", "total (µJ) DT", "total (µJ) PSSA", "total (µJ) SDMB"]
-    assert "SDMB below PSSA (%) SDMB" in labels
+    assert "SDMB total vs PSSA's SDMB" in labels
     rows = {r[0].text: [c.text for c in r[1:]] for r in grid.rows}
     assert list(rows) == [TASK_MR, "walker2d-medium", f"paper ({TASK_MR})"]
     assert rows[TASK_MR][:3] == ["400.0 ± 0.0", "100.0 ± 0.0", "50.0 ± 0.0"] == rows["walker2d-medium"][:3]
-    assert rows[f"paper ({TASK_MR})"][:3] == ["410.5", "96.1", "48.3"] and rows[f"paper ({TASK_MR})"][-1] == "49.7"
+    assert rows[f"paper ({TASK_MR})"][:3] == ["410.5", "96.1", "48.3"] and rows[f"paper ({TASK_MR})"][-1] == "49.7% below"
     assert grid.rules == {2} and any("SDMB w/o entropy" in f for f in grid.footnotes)
 
 
@@ -439,6 +441,58 @@ def test_figures_are_grids_written_and_linked(workspace):
     assert "one panel per task: mean over seeds (up to 3)" in tex and "one row per protocol" in tex
 
 
+def _drawn(fig):
+    """The figure laid out as when saved, and its renderer, for the extents of what it shows."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+
+    FigureCanvasAgg(fig).draw()
+    return fig.canvas.get_renderer()
+
+
+def _overlapping(texts, renderer) -> list[tuple[str, str]]:
+    boxes = [(t.get_text(), t.get_window_extent(renderer)) for t in texts if t.get_visible() and t.get_text()]
+    return [(a, b) for i, (a, box) in enumerate(boxes) for b, other in boxes[i + 1:] if box.overlaps(other)]
+
+
+def test_energy_figure_groups_components_on_linear_axes_with_the_legend_outside(workspace):
+    from sdmb.reports.figures import _energy_breakdown
+    from sdmb.reports.paper import ENERGY_COMPONENTS
+    from sdmb.reports.statistics import Summary
+
+    report = assemble_report(workspace["paths"], workspace["plan"], SETTINGS)
+    first = report.energy[0]
+    other = dataclasses.replace(first, task="walker2d-medium", reductions={"sdmb": Summary(-29.0, 2.0, 3)})
+    fig = _energy_breakdown([first, other])
+    renderer = _drawn(fig)
+    ours, paper, tasks = fig.axes  # the paper's task's components, the paper's table 4, SDMB vs PSSA per task
+    parts = [c for c in ENERGY_COMPONENTS if c != "total"]
+    measured = [m for m in first.methods if first.cells[("total", m)].summary is not None]  # SDMB w/o entropy has none
+    assert [ax.get_yscale() for ax in fig.axes] == ["linear"] * 3
+    bars = [p for p in ours.patches]
+    assert len(bars) == len(parts) * len(measured) and {b.get_y() for b in bars} == {0.0}  # side by side, not stacked
+    assert sorted(b.get_height() for b in bars) == pytest.approx(sorted(
+        first.cells[(p, m)].summary.mean for p in parts for m in measured))
+    assert len(paper.patches) == len(parts) * 3  # DT, PSSA and SDMB have paper values
+    assert [t.get_text() for t in tasks.get_yticklabels()] == [TASK_MR, "walker2d-medium"]
+    assert sorted(b.get_width() for b in tasks.patches) == pytest.approx([-50.0, 29.0])  # relative totals: minus the saving
+    assert all(ax.get_legend() is None for ax in fig.axes) and len(fig.legends) == 1
+    legend = fig.legends[0].get_window_extent(renderer)
+    assert not any(legend.overlaps(ax.get_window_extent(renderer)) for ax in fig.axes)
+    for ax in fig.axes:
+        assert _overlapping(ax.get_xticklabels() + ax.get_yticklabels(), renderer) == [], ax.get_title()
+
+
+def test_aggregate_figure_titles_do_not_overlap(workspace):
+    from sdmb.reports.figures import _aggregate_intervals
+
+    report = assemble_report(workspace["paths"], workspace["plan"], SETTINGS)
+    fig = _aggregate_intervals({p: a for p, a in report.aggregates.items() if a.estimates})
+    renderer = _drawn(fig)
+    titles = [ax.title for ax in fig.axes] + [sub._suptitle for sub in fig.subfigs]
+    assert _overlapping(titles, renderer) == []
+    assert len(fig.subfigs) == 3 and {t.get_text() for t in titles} >= {"IQM", "Optimality gap (γ = 100)", "protocol 'best'"}
+
+
 def test_manifest_hashes_inputs_and_outputs(workspace):
     manifest = read_json(workspace["out"].manifest)
     assert manifest["profile"] == "synthetic" and set(manifest["git"]) == {"commit", "dirty"}
@@ -477,9 +531,53 @@ def test_appendix_has_every_table_in_the_papers_layout(workspace):
     assert "E_{\\mathrm{MAC}} = 4.6" in tex and r"\toprule" in tex and r"\bottomrule" in tex
     assert r"50\% of 10 \& more\_things \#1" in tex
     assert (workspace["root"] / "results" / "tables.csv").as_posix().replace("_", r"\_") in tex.replace(r"/\allowbreak{}", "/")
-    for path in re.findall(r"\\includegraphics\[[^]]*\]\{([^}]*)\}", tex):
-        assert path.startswith("../results/figures/") and (workspace["tex"].parent / path).exists()
+    folders = re.search(r"\\graphicspath\{((?:\{[^}]*\})+)\}", tex).group(1)[1:-1].split("}{")
+    assert folders[0] == "../results/figures/"  # from the .tex's folder first, then from the folders above it
+    for name in re.findall(r"\\includegraphics\[[^]]*\]\{([^}]*)\}", tex):
+        assert "/" not in name and (workspace["tex"].parent / folders[0] / name).exists()
     assert all(ord(c) < 128 for c in tex)
+
+
+def test_headings_name_their_table(workspace):
+    for line in workspace["md"].splitlines():
+        if line.startswith("#"):
+            assert line.count("(") == line.count(")") and not re.match(r"#+ Table \w+: \w+\)", line), line
+
+
+def test_one_seed_shows_its_value_alone_and_a_saving_says_its_direction():
+    from sdmb.reports.grids import fmt_energy, fmt_saving, fmt_summary
+    from sdmb.reports.statistics import Summary
+
+    assert (fmt_summary(Summary(40.0, 0.0, 1)), fmt_summary(Summary(40.0, 0.0, 3))) == ("40.0", "40.0 ± 0.0")
+    assert (fmt_energy(Summary(0.9, 0.0, 1)), fmt_energy(Summary(0.9, 0.01, 2))) == ("0.9", "0.9 ± 0.01")
+    assert (fmt_saving(Summary(-29.0, 0.0, 1)), fmt_saving(Summary(49.7, 2.5, 3))) == ("29.0% above", "49.7 ± 2.5% below")
+
+
+def test_a_total_above_pssas_reads_above_not_a_negative_saving(workspace):
+    from sdmb.reports.grids import SAVING_LABEL, energy_grid
+    from sdmb.reports.statistics import Summary
+
+    report = assemble_report(workspace["paths"], workspace["plan"], SETTINGS)
+    above = dataclasses.replace(report.energy[0], reductions={"sdmb": Summary(-29.0, 3.7, 3)})
+    grid = energy_grid([above])
+    row = next(r for r in grid.rows if not isinstance(r, Section) and r[0].text == SAVING_LABEL)
+    assert [c.text for c in row if c.text][1:] == ["29.0 ± 3.7% above", "49.7% below"]
+
+
+def test_the_appendix_sets_symbols_as_math_and_punctuates_its_protocols(workspace):
+    tex = workspace["tex"].read_text()
+    assert escape("R_t = return-to-go, max_episode_steps") == r"$R_t$ = return-to-go, max\_episode\_steps"
+    assert "$R_t$ = return-to-go" in tex and r"R\_t" not in tex  # the reading footnote
+    assert ".;" not in tex and "scores.;" not in tex
+    assert escape("rerun `sdmb evaluate`") == r"rerun \texttt{sdmb evaluate}" and not re.search(r"`[^`]+`", tex)
+
+
+@pytest.mark.skipif(shutil.which("pdflatex") is None, reason="pdflatex is not installed")
+def test_the_appendix_finds_its_figures_from_the_tree_root_as_from_its_own_folder(workspace, tmp_path):
+    """pdflatex resolves graphics against the folder it runs in: `pdflatex paper/appendix.tex` from the root too."""
+    compiled = compile_pdf(workspace["tex"], tmp_path / "appendix.pdf", run_from=workspace["root"])
+    assert compiled.pdf.read_bytes()[:4] == b"%PDF" and "not found" not in compiled.log
+    assert compiled.pages == compile_pdf(workspace["tex"], tmp_path / "beside.pdf").pages
 
 
 def test_hyperparameters_state_shared_settings_once_and_mark_overrides():
@@ -540,8 +638,10 @@ def test_a_smoke_sized_report_with_a_plugin_method_and_an_empty_one(tmp_path):
     out = build_tables(paths, plan, settings)
     md = out.tables_md.read_text()
     row = _pivot(md, "Ea")[TASK_SMOKE]
-    assert (row["DT"], row["newmethod"]) == ("40.0 ± 0.0", "40.0 ± 0.0")  # a tie: nothing in bold
-    assert _pivot(md, "Eb")[TASK_SMOKE]["DT"] == "43.0 ± 0.0"
+    assert (row["DT"], row["newmethod"]) == ("40.0", "40.0")  # a tie: nothing in bold; one seed: no "± 0.0"
+    assert _pivot(md, "Eb")[TASK_SMOKE]["DT"] == "43.0"
+    assert "### Table Ea: Tasks not in the paper (protocol: last)" in md  # not "### Table Ea: last)"
+    assert "one seed per cell (n = 1: its value alone, no spread)" in _section(md, "Table Ea:", "###")
     assert "| DT | 1 | 40.0 (one run per task: no CI) |" in _section(md, "Aggregate statistics")
     assert "No task of this table is in the profile." in _section(md, "Table 1")
     assert "Missing energy.json (see tables.csv): column DT" in _footnotes(md, "4")  # dt is an energy method

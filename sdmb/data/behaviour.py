@@ -36,6 +36,8 @@ from stable_baselines3 import PPO, SAC
 from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.monitor import Monitor
+from stable_baselines3.common.on_policy_algorithm import OnPolicyAlgorithm
+from stable_baselines3.common.type_aliases import TrainFrequencyUnit
 from stable_baselines3.common.utils import set_random_seed
 from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
 from tqdm.auto import tqdm
@@ -231,6 +233,19 @@ def train_behaviour(domain: str, behaviour_root: Path, generation: GenerationCon
     return read_json(home / BEHAVIOUR_RECORD)
 
 
+def learner_steps(model: BaseAlgorithm, total_timesteps: int) -> int:
+    """The environment steps SB3's learn(total_timesteps) really takes: it collects whole rollouts (PPO's n_steps,
+    an off-policy learner's train_freq steps, per environment) until it has total_timesteps, so it ends on the
+    first multiple of a rollout at or past them (PPO's 2048 x 15 = 30720 for 30000)."""
+    if isinstance(model, OnPolicyAlgorithm):
+        per_env = model.n_steps
+    else:  # an off-policy learner's n_steps is its n-step return, not its rollout
+        frequency = getattr(model, "train_freq", None)
+        per_env = frequency.frequency if getattr(frequency, "unit", None) == TrainFrequencyUnit.STEP else 1
+    rollout = per_env * model.n_envs
+    return -(-total_timesteps // rollout) * rollout
+
+
 def _learn(task: Task, folder: Path, generation: GenerationConfig, target: float) -> _Checkpoints:
     """Run the SB3 learner on a recorded environment; the callback keeps checkpoints and the replay."""
     recorder = _Recorder(make_env(task), seed=generation.seed)
@@ -246,6 +261,7 @@ def _learn(task: Task, folder: Path, generation: GenerationConfig, target: float
         # then be recorded as requested and fail the dataset stage's check of the settings
         model = algorithm("MlpPolicy", learner_env, seed=generation.seed, device="cpu", verbose=0,
                           **copy.deepcopy(generation.hyperparameters))
+        checkpoints.bar.total = learner_steps(model, generation.total_timesteps)
         model.learn(total_timesteps=generation.total_timesteps, callback=checkpoints)
         checkpoints.finish()
     finally:
@@ -414,6 +430,8 @@ class _Checkpoints(BaseCallback):
         self.bar = tqdm(total=generation.total_timesteps, desc=desc, unit="step", mininterval=2)
 
     def _on_step(self) -> bool:
+        if self.num_timesteps > self.bar.total:  # a schedule learner_steps cannot foresee: never past the total
+            self.bar.total = self.num_timesteps
         self.bar.update(self.num_timesteps - self.bar.n)
         if self.num_timesteps >= self.next_eval:
             self.next_eval += self.generation.eval_every

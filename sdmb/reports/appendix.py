@@ -72,13 +72,31 @@ PREAMBLE = r"""\documentclass[10pt]{article}
   \resizebox{\linewidth}{!}{\usebox{\fitbox}}\else\usebox{\fitbox}\fi}"""
 
 
+# A one-letter symbol at time step t standing alone in prose ("R_t = return-to-go", "r_t"): set as math ($R_t$),
+# not as the literal "R\_t"; identifiers and paths (max_episode_steps, a_t.py, x/r_t) are left as text.
+_CODE = re.compile(r"`([^`\n]+)`")  # a markdown code span: "rerun `sdmb evaluate`" (not LaTeX's `quotes')
+_SUBSCRIPTED = re.compile(r"(?<![\w/.\\-])([A-Za-z])_(t)(?![\w/-]|\.\w)")
+
+
 def escape(text: Any) -> str:
     """Text safe in LaTeX: special characters escaped, known symbols as math, other non-ASCII as '?'.
 
     A slash may break a line after it, so that paths and dataset ids fit their columns.
     """
+    spans = _CODE.split(str(text))  # [prose, code, prose, ...]: markdown's `code` spans set in typewriter
+    return "".join(_escape_prose(span) if i % 2 == 0 else rf"\texttt{{{_escape_text(span)}}}"
+                   for i, span in enumerate(spans))
+
+
+def _escape_prose(text: str) -> str:
+    pieces = _SUBSCRIPTED.split(text)  # [text, letter, subscript, text, ...]
+    return "".join(_escape_text(piece) if i % 3 == 0 else (f"${piece}_" if i % 3 == 1 else f"{piece}$")
+                   for i, piece in enumerate(pieces))
+
+
+def _escape_text(text: str) -> str:
     out = []
-    for char in str(text):
+    for char in text:
         if char in _SPECIAL:
             out.append(_SPECIAL[char])
         elif char == "/":  # let long paths and dataset ids break across lines
@@ -196,12 +214,14 @@ def render_appendix(report: Report, params: Mapping[str, Any] | None, figures: l
 
 def _settings(report: Report, params: Mapping[str, Any]) -> str:
     seeds = ", ".join(map(str, report.seeds)) or "none"
-    protocols = "; ".join(rf"\emph{{{escape(PROTOCOL_LABELS[p])}}}: {escape(PROTOCOL_TEXT[p])}" for p in PROTOCOLS)
+    # Each protocol's sentence without its full stop: they are joined by semicolons into one sentence.
+    protocols = "; ".join(rf"\emph{{{escape(PROTOCOL_LABELS[p])}}}: {escape(PROTOCOL_TEXT[p].rstrip('.'))}"
+                          for p in PROTOCOLS)
     return "\n\n".join([
         r"\subsection{Setup}",
         rf"Seeds {escape(seeds)} per task and method; evaluation episodes: {escape(report.episodes.text())}. "
         r"Normalised score $= 100\,(R - R_{\min}) / (R_{\max} - R_{\min})$, mean $\pm$ std over seeds "
-        rf"(population std). Each score table is given under three protocols: {protocols}",
+        rf"(population std). Each score table is given under three protocols: {protocols}.",
         render_grid(dataset_grid(report)),
         render_grid(hyperparameter_grid(params, report.profile_name), floating=True),
     ])
@@ -244,14 +264,30 @@ def _energy_grids(tables) -> list[str]:
     return grids
 
 
+def figure_folders(figures_dir: str | os.PathLike, tex_dir: str | os.PathLike) -> list[str]:
+    """The figures' folder as seen from the .tex's folder and from each folder above it, up to the tree's root
+    (the folder holding both) or, higher, the folder the appendix is written from (the repository's root).
+
+    pdflatex resolves a graphic's relative path against the folder it runs in, not the .tex's, and cannot
+    learn the .tex's folder: \\graphicspath lists these, so that `pdflatex paper/appendix.tex` from the root
+    finds the figures as well as `pdflatex appendix.tex` in paper/. All relative: the file moves with the tree.
+    """
+    figures, folder = Path(figures_dir).resolve(), Path(tex_dir).resolve()
+    ancestors = [folder, *folder.parents]
+    tops = [Path(os.path.commonpath([figures, folder]))] + [Path.cwd().resolve()]
+    top = max(ancestors.index(t) for t in tops if t in ancestors)
+    return list(dict.fromkeys(Path(os.path.relpath(figures, a)).as_posix() + "/" for a in ancestors[:top + 1]))
+
+
 def _figures(figures: list[Figure], figures_dir: str | os.PathLike, out_path: str | os.PathLike) -> str:
     out = [r"\subsection{Figures}"]
-    base = Path(out_path).resolve().parent
+    folders = "".join(f"{{{folder}}}" for folder in figure_folders(figures_dir, Path(out_path).resolve().parent))
+    if any(figure.path(figures_dir, "pdf").exists() for figure in figures):
+        out.append(rf"\graphicspath{{{folders}}}")
     for figure in figures:
         pdf = figure.path(figures_dir, "pdf")
         if pdf.exists():
-            rel = Path(os.path.relpath(pdf.resolve(), base)).as_posix()
-            graphic = rf"\includegraphics[width=\linewidth,height=0.2\textheight,keepaspectratio]{{{rel}}}"
+            graphic = rf"\includegraphics[width=\linewidth,height=0.2\textheight,keepaspectratio]{{{pdf.name}}}"
         else:
             graphic = rf"\fbox{{figure {escape(pdf.name)} not built: run \texttt{{sdmb tables}}}}"
         caption = rf"{{{escape(figure.title)}. {escape(figure.caption)}}}\label{{fig:{_label(figure.stem)}}}"
@@ -276,10 +312,12 @@ class Compiled:
     log: str
 
 
-def compile_pdf(tex_path: str | os.PathLike, pdf_path: str | os.PathLike | None = None) -> Compiled | None:
+def compile_pdf(tex_path: str | os.PathLike, pdf_path: str | os.PathLike | None = None,
+                run_from: str | os.PathLike | None = None) -> Compiled | None:
     """Build the PDF (beside the .tex unless pdf_path says where) with pdflatex; None when pdflatex is absent.
 
-    Raises RuntimeError with the log's tail on a LaTeX error.
+    run_from: the folder pdflatex runs in (default: the .tex's), as a user might run it from the repository's root.
+    Raises RuntimeError with the log's tail on a LaTeX error (a figure not found is one).
     """
     if shutil.which("pdflatex") is None:
         return None
@@ -287,11 +325,13 @@ def compile_pdf(tex_path: str | os.PathLike, pdf_path: str | os.PathLike | None 
     if not tex_path.exists():
         raise UserError(f"there is no appendix at {tex_path}: write it first with `sdmb appendix`.")
     pdf = Path(pdf_path) if pdf_path is not None else tex_path.with_suffix(".pdf")
+    folder = Path(run_from).resolve() if run_from is not None else tex_path.parent
     with tempfile.TemporaryDirectory() as build:
         for _ in range(2):  # cross-references settle on the second pass
             done = subprocess.run(
-                ["pdflatex", "-interaction=nonstopmode", "-halt-on-error", f"-output-directory={build}", tex_path.name],
-                cwd=tex_path.parent, capture_output=True, text=True, timeout=300,
+                ["pdflatex", "-interaction=nonstopmode", "-halt-on-error", f"-output-directory={build}",
+                 os.path.relpath(tex_path, folder)],
+                cwd=folder, capture_output=True, text=True, timeout=300,
             )
             if done.returncode != 0:
                 tail = "\n".join(done.stdout.splitlines()[-25:])

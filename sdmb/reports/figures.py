@@ -22,7 +22,7 @@ from rliable import plot_utils  # noqa: E402
 from sdmb.core.io import atomic_path  # noqa: E402
 from sdmb.models.methods import builtin_methods  # noqa: E402
 from sdmb.reports.collect import LAST_K, PROTOCOL_LABELS, learning_curve, order_methods  # noqa: E402
-from sdmb.reports.paper import ENERGY_COMPONENTS, ENERGY_TASK, display_name  # noqa: E402
+from sdmb.reports.paper import ENERGY_COMPONENTS, ENERGY_TASK, PAPER_ENERGY_REDUCTION_PCT, display_name  # noqa: E402
 
 FORMATS = ("png", "pdf")
 _PALETTE = ("#0072B2", "#E69F00", "#009E73", "#D55E00", "#CC79A7", "#56B4E9", "#F0E442", "#000000")
@@ -82,9 +82,12 @@ def figure_plan(report) -> list[tuple[Figure, callable]]:
     energy = [t for t in report.energy if any(c.summary for c in t.cells.values())]
     if energy:
         plan.append((Figure("energy", "Energy breakdown",
-                            f"Theoretical inference energy per component (uJ per inference, paper eq. 14), one panel "
-                            f"per task, mean over seeds (up to {seeds}), beside the paper's {ENERGY_TASK} numbers "
-                            "(hatched)."),
+                            f"Theoretical inference energy per component (uJ per inference, paper eq. 14, linear axis) "
+                            f"of each method on {_shown_energy(energy).task}, mean over seeds (up to {seeds}, bars = one std), beside the "
+                            f"paper's table 4 ({ENERGY_TASK}, hatched, its own axis: its models are larger)"
+                            + ("; right: each SDMB reading's total energy vs PSSA's on every task (paired by seed), "
+                               f"beside the paper's {PAPER_ENERGY_REDUCTION_PCT}% below. Every task's components are in "
+                               "tables.md." if len(_compared_energy(energy)) > 1 else ".")),
                      lambda: _energy_breakdown(energy)))
     return plan
 
@@ -134,13 +137,15 @@ def _learning_curves(report, tasks: list[str]) -> MplFigure:
 
 
 def _aggregate_intervals(aggregates: dict) -> MplFigure:
-    """rliable's interval plot (plot_utils.plot_interval_estimates), drawn on our own Figure: a row per protocol."""
+    """rliable's interval plot (plot_utils.plot_interval_estimates), drawn on our own Figure: a row per protocol,
+    each headed by its protocol, the statistic named over each column."""
     first = next(iter(aggregates.values()))
     names = list(next(iter(first.estimates.values())))
     methods = list(dict.fromkeys(m for agg in aggregates.values() for m in agg.methods))
-    fig = MplFigure(figsize=(2.0 * len(names), (0.3 * len(methods) + 0.8) * len(aggregates)))
-    axes = np.atleast_2d(fig.subplots(len(aggregates), len(names), squeeze=False))
-    for row_axes, (protocol, agg) in zip(axes, aggregates.items()):
+    fig = MplFigure(figsize=(1.2 + 2.1 * len(names), (0.28 * len(methods) + 1.0) * len(aggregates)), layout="constrained")
+    for subfig, (protocol, agg) in zip(np.atleast_1d(fig.subfigures(len(aggregates), 1)), aggregates.items()):
+        subfig.suptitle(f"protocol '{PROTOCOL_LABELS[protocol]}'", fontsize="small", fontweight="bold")
+        row_axes = subfig.subplots(1, len(names), squeeze=False)[0]
         for ax, name in zip(row_axes, names):
             for row, method in enumerate(methods):
                 if method not in agg.estimates:
@@ -153,13 +158,13 @@ def _aggregate_intervals(aggregates: dict) -> MplFigure:
             ax.tick_params(axis="y", length=0)
             ax.tick_params(axis="x", labelsize="small")
             ax.set_ylim(len(methods) - 0.5, -0.5)  # the paper's order, top to bottom
-            title = name + (" (gamma = 100)" if name == "Optimality gap" else "")
-            ax.set_title(f"{title}, {PROTOCOL_LABELS[protocol]}", fontsize="small")
+            ax.set_title(name + (" (γ = 100)" if name == "Optimality gap" else ""), fontsize="small")
             ax.grid(True, axis="x", alpha=0.3)
             ax.spines[["top", "right", "left"]].set_visible(False)
     fig.supxlabel("normalised score", fontsize="small")
-    fig.tight_layout()
     return fig
+
+
 
 
 def _performance_profiles(aggregates: dict) -> MplFigure:
@@ -204,31 +209,82 @@ def _firing_rates(report, tasks: list[str]) -> MplFigure:
     return fig
 
 
+def _shown_energy(tables: list):
+    """The task whose components the energy figure draws: the paper's table 4 task, else the first."""
+    return next((t for t in tables if t.comparable), tables[0])
+
+
+def _compared_energy(tables: list) -> list:
+    """The tasks with an SDMB reading's total set against PSSA's."""
+    return [t for t in tables if any(s is not None for s in t.reductions.values())]
+
+
 def _energy_breakdown(tables: list) -> MplFigure:
+    """Per-component energy as grouped bars on a linear axis: this harness's runs on the paper's task (else the
+    first), the paper's table 4 beside it on its own axis (its models are ~100x larger), and where several tasks
+    ran, each SDMB reading's total against PSSA's per task: the one number that differs between tasks."""
     parts = [c for c in ENERGY_COMPONENTS if c != "total"]
-    shades = dict(zip(parts, ("#4C72B0", "#DD8452", "#55A868", "#C44E52")))
-    fig, axes = _panels(len(tables), 3.6, 2.8)
-    for ax, table in zip(axes, tables):
-        bars = []  # (label, [uJ per part], from the paper?)
-        for method in table.methods:
-            mine = [table.cells[(p, method)].summary for p in parts]
-            if all(s is not None for s in mine):
-                bars.append((display_name(method), [s.mean for s in mine], False))
-            paper = [table.cells[(p, method)].paper for p in parts]
-            if all(v is not None and v.mean is not None for v in paper):
-                bars.append((f"{display_name(method)}\n(paper)", [v.mean for v in paper], True))
-        for x, (_, values, paper) in enumerate(bars):
-            bottom = 0.0
-            for part, value in zip(parts, values):
-                ax.bar(x, value, 0.7, bottom=bottom, color=shades[part], hatch="//" if paper else None,
-                       edgecolor="k", linewidth=0.5, label=part if x == 0 else None)
-                bottom += value
-        ax.set_xticks(range(len(bars)))
-        ax.set_xticklabels([b[0] for b in bars], fontsize="x-small")
-        ax.set_yscale("log")  # the paper's reference-sized models cost ~100x the CPU-sized ones
-        ax.set_title(table.task, fontsize="medium")
+    shown = _shown_energy(tables)
+    ours = {m: [shown.cells[(p, m)].summary for p in parts] for m in shown.methods}
+    ours = {m: s for m, s in ours.items() if all(x is not None for x in s)}
+    paper = {m: [shown.cells[(p, m)].paper for p in parts] for m in shown.methods}
+    paper = {m: [v.mean for v in values] for m, values in paper.items()
+             if all(v is not None and v.mean is not None for v in values)}
+    compared = _compared_energy(tables)
+    panels = [p for p in ("ours", "paper", "tasks") if {"ours": ours, "paper": paper, "tasks": len(compared) > 1}[p]]
+    group = lambda methods: max(0.8, 0.13 * len(methods))  # noqa: E731  inches per component: its label fits
+    widths = {"ours": 0.6 + len(parts) * group(ours), "paper": 0.6 + len(parts) * group(paper), "tasks": 3.4}
+    fig = MplFigure(figsize=(sum(widths[p] for p in panels), 3.6), layout="constrained")
+    axes = fig.subplots(1, len(panels), squeeze=False, width_ratios=[widths[p] for p in panels])[0]
+    handles = {}
+    for ax, panel in zip(axes, panels):
+        if panel == "tasks":
+            _energy_against_pssa(ax, compared, handles)
+            continue
+        values = ours if panel == "ours" else paper
+        width = 0.8 / len(values)
+        for i, (method, summaries) in enumerate(values.items()):
+            means = [s.mean for s in summaries] if panel == "ours" else summaries
+            spread = [s.std if s.n > 1 else 0.0 for s in summaries] if panel == "ours" else []
+            x = np.arange(len(parts)) + (i - (len(values) - 1) / 2) * width
+            bars = ax.bar(x, means, width, yerr=spread if any(spread) else None, capsize=1.5, color=color(method),
+                          edgecolor="k", linewidth=0.4, hatch="//" if panel == "paper" else None,
+                          error_kw={"linewidth": 0.6})
+            ax.bar_label(bars, labels=[f"{v:.3g}" for v in means], rotation=90, padding=2, fontsize=5)
+            handles.setdefault(display_name(method), bars)
+        ax.set_xticks(np.arange(len(parts)))
+        ax.set_xticklabels([p.replace("-", "-\n") for p in parts], fontsize="x-small")  # no label runs into the next
+        ax.tick_params(axis="y", labelsize="x-small")
+        ax.set_ylim(0, ax.get_ylim()[1] * 1.25)  # room for the value labels
+        ax.set_ylabel("energy per inference (µJ)", fontsize="small")
         ax.grid(True, axis="y", alpha=0.3)
-        ax.legend(fontsize="x-small")
-    axes[0].set_ylabel("energy per inference (uJ, log)", fontsize="small")
-    fig.tight_layout()
+        ax.set_title(f"this harness: {shown.task}" if panel == "ours" else f"the paper's table 4: {ENERGY_TASK}",
+                     fontsize="small")
+    fig.legend(list(handles.values()), list(handles), loc="outside lower center", ncol=min(len(handles), 6),
+               fontsize="x-small", frameon=False)
     return fig
+
+
+def _energy_against_pssa(ax, tables: list, handles: dict) -> None:
+    """Each SDMB reading's total energy relative to PSSA's (paired by seed), per task, beside the paper's."""
+    readings = list(dict.fromkeys(m for t in tables for m in t.reductions))
+    height = 0.8 / len(readings)
+    for i, method in enumerate(readings):
+        y = np.arange(len(tables)) + (i - (len(readings) - 1) / 2) * height
+        found = [t.reductions.get(method) for t in tables]
+        means = [-s.mean if s is not None else np.nan for s in found]  # relative total: minus the saving
+        spread = [s.std if s is not None and s.n > 1 else 0.0 for s in found]
+        bars = ax.barh(y, means, height, xerr=spread if any(spread) else None, capsize=1.5, color=color(method),
+                       edgecolor="k", linewidth=0.4, error_kw={"linewidth": 0.6})
+        handles.setdefault(display_name(method), bars)
+    ax.axvline(0, color="k", linewidth=0.6)
+    ax.axvline(-PAPER_ENERGY_REDUCTION_PCT, color="k", linestyle="--", linewidth=0.8)
+    ax.annotate(f"paper: {PAPER_ENERGY_REDUCTION_PCT}% below", (-PAPER_ENERGY_REDUCTION_PCT, 1.0),
+                xycoords=("data", "axes fraction"), xytext=(2, -2), textcoords="offset points", va="top", fontsize=5)
+    ax.set_yticks(np.arange(len(tables)))
+    ax.set_yticklabels([t.task for t in tables], fontsize="x-small")
+    ax.set_ylim(len(tables) - 0.5, -0.5)
+    ax.tick_params(axis="x", labelsize="x-small")
+    ax.set_xlabel("total energy vs PSSA's (%; < 0: below)", fontsize="small")
+    ax.grid(True, axis="x", alpha=0.3)
+    ax.set_title("SDMB's total vs PSSA's, per task", fontsize="small")

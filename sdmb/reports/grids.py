@@ -24,8 +24,8 @@ PROTOCOL_TEXT = {
     "last": "the final evaluation at the primary (first) return-to-go target: what the trained policy scores.",
     "best": "the maximum over every evaluation point and every target: DSFormer's published protocol, "
             "which the paper's PSSA numbers follow (optimistic: it selects on the evaluation itself).",
-    "last3": f"the mean over the last {LAST_K} evaluation points at the primary target: the TD3+BC / CORL "
-             "convention, less noisy than `last`.",
+    "last3": f"the mean over the last {LAST_K} evaluation points at the primary target: a smoothed `last`, "
+             "less noisy than it (this harness's; CORL reports the final and the best score).",
 }
 
 
@@ -36,10 +36,15 @@ def fmt(value: float | None, signed: bool = False) -> str:
     return f"{value:+.1f}" if signed else f"{value:.1f}"
 
 
+def _has_spread(summary) -> bool:
+    """Whether a summary's std says anything: one seed (n = 1) has none, so its cell shows the value alone."""
+    return summary.n > 1 and not math.isnan(summary.std)
+
+
 def fmt_summary(summary) -> str:
     if summary is None:
         return "—"
-    if math.isnan(summary.std):
+    if not _has_spread(summary):
         return fmt(summary.mean)
     return f"{summary.mean:.1f} ± {summary.std:.1f}"
 
@@ -48,8 +53,36 @@ def fmt_energy(summary) -> str:
     """Like fmt_summary, but 3 significant digits below 10 µJ: CPU-sized models cost far less than the paper's."""
     if summary is None or abs(summary.mean) >= 10 or summary.mean == 0:
         return fmt_summary(summary)
-    std = "" if math.isnan(summary.std) else f" ± {summary.std:.2g}"
+    std = f" ± {summary.std:.2g}" if _has_spread(summary) else ""
     return f"{summary.mean:.3g}{std}"
+
+
+SAVING_LABEL = "SDMB total vs PSSA's"  # the row (column group) of each SDMB reading's total energy against PSSA's
+
+
+def saving_words(percent: float) -> str:
+    """'below' or 'above' PSSA's total, from the sign of a saving 100 (1 − total / PSSA's): a reader never
+    has to undo a negative saving ("below ... -29.0")."""
+    return "below" if percent >= 0 else "above"
+
+
+def fmt_saving(summary) -> str:
+    """A saving vs PSSA as its size and direction: '49.7% below', '27.7 ± 3.7% above' (the number is |saving|)."""
+    if summary is None:
+        return "—"
+    size = f"{abs(summary.mean):.1f}" + (f" ± {summary.std:.1f}" if _has_spread(summary) else "")
+    return f"{size}% {saving_words(summary.mean)}"
+
+
+def spread_text(counts: Sequence[int]) -> str:
+    """What a cell's number is, given the seed counts of the cells: 'mean ± std over seeds' and, where a cell
+    has one seed, that it shows that seed's value alone (no spread to give)."""
+    counts = sorted(set(counts))
+    if counts == [1]:
+        return "one seed per cell (n = 1: its value alone, no spread)"
+    seeds = f" ({'/'.join(map(str, counts))} seeds per cell)" if counts else ""
+    single = "; a cell of one seed shows its value alone" if 1 in counts else ""
+    return f"mean ± std over seeds{seeds}{single}"
 
 
 def fmt_paper(value, note: str = "") -> str:
@@ -99,6 +132,12 @@ class Grid:
     rules: set[int] = field(default_factory=set)  # indices of rows preceded by a rule
     footnotes: list[str] = field(default_factory=list)
     key: str = ""  # a label for cross-references
+
+    @property
+    def name(self) -> str:
+        """The title without its 'Table N: ' prefix, for a heading that numbers the table itself."""
+        prefix, colon, rest = self.title.partition(": ")
+        return rest if colon and prefix.startswith("Table ") else self.title
 
     @property
     def groups(self) -> list[tuple[str, int]]:
@@ -188,7 +227,7 @@ def score_grid(table: ScoreTable, protocol: str, n_protocols: int, index: int) -
     if n_protocols > 1:
         number += "abcdefgh"[index]
     caption = (f"{table.caption} Protocol {PROTOCOL_LABELS[protocol]!r}: {PROTOCOL_TEXT[protocol]} "
-               f"Normalised score, mean ± std over seeds{_seeds(table)}; best per task in bold. {_data_source(table)}")
+               f"Normalised score, {_seeds(table)}; best per task in bold. {_data_source(table)}")
     return Grid(number, f"{table.title} (protocol: {PROTOCOL_LABELS[protocol]})", caption, columns, rows,
                 rules={len(rows) - 1}, footnotes=footnotes, key=f"table{table.key}-{protocol}")
 
@@ -245,8 +284,7 @@ def _is(value, best) -> bool:
 
 
 def _seeds(table: ScoreTable) -> str:
-    counts = sorted({len(r.seeds) for r in table.rows if not r.is_mean and r.seeds})
-    return "" if not counts else f" ({'/'.join(map(str, counts))} seed{'s' if counts != [1] else ''} per cell)"
+    return spread_text([len(r.seeds) for r in table.rows if not r.is_mean and r.seeds])
 
 
 def env_versions_note(datasets: Mapping[str, Any]) -> str:
@@ -316,20 +354,19 @@ def energy_grid(tables: list[EnergyTable]) -> Grid:
                     cells.append(Cell("" if cell is None else _paper(cell.paper)))
             rows.append(cells)
         if table.reductions:
-            cells = [Cell("SDMB below PSSA (%)")]
+            cells = [Cell(SAVING_LABEL)]
             for method in methods:
                 mine = table.reductions.get(method)
-                cells.append(Cell("" if mine is None else fmt_summary(mine)))
+                cells.append(Cell("" if mine is None else fmt_saving(mine)))
                 if paired[method]:
-                    cells.append(Cell(fmt(PAPER_ENERGY_REDUCTION_PCT) if method in table.reductions else ""))
+                    cells.append(Cell(paper_saving() if method in table.reductions else ""))
             rows.append(cells)
     footnote = empty.footnote([t.task for t in tables], [display_name(m) for m in methods])
     footnotes += [footnote] if footnote else []
     footnotes += list(dict.fromkeys(note for t in tables for note in t.footnotes))
     footnotes.append("Paper cells not shown: the paper's table 4 has no such value (BC and the ablation are "
-                     f"not in it). SDMB below PSSA: each SDMB reading's 100 (1 − its total / PSSA total), paired by seed; the paper's "
-                     f"{PAPER_ENERGY_REDUCTION_PCT}% is its abstract's.")
-    caption = (f"Theoretical inference energy per component (µJ per inference, paper eq. 14), mean ± std over seeds, "
+                     f"not in it). {SAVING_NOTE}")
+    caption = (f"Theoretical inference energy per component (µJ per inference, paper eq. 14), {_energy_seeds(tables)}, "
                f"beside the paper's table 4, which reports {ENERGY_TASK} only.")
     return Grid("4", "Table 4: energy per component", caption, columns, rows, rules, footnotes, key="table4")
 
@@ -343,7 +380,7 @@ def energy_totals_grid(tables: list[EnergyTable]) -> Grid:
     methods = list(dict.fromkeys(m for t in tables for m in t.methods))
     savings = list(dict.fromkeys(m for t in tables for m in t.reductions))
     columns = [Column("Task", align="l")] + [Column(display_name(m), "total (µJ)") for m in methods]
-    columns += [Column(display_name(m), "SDMB below PSSA (%)") for m in savings]
+    columns += [Column(display_name(m), SAVING_LABEL) for m in savings]
     rows: list[list[Cell] | Section] = []
     empty = _Empty()
     for table in tables:
@@ -351,22 +388,35 @@ def energy_totals_grid(tables: list[EnergyTable]) -> Grid:
         cells += [_energy_cell(table, "total", method, empty) for method in methods]
         for method in savings:
             mine = table.reductions.get(method)
-            cells.append(Cell("" if mine is None else fmt_summary(mine)))
+            cells.append(Cell("" if mine is None else fmt_saving(mine)))
         rows.append(cells)
     paper = [Cell(f"paper ({ENERGY_TASK})")]
     for method in methods:
         value = next((c.paper for t in tables if (c := t.cells.get(("total", method))) is not None), None)
         paper.append(Cell(_paper(value) if value is not None else ""))
-    paper += [Cell(fmt(PAPER_ENERGY_REDUCTION_PCT)) for _ in savings]
+    paper += [Cell(paper_saving()) for _ in savings]
     rows.append(paper)
     footnote = empty.footnote([t.task for t in tables], [display_name(m) for m in methods])
     footnotes = [footnote] if footnote else []
     footnotes.append("Every task's components are in tables.md and in the energy figure; the paper's row is its "
                      f"table 4 ({ENERGY_TASK} only) and its abstract's {PAPER_ENERGY_REDUCTION_PCT}%.")
-    caption = ("Theoretical inference energy per task: total µJ per inference and each SDMB reading's saving vs PSSA "
-               "(paired by seed), mean ± std over seeds.")
+    caption = ("Theoretical inference energy per task: total µJ per inference and each SDMB reading's total against "
+               f"PSSA's (paired by seed), {_energy_seeds(tables)}. {SAVING_NOTE}")
     return Grid("4b", "Table 4b: energy per task", caption, columns, rows, {len(rows) - 1}, footnotes,
                 key="table4b")
+
+
+SAVING_NOTE = (f"{SAVING_LABEL}: each SDMB reading's total energy below (or above) PSSA's, |100 (1 − its total / "
+               f"PSSA's)|, paired by seed; the paper's {PAPER_ENERGY_REDUCTION_PCT}% below is its abstract's.")
+
+
+def paper_saving() -> str:
+    """The paper's claim in the same words: '49.7% below'."""
+    return f"{fmt(PAPER_ENERGY_REDUCTION_PCT)}% {saving_words(PAPER_ENERGY_REDUCTION_PCT)}"
+
+
+def _energy_seeds(tables: list[EnergyTable]) -> str:
+    return spread_text([c.summary.n for t in tables for c in t.cells.values() if c.summary is not None])
 
 
 def _energy_cell(table: EnergyTable, component: str, method: str, empty: _Empty) -> Cell:

@@ -18,7 +18,10 @@ from sdmb.reports.grids import (
                                 fmt,
                                 fmt_energy,
                                 fmt_paper,
+                                fmt_saving,
                                 fmt_summary,
+                                paper_saving,
+                                saving_words,
                                 score_grids,
                                 )
 from sdmb.reports.paper import ENERGY_COMPONENTS, ENERGY_TASK, PAPER_ENERGY_REDUCTION_PCT, PAPER_ONLY_METHODS, display_name
@@ -55,7 +58,7 @@ def render_grid(grid: Grid, level: str = "###") -> str:
             rows.append([f"**{row.text}**"] + [""] * (len(grid.columns) - 1))
         else:
             rows.append([text for cell in row for text in _grid_cell(cell)])
-    lines = [f"{level} Table {grid.number}: {grid.title.split(': ', 1)[-1]}", "", grid.caption, "",
+    lines = [f"{level} Table {grid.number}: {grid.name}", "", grid.caption, "",
              _table(header, rows)]
     if grid.footnotes:
         lines += [""] + [f"- {f}" for f in grid.footnotes]
@@ -269,14 +272,16 @@ def _long_energy(table: EnergyTable) -> str:
 
 
 def reduction_text(table: EnergyTable) -> str:
-    """Each SDMB reading's total energy below PSSA's, beside the paper's claim."""
-    from_table = "" if table.paper_reduction_from_table is None else f"; {table.paper_reduction_from_table:.1f}% from its table 4"
+    """Each SDMB reading's total energy against PSSA's, beside the paper's claim, its direction in words."""
+    from_table = "" if table.paper_reduction_from_table is None else (
+        f"; {abs(table.paper_reduction_from_table):.1f}% {saving_words(table.paper_reduction_from_table)} from its table 4")
     parts = []
     for method, reduction in table.reductions.items():
-        mine = "—" if reduction is None else f"{reduction.mean:.1f}% ± {reduction.std:.1f} (n={reduction.n})"
-        diff = "" if reduction is None else f", Δ {reduction.mean - PAPER_ENERGY_REDUCTION_PCT:+.1f} points"
+        mine = "—" if reduction is None else f"{fmt_saving(reduction)} (n = {reduction.n})"
+        diff = "" if reduction is None else (
+            f", saving Δ {reduction.mean - PAPER_ENERGY_REDUCTION_PCT:+.1f} points against the paper's")
         parts.append(f"{display_name(method)} {mine}{diff}")
-    return (f"Total energy below PSSA's: {'; '.join(parts) or '—'} (paper: SDMB {PAPER_ENERGY_REDUCTION_PCT}%{from_table}).")
+    return f"Total energy against PSSA's: {'; '.join(parts) or '—'} (paper: SDMB {paper_saving()}{from_table})."
 
 
 def _detail_section(report: Report) -> str:

@@ -9,6 +9,10 @@ rounding (tests/test_evaluation.py runs the same episodes one at a time).
 
 A non-finite observation or action stops the rollout (one check of the batch per step), naming
 the run, the episode and the step: a NaN would otherwise reach MuJoCo and come back as a score.
+
+A tqdm bar on stderr counts the finished episodes, like training's bar counts steps; its postfix
+names the step the batch is at, since batched episodes of a task without early termination all end
+together. Inside training's bar (an intermediate evaluation) it is cleared when done.
 """
 
 from __future__ import annotations
@@ -18,6 +22,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import torch
+from tqdm import tqdm
 
 from sdmb.core.errors import UserError
 from sdmb.data.envs import make_env
@@ -79,12 +84,13 @@ def rollout(
     device: torch.device | str = "cpu",
     firing_rates: dict | None = None,
     run: str = "the policy",
+    show_progress: bool = True,
 ) -> list[dict]:
     """Run `settings.episodes` episodes per target; one result dict per target.
 
     With `firing_rates` (a dict), the LIF layers' rates over the whole rollout are recorded
     into it; target None means an unconditioned policy (BC). `run` names the policy in the
-    NonFiniteRollout a NaN observation or action raises.
+    NonFiniteRollout a NaN observation or action raises; show_progress: the episodes' bar on stderr.
     """
     model.eval()
     horizon = min(task.max_episode_steps, settings.max_episode_steps or task.max_episode_steps)
@@ -92,13 +98,16 @@ def rollout(
     chunk = settings.parallel or len(jobs)
     returns, lengths = np.zeros(len(jobs)), np.zeros(len(jobs), dtype=int)
     recorder = _recorder(model, firing_rates)
-    with recorder:
+    bar = tqdm(total=len(jobs), desc=f"evaluate {run}", unit="episode", mininterval=2, leave=None,
+               disable=not show_progress)
+    with recorder, bar:
         for first in range(0, len(jobs), chunk):
             part = slice(first, first + chunk)
             starts = [(targets[ti] or 0.0) / task.return_scale for ti, _ in jobs[part]]
             try:
                 returns[part], lengths[part] = _episodes(
-                    model, task, normalization, starts, [seed for _, seed in jobs[part]], device, settings.obs_noise, horizon
+                    model, task, normalization, starts, [seed for _, seed in jobs[part]], device, settings.obs_noise, horizon,
+                    bar,
                 )
             except _NonFinite as fault:
                 ti, seed = jobs[first + fault.episode]
@@ -137,6 +146,7 @@ def _episodes(
     device: torch.device | str,
     obs_noise: float = 0.0,
     horizon: int | None = None,  # steps after which an episode is cut (None: the task's time limit)
+    bar: tqdm | None = None,  # advanced by one per finished episode
 ) -> tuple[np.ndarray, np.ndarray]:
     """Step one environment per seed together until all are done -> (returns, lengths).
 
@@ -184,6 +194,9 @@ def _episodes(
         returns[live] += rewards
         lengths[live] += 1
         rtg[:m, pos + 1, 0] = rtg[:m, pos, 0] - torch.as_tensor(rewards, dtype=torch.float32).to(device) / scale
+        if bar is not None:
+            bar.set_postfix_str(f"step {t + 1}/{H}", refresh=False)
+            bar.update(int(done.sum()) if t + 1 < H else m)  # update(0) still redraws once mininterval has passed
         if done.any():
             keep = np.flatnonzero(~done)
             live = live[keep]
