@@ -21,10 +21,12 @@ def pytest_cmdline_main(config):
         config.option.dist = "no"
 
 
-# The longest files, slowest first (CI's durations: paper-mini ~500 s after its cut, Slurm ~780 s). With
-# `--no-loadscope-reorder` (pyproject.toml) xdist hands files out in this order, so each worker starts on one
-# and the short files fill in around them; by default it would start with the files holding the most tests
-# and leave these single long files for last, one worker idle while the other finishes them.
+# The longest files, slowest first (docs/TEST_TIMES.md: Slurm ~770 s, most of it waiting on apt and Slurm's status
+# checks, and paper-mini ~550 s). With `--no-loadscope-reorder` (pyproject.toml) xdist hands files out in this
+# order, so each worker starts on one and the short files fill in around them; by default it would start with the
+# files holding the most tests and leave these single long files for last, one worker idle while the other
+# finishes them. Slurm goes first: it builds the shared smoke tree while its apt install waits on the network,
+# and the file xdist queues behind it (test_resume.py, one test that needs that tree) can wait.
 SLOWEST_FIRST = ("test_slurm.py", "test_paper_mini.py", "test_resume.py", "test_pipeline.py", "test_kill.py")
 
 
