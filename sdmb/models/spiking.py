@@ -13,6 +13,7 @@ counter (`sdmb/running/energy.py`) find them with `model.named_modules()`.
 from __future__ import annotations
 
 import contextlib
+import functools
 import math
 from typing import Iterator
 
@@ -29,20 +30,20 @@ def lif_forward(x: torch.Tensor, decay: float, threshold: float) -> tuple[torch.
 
     u[0] = x[0]; u[t] = decay * u[t-1] * (1 - s[t-1]) + x[t]; s[t] = (u[t] > threshold).
     Written with out= kernels only (no bool temporaries, no where/masked_fill, which are slow
-    on CPU): three passes over the data per time step.
+    on CPU): two passes per time step for the recursion, then every step's spikes in one pass
+    (the same comparisons, so the same bits, with T - 1 fewer kernel launches).
     """
     u = torch.empty_like(x, memory_format=torch.contiguous_format)  # [T, ...]
-    s = torch.empty_like(u)  # [T, ...] spikes, exactly 0/1 in x's dtype
     keep = torch.empty_like(u[0])  # 1 - s[t-1]
     u[0].copy_(x[0])
-    torch.gt(u[0], threshold, out=s[0])
     for t in range(1, x.shape[0]):
         torch.le(u[t - 1], threshold, out=keep)  # hard reset: the potential of a neuron that fired is dropped
         torch.addcmul(x[t], u[t - 1], keep, value=decay, out=u[t])
-        torch.gt(u[t], threshold, out=s[t])
+    s = torch.gt(u, threshold, out=torch.empty_like(u))  # [T, ...] spikes, exactly 0/1 in x's dtype
     return u, s
 
 
+@functools.lru_cache(maxsize=64)
 def _next_up(value: float, dtype: torch.dtype) -> float:
     """The next float above value in the precision comparisons run in (float32 for bf16/fp16)."""
     precision = torch.float64 if dtype == torch.float64 else torch.float32
@@ -82,14 +83,13 @@ class _LIFFunction(torch.autograd.Function):
         # hardtanh_backward(g, u, lo, hi) = g where lo < u < hi, else 0: one fused pass per mask
         window = torch.ops.aten.hardtanh_backward
         below = _next_up(threshold, u.dtype)  # u < below  <=>  u <= threshold  <=>  s = 0
-        grad_s = grad_s.contiguous()
-        grad_x = torch.empty_like(u)
+        # dL/du[t] = dL/ds[t] * surrogate(u[t]) + decay * (1 - s[t]) * dL/du[t+1]: the first term of every
+        # step in one pass (it does not depend on the recursion), then the recursion step by step
+        grad_x = window(grad_s.contiguous(), u, threshold - width, threshold + width)
+        if width != 0.5:
+            grad_x.mul_(0.5 / width)
         carry = torch.empty_like(u[0])
         for t in range(u.shape[0] - 1, -1, -1):
-            # dL/du[t] = dL/ds[t] * surrogate(u[t]) + decay * (1 - s[t]) * dL/du[t+1]
-            window(grad_s[t], u[t], threshold - width, threshold + width, grad_input=grad_x[t])
-            if width != 0.5:
-                grad_x[t].mul_(0.5 / width)
             if wants_threshold:  # ds[t]/d threshold = -surrogate(u[t])
                 grad_threshold -= grad_x[t].sum(dtype=torch.float64)
             if t < u.shape[0] - 1:

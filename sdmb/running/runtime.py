@@ -1,7 +1,9 @@
-"""Where and how a run executes: device, seeds, threads, and the versions it records."""
+"""Where and how a run executes: device, seeds, threads, memory, and the versions it records."""
 
 from __future__ import annotations
 
+import ctypes
+import functools
 import importlib.metadata
 import os
 import platform
@@ -65,6 +67,34 @@ def set_threads(declared: int) -> None:
     """
     threads = os.environ.get("SDMB_THREADS") or os.environ.get("OMP_NUM_THREADS")
     torch.set_num_threads(max(1, int(threads)) if threads else declared)
+    retain_freed_memory()  # every job calls this first: its tensors reuse memory from here on
+
+
+GLIBC_M_TRIM_THRESHOLD, GLIBC_M_MMAP_THRESHOLD = -1, -3  # mallopt parameters (malloc.h)
+HEAP_TENSOR_BYTES = 32 << 20  # tensors up to 32 MiB (glibc's largest mmap threshold) come from the heap
+RETAINED_BYTES = 1 << 30  # up to 1 GiB of freed heap stays in the process
+
+
+@functools.cache
+def retain_freed_memory() -> bool:
+    """Keep freed tensor memory in the process instead of handing it back to the OS (glibc only).
+
+    glibc serves a large allocation (an activation, a gradient: 0.1-3 MB at the frozen sizes, up to
+    21 MB at the reference size) with a fresh mmap, or trims the heap's top when it is freed, so the
+    next step's tensor of the same size faults its pages in (and the kernel zeroes them) again:
+    measured in fresh processes on one thread, 150-1,300 page faults per PSSA training step at the
+    frozen sizes and 5,000-19,000 at the reference size, 1-2,600 with this; at the reference size that is
+    1.1-1.2x less CPU time per step, and more wall time under load (tests/benchmarks/
+    test_bench_spiking.py). Raising both thresholds keeps the pages: the same arithmetic on tensors
+    as aligned as before (64 bytes), so the same bits (tests/test_fast_lif.py trains under both);
+    the process keeps its peak heap until it exits, which a training job reaches anyway.
+    A no-op (False) where the C library is not glibc (macOS, musl) or has no mallopt.
+    """
+    try:
+        mallopt = ctypes.CDLL("libc.so.6").mallopt
+    except (OSError, AttributeError):
+        return False
+    return bool(mallopt(GLIBC_M_MMAP_THRESHOLD, HEAP_TENSOR_BYTES)) and bool(mallopt(GLIBC_M_TRIM_THRESHOLD, RETAINED_BYTES))
 
 
 def versions() -> dict[str, str]:
