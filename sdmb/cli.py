@@ -11,7 +11,7 @@ import sys
 from pathlib import Path
 
 from sdmb.core.errors import UserError
-from sdmb.core.schema import SEED_LIMIT
+from sdmb.core.bounds import SEED_LIMIT
 
 
 class _Parser(argparse.ArgumentParser):
@@ -224,7 +224,9 @@ def run(argv: list[str] | None = None) -> int:
     elif args.command == "dvc-yaml":
         from sdmb.pipeline.dvc_stages import write_dvc_yaml
 
-        write_dvc_yaml(params, profile, paths, args.output)
+        _, committed = write_dvc_yaml(params, profile, paths, args.output)
+        if committed:
+            print(f"committed {len(committed)} stages for DVC: Snakemake's record shows them up to date")
     elif args.command == "artifacts" and args.action == "import":
         from sdmb.pipeline.artifacts import Limits, import_bundle
 
@@ -254,7 +256,7 @@ def main(argv: list[str] | None = None) -> None:
     try:
         sys.exit(run(argv))
     except UserError as error:
-        print(f"sdmb: error: {error}", file=sys.stderr)
+        print(f"sdmb: error: {error}".replace("\n", "\\n"), file=sys.stderr)  # one line, whatever names it quotes
         sys.exit(2)
     except KeyboardInterrupt:
         print("sdmb: interrupted", file=sys.stderr)

@@ -9,17 +9,20 @@ runs, and that `-S` can set any method's setting alone.
 import csv
 import io
 import json
+import os
 import re
 from dataclasses import replace
 from pathlib import Path
 
 import pytest
+import yaml
 
 from smoke_repo import ROOT, copied, run_in
 
 from sdmb.core.layout import Paths
 from sdmb.pipeline.config import load_params
 from sdmb.pipeline.dvc_plots import PLOTS
+from sdmb.pipeline.dvc_stages import dvc_stages
 from sdmb.pipeline.stages import _base_methods_only, _report_plan, report_settings, resolve
 from sdmb.reports.plot_views import write_plot_views
 from sdmb.reports.report import assemble_report
@@ -29,6 +32,11 @@ SMOKE = "smoke"
 # A smoke setting of one method: the experiment must rerun that method's stages and no other's.
 EXPERIMENT = ("profiles.smoke.overrides.dt.model.embed_dim", 16, "dt")
 SMOKE_VALUE = 32  # its value in params.yaml
+
+
+def _path(entry: str | dict) -> str:
+    """A dvc.yaml output's path (an entry with options is a one-key mapping)."""
+    return entry if isinstance(entry, str) else next(iter(entry))
 
 
 def _resolve(root: Path, profile_name: str | None):
@@ -63,8 +71,25 @@ def test_each_methods_metrics_file_is_its_row_of_the_summary(frozen):
     for method in profile.methods:
         committed = json.loads((ROOT / paths.results / "metrics" / f"{method}.json").read_text())
         assert committed == json.loads(json.dumps(rows[method])), f"results/metrics/{method}.json is stale: run `sdmb tables`"
-    assert set(rows["pssa"]) == {*profile.tasks, "iqm", "energy_uj", "firing_rate"}
-    assert set(rows["bc"]) == {*profile.tasks, "iqm"}
+    assert set(rows["pssa"]) == {"iqm", "energy_uj", "firing_rate"} and set(rows["pssa"]["iqm"]) == {"last", "best"}
+    assert set(rows["bc"]) == {"iqm"}
+
+
+def test_dvc_metrics_show_of_the_frozen_metrics_fits_100_columns(frozen, tmp_path):
+    """The frozen profile's metrics files, as the tables stage writes them (the test above: as committed), at
+    their paths in a scratch DVC repository that declares them as dvc.yaml does: its table fits a terminal."""
+    report, profile, paths = frozen
+    rows = method_metrics(build_summary(report))
+    declared = [_path(entry) for entry in dvc_stages(load_params(ROOT / "params.yaml"), profile, paths)["stages"]["tables"]["metrics"]]
+    for path in declared:
+        (tmp_path / path).parent.mkdir(parents=True, exist_ok=True)
+        (tmp_path / path).write_text(json.dumps(rows[Path(path).stem]))
+    (tmp_path / "dvc.yaml").write_text(yaml.safe_dump({"metrics": declared}))
+    run_in(["dvc", "init", "--no-scm", "-q"], tmp_path)
+    table = run_in(["dvc", "metrics", "show"], tmp_path, env={**os.environ, "COLUMNS": "100"}).stdout.splitlines()
+    assert len(table) == 1 + len(declared) >= 1 + 5, table  # a header, then a row per method
+    assert max(map(len, table)) <= 100, "\n".join(table)
+    assert table[0].split() == ["Path", "energy_uj", "firing_rate", "iqm.best", "iqm.last"]
 
 
 def test_committed_plot_views_are_the_tables_stages_views_of_the_frozen_runs(frozen, tmp_path):
@@ -98,16 +123,15 @@ def repo(smoke_made_by_dvc, tmp_path_factory):
 
 
 @pytest.mark.slow
-def test_dvc_metrics_show_is_a_table_of_methods_by_task(repo):
+def test_dvc_metrics_show_is_a_row_of_headline_numbers_per_method(repo):
     _, profile, paths = _resolve(repo, SMOKE)
     (workspace,) = json.loads(run_in(["dvc", "metrics", "show", "--json"], repo).stdout).values()
     for method in profile.methods:
         row = workspace["data"][str(paths.results / "metrics" / f"{method}.json")]["data"]
-        assert all(isinstance(row[task][p], float) for task in profile.tasks for p in ("last", "best")), row
-        assert isinstance(row["iqm"]["last"], float)
-    table = run_in(["dvc", "metrics", "show"], repo).stdout.splitlines()
+        assert all(isinstance(row["iqm"][p], float) for p in ("last", "best")), row
+    table = run_in(["dvc", "metrics", "show"], repo, env={**os.environ, "COLUMNS": "100"}).stdout.splitlines()
     assert len(table) == 1 + len(profile.methods)  # a header, then a row per method
-    assert all(len(line) < 200 for line in table) and "pendulum-medium.last" in table[0]
+    assert max(map(len, table)) <= 100 and "iqm.last" in table[0], "\n".join(table)
 
 
 @pytest.mark.slow

@@ -6,11 +6,19 @@ small Vega-Lite template in .dvc/plots/ (where DVC looks for custom templates): 
 method, one panel per task, the mean over seeds; a second revision in `dvc plots diff` is drawn
 dashed (lines) or with another marker (points). DVC fills the `<DVC_METRIC_*>` anchors: the data,
 the x and y fields, the title and the axis labels given below.
+
+DVC's page loads Vega, Vega-Lite and vega-embed from a CDN, so offline its views stay blank.
+.dvc/config's `plots.html_template` names instead .dvc/plots/offline.html: DVC's page with the
+three bundles inlined, as npm publishes them (`VEGA_BUNDLES`, pinned by sha256; BSD-3-Clause,
+.dvc/plots/vendor/), so `dvc plots show` draws every view with no network, and the page it writes
+stands alone. `tools/vendor-vega` makes the template anew from `npm pack`.
 """
 
 from __future__ import annotations
 
+import hashlib
 import json
+import re
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -21,6 +29,25 @@ from sdmb.reports.figures import color
 
 VEGA_LITE = "https://vega.github.io/schema/vega-lite/v5.json"
 ANCHOR = "<DVC_METRIC_{}>"
+OFFLINE_TEMPLATE = "plots/offline.html"  # under .dvc/, where .dvc/config's plots.html_template is read from
+
+
+@dataclass(frozen=True)
+class Bundle:
+    """A minified script of an npm package, as `npm pack <package>@<version>` publishes it."""
+
+    package: str
+    version: str
+    file: str  # in the package's tarball, under package/
+    sha256: str
+
+
+VEGA_BUNDLES = (  # the order the page loads them: vega-embed needs vega and vega-lite
+    Bundle("vega", "5.33.1", "build/vega.min.js", "463f3db6a40b20e9747b4ed38f37ed0add508838f9141b1cf8366784b07b30c8"),
+    Bundle("vega-lite", "5.23.0", "build/vega-lite.min.js", "58c27358e26f2d319cf62f45bc17a4c8362f08645001df2ec8d341eee4097c7f"),
+    Bundle("vega-embed", "6.29.0", "build/vega-embed.min.js", "12d02acfbe3ec59ef9a37dd4822a2e04e2961b5bbb671bbe661d2221715b99da"),
+)
+_INLINED = re.compile(r"<script>/\* (?P<package>[\w-]+) (?P<version>[\d.]+) .*? \*/\n(?P<code>.*?)</script>", re.S)
 
 
 @dataclass(frozen=True)
@@ -149,3 +176,27 @@ def write_templates(dvc_dir: str | Path) -> list[Path]:
         written.append(path)
     return written
 
+
+
+# ------------------------------------------------------------------------------ the offline page
+def offline_page(code: dict[str, str]) -> str:
+    """DVC's plot page (dvc_render's PAGE_HTML) with `code` (package -> its bundle) inlined in place of its
+    `{scripts}`, the CDN links, which the page then leaves out; `{plot_divs}` is where DVC puts the plots."""
+    scripts = "\n".join(f"<script>/* {b.package} {b.version} (npm), BSD-3-Clause: .dvc/plots/vendor/LICENSE */\n"
+                         f"{code[b.package]}</script>" for b in VEGA_BUNDLES)  # each file verbatim
+    return ("<!DOCTYPE html>\n<html>\n<head>\n{refresh_tag}\n<meta charset=\"utf-8\">\n<title>DVC Plot</title>\n"
+            f"{scripts}\n<style>\n  table {{ border-spacing: 15px; }}\n</style>\n</head>\n<body>\n{{plot_divs}}\n"
+            "</body>\n</html>\n")
+
+
+def inlined_bundles(page: str) -> dict[str, tuple[str, str]]:
+    """package -> (version, code) of each bundle inlined in an offline page."""
+    return {m["package"]: (m["version"], m["code"]) for m in _INLINED.finditer(page)}
+
+
+def check_bundle(bundle: Bundle, code: str) -> None:
+    """Refuse a bundle whose content is not the one pinned."""
+    digest = hashlib.sha256(code.encode()).hexdigest()
+    if digest != bundle.sha256:
+        raise UserError(f"{bundle.package} {bundle.version} ({bundle.file}) has sha256 {digest}, not the pinned "
+                        f"{bundle.sha256}: pin the new one in sdmb/pipeline/dvc_plots.py VEGA_BUNDLES if it is meant.")

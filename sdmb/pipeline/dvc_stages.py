@@ -25,7 +25,8 @@ from sdmb.core.io import write_text
 from sdmb.models.variants import parse as parse_variant
 from sdmb.pipeline.config import Profile, profile_bases
 from sdmb.pipeline.dvc_plots import plot_definitions, write_templates
-from sdmb.pipeline.jobs import Graph, Job
+from sdmb.pipeline.freshness import vouched_for
+from sdmb.pipeline.jobs import Graph, Job, stamp_text
 from sdmb.pipeline.stages import plan
 
 HEADER = (
@@ -81,21 +82,35 @@ def render(params: dict, profile: Profile, paths) -> str:
 
 
 def commit_for_dvc(params: dict, profile: Profile, paths, dvc_yaml: Path = Path("dvc.yaml")) -> list[str]:
-    """After a Snakemake run: `dvc commit` every changed stage whose files are all here, when dvc.yaml holds
-    this profile's stages as `sdmb dvc-yaml` writes them now, so that DVC sees the tree Snakemake made as up
-    to date, as Snakemake sees the one `dvc repro` made (its `record` stage). Returns the stages committed.
-    Only the stages `dvc status` reports are committed: re-committing all of them re-hashed every source
-    dependency of every stage (~10 min for the mujoco tree's 160 stages, where a status takes seconds)."""
+    """After a Snakemake run (its `onsuccess`): `commit_vouched`, when dvc.yaml holds this profile's stages as
+    `sdmb dvc-yaml` writes them now, so that DVC sees the tree Snakemake made as up to date, as Snakemake sees
+    the one `dvc repro` made (its `record` stage). Returns the stages committed."""
     text = dvc_yaml.read_text() if Path(".dvc").is_dir() and dvc_yaml.is_file() else None
     if text != render(params, profile, paths):
         return []
-    stages = yaml.safe_load(text)["stages"]
-    changed = _changed_stages()
-    here = [name for name, stage in stages.items() if changed is None or name in changed
-            if all(Path(_path(f)).exists() for kind in ("deps", "outs", "metrics") for f in stage.get(kind, []))]
+    return commit_vouched(params, profile, paths, dvc_yaml)
+
+
+def commit_vouched(params: dict, profile: Profile, paths, dvc_yaml: Path = Path("dvc.yaml")) -> list[str]:
+    """`dvc commit` exactly the stages whose outputs Snakemake's record vouches for under params.yaml as it is
+    now (sdmb/pipeline/freshness.py `vouched_for`: `<results>/artifacts.json` and the settings stamps), and
+    `record` when every other stage is; returns them. A stage with an output missing, changed since its run or
+    made from a stale input, or whose settings changed since (a params edit after the run, its stamp not yet
+    rewritten), is never committed: `dvc repro` reruns it and what depends on it, as Snakemake would.
+
+    Only the stages `dvc status` reports are committed: re-committing all of them re-hashed every source
+    dependency of every stage (~10 min for the mujoco tree's 160 stages, where a status takes seconds)."""
+    graph = Graph(params, profile, paths, plan(profile, paths))
+    vouched = vouched_for(graph)
+    stages = [job for job in graph.jobs if "dvc" in job.engines]
+    ready = [job.name for job in stages if job.rule != "record" and set(job.outputs) <= vouched]
+    if len(ready) == len(stages) - 1 and _stamps_are_todays(graph):
+        ready += [job.name for job in stages if job.rule == "record"]
+    changed = _changed_stages(dvc_yaml, ready) if ready else set()
+    here = [name for name in ready if changed is None or name in changed]
     if not here:
         return []
-    done = subprocess.run(["dvc", "commit", "--force", "--quiet", *here], capture_output=True, text=True)
+    done = subprocess.run(["dvc", "commit", "--force", "--quiet", *_targets(dvc_yaml, here)], capture_output=True, text=True)
     if done.returncode != 0:
         print(f"sdmb: warning: `dvc commit` failed ({done.stderr.strip()[-400:]}); run `dvc commit` so that DVC "
               "records this run.", file=sys.stderr)
@@ -103,20 +118,31 @@ def commit_for_dvc(params: dict, profile: Profile, paths, dvc_yaml: Path = Path(
     return here
 
 
-def _changed_stages() -> set[str] | None:
-    """The stages `dvc status` finds out of date (None when it cannot tell: then every stage is committed)."""
-    done = subprocess.run(["dvc", "status", "--json"], capture_output=True, text=True)
+def _stamps_are_todays(graph: Graph) -> bool:
+    """Every settings stamp holds params.yaml's values now: `record`'s output is what it would write."""
+    return all(graph.stamp_path(name).is_file() and graph.stamp_path(name).read_text() == stamp_text(content)
+               for name, content in graph.stamps().items())
+
+
+def _targets(dvc_yaml: Path, names: list[str]) -> list[str]:
+    return [f"{dvc_yaml.as_posix()}:{name}" for name in names]
+
+
+def _changed_stages(dvc_yaml: Path, names: list[str]) -> set[str] | None:
+    """Those of the stages `dvc status` finds out of date (None when it cannot tell: then all are committed)."""
+    done = subprocess.run(["dvc", "status", "--json", *_targets(dvc_yaml, names)], capture_output=True, text=True)
     try:
-        return set(json.loads(done.stdout or "{}")) if done.returncode == 0 else None
+        status = json.loads(done.stdout or "{}") if done.returncode == 0 else None
     except json.JSONDecodeError:
         return None
+    return None if status is None else {key.rsplit(":", 1)[-1] for key in status}
 
 
-def _path(entry: str | dict) -> str:
-    return entry if isinstance(entry, str) else next(iter(entry))
-
-
-def write_dvc_yaml(params: dict, profile: Profile, paths, output: str | Path = "dvc.yaml") -> list[Path]:
-    """Write dvc.yaml, and the plot templates into the .dvc/ beside it; returns what it wrote."""
+def write_dvc_yaml(params: dict, profile: Profile, paths, output: str | Path = "dvc.yaml") -> tuple[list[Path], list[str]]:
+    """Write dvc.yaml, and the plot templates into the .dvc/ beside it; then commit for DVC the stages of a
+    tree Snakemake already made that its record shows up to date (`commit_vouched`: never a stale stage nor
+    one whose settings changed since), so that `dvc repro` reruns nothing it made. Returns what it wrote and
+    the stages it committed."""
     write_text(output, render(params, profile, paths))
-    return [Path(output), *write_templates(Path(output).parent / ".dvc")]
+    written = [Path(output), *write_templates(Path(output).parent / ".dvc")]
+    return written, commit_vouched(params, profile, paths, Path(output))

@@ -23,6 +23,7 @@ the metrics made from it, so a dry run plans the whole profile again. Content do
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 from dataclasses import dataclass
@@ -31,7 +32,7 @@ from pathlib import Path
 from sdmb.core.io import read_json, sha256_of, write_json, write_text
 from sdmb.core.layout import Paths
 from sdmb.core.staging import recover_tables
-from sdmb.pipeline.jobs import Graph
+from sdmb.pipeline.jobs import Graph, stamp_text
 
 BASE = 978_307_200  # 2001-01-01T00:00:00Z: settled artifacts are dated BASE + their depth in the DAG
 
@@ -203,6 +204,33 @@ def _as_recorded(output: Path, entry: dict | None, inputs: tuple[Path, ...], has
 def _date(path: Path, mtime: int) -> None:
     if path.exists() and int(path.stat().st_mtime) != mtime:
         os.utime(path, (mtime, mtime))
+
+
+def vouched_for(graph: Graph) -> set[Path]:
+    """The outputs the record vouches for under params.yaml as it is now, read only (nothing dated or written).
+
+    An output counts when every output of its job is here and hashes as recorded, and every input is
+    here, hashes as recorded and is itself vouched for when a job makes it. A settings stamp counts as
+    params.yaml would write it now, not as its file holds it, so a setting edited since the run (no
+    Snakemake parse since to rewrite the stamp) makes its jobs and everything made from them stale.
+    Stricter than `settle`, which does not judge an input that never arrived: this is what `sdmb
+    dvc-yaml` lets DVC commit, and DVC needs every file (sdmb/pipeline/dvc_stages.py)."""
+    steps, rec = dag(graph), read_record(graph.paths)
+    depth, hashes = _depths(steps), _Hashes(rec)
+    settings = {graph.stamp_path(name): hashlib.sha256(stamp_text(content).encode()).hexdigest()
+                for name, content in graph.stamps().items()}
+
+    def as_recorded(path: Path, recorded: str | None) -> bool:
+        return recorded is not None and (settings.get(path) or hashes(path, BASE + depth.get(path, 0))) == recorded
+
+    vouched: set[Path] = set()
+    for job in steps:
+        entries = [rec.get(str(output)) for output in job.outputs]
+        if all(entry is not None and as_recorded(output, entry["sha256"])
+               and all(as_recorded(i, entry["inputs"].get(str(i))) and (i in vouched or i not in depth) for i in job.inputs)
+               for output, entry in zip(job.outputs, entries)):
+            vouched.update(job.outputs)
+    return vouched
 
 
 # ------------------------------------------------------------------------------------- restamp

@@ -16,12 +16,16 @@ and experiments, so it holds numbers only, nested a few levels deep (DVC flatten
 Every protocol the report aggregates appears (last, best, and any the reports add).
 
 `dvc metrics show` prints one row per metrics file, a column per flattened key: summary.json alone
-would be one row of ~140 columns. So DVC's metrics are instead one small file per method
-(`results/metrics/<method>.json`, `method_metrics`), and the table it prints has a row per method:
+would be one row of ~140 columns, and a column per task made seven rows of ~40 (611 characters a
+line for the frozen profile). So DVC's metrics are one small file per method
+(`results/metrics/<method>.json`, `method_metrics`) holding a few headline numbers, and the table it
+prints, a row per method, fits a 100-column terminal (tests/test_dvc_metrics.py):
 
-    <task>.{last, best}                 mean normalised score over seeds, per protocol
     iqm.{last, best}                    the IQM over the common tasks (its interval: summary.json)
     energy_uj, firing_rate              as above, for the methods that have them
+
+Every other number (each task's mean, the intervals, the means) stays in summary.json beside them,
+which DVC does not declare as metrics: `dvc metrics show --json results/summary.json` reads it.
 """
 
 from __future__ import annotations
@@ -66,12 +70,8 @@ METRICS_PROTOCOLS = ("last", "best")  # the columns of `dvc metrics show`; every
 
 
 def method_metrics(summary: dict) -> dict[str, dict]:
-    """Method -> its row of `dvc metrics show`, taken from the summary."""
+    """Method -> its row of `dvc metrics show`, taken from the summary: its headline numbers only."""
     rows: dict[str, dict] = {}
-    for task, protocols in summary["task"].items():
-        for protocol in METRICS_PROTOCOLS:
-            for method, score in protocols.get(protocol, {}).items():
-                rows.setdefault(method, {}).setdefault(task, {})[protocol] = score
     for protocol in METRICS_PROTOCOLS:
         for method, numbers in summary["aggregate"].get(protocol, {}).items():
             rows.setdefault(method, {}).setdefault("iqm", {})[protocol] = numbers["iqm"]
