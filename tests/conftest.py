@@ -27,7 +27,8 @@ def pytest_cmdline_main(config):
 # files holding the most tests and leave these single long files for last, one worker idle while the other
 # finishes them. Slurm goes first: it builds the shared smoke tree while its apt install waits on the network,
 # and the file xdist queues behind it (test_resume.py, one test that needs that tree) can wait.
-SLOWEST_FIRST = ("test_slurm.py", "test_paper_mini.py", "test_resume.py", "test_pipeline.py", "test_kill.py")
+SLOWEST_FIRST = ("test_slurm.py", "test_paper_mini.py", "test_resume.py", "test_pipeline.py", "test_kill.py",
+                 "test_dvc_after_snakemake.py", "test_report_atomicity.py", "test_dvc_plots_offline.py", "test_escapes.py")
 
 
 def pytest_collection_modifyitems(items):

@@ -116,8 +116,9 @@ def _kill_points(renames: list[str]) -> dict[str, int]:
             "halfway through the commit": journal + commit // 2, "last commit rename": len(renames)}
 
 
-POINTS = ("first staged write", "halfway through the staged writes", "journal being written", "halfway through the commit",
-          "last commit rename")
+# Three real kills, one per phase (staging, the journal, the commit); every single step of the protocol is killed
+# in process below (test_the_staged_set_killed_at_each_step_recovers_to_old_or_new), which costs no process each.
+POINTS = ("halfway through the staged writes", "journal being written", "halfway through the commit")
 
 
 @pytest.mark.slow
