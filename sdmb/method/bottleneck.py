@@ -210,8 +210,10 @@ register(
         ablation="sdmb-noentropy",
         order=4,
         paper_name="SDMB",
-        # (work, seconds) per training step at the smoke, quick and reference sizes (sdmb/pipeline/resources.py says how)
-        step_seconds=((80_056_320, 0.0132), (355_563_520, 0.0506), (12_967_874_560, 1.419)),
+        # (work, seconds) per training step at the smoke, quick and reference sizes (sdmb/pipeline/resources.py says how);
+        # remeasured for the paper-as-written reading (trained neurons) with tools/gpu-check on a 2-core AMD EPYC
+        # (AVX-512, AVX512-BF16), one thread, idle
+        step_seconds=((80_092_160, 0.0152), (355_635_200, 0.0507), (12_968_089_600, 1.175)),
         sources=SOURCES,
     )
 )
