@@ -168,6 +168,10 @@ class TrainingStep:
 
     def __call__(self, batch: Batch) -> None:
         loss, _ = self.model.loss(batch, progress=self.step / self.config.steps)
+        self.update(loss)
+
+    def update(self, loss: torch.Tensor) -> None:
+        """The trainer's update: gradients, clipping, the optimiser and the schedule's step."""
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
         torch.nn.utils.clip_grad_norm_(self.model.parameters(), self.config.grad_clip)

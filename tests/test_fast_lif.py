@@ -36,16 +36,8 @@ def differing(a: dict[str, torch.Tensor], b: dict[str, torch.Tensor]) -> list[st
     return [k for k in a if not torch.equal(a[k], b[k])]
 
 
-@pytest.fixture
-def one_thread():
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
-
-
 @pytest.mark.parametrize("method", ["pssa", "sdmb"])
-def test_fast_step_trains_bit_identical_weights(method, one_thread):
+def test_fast_step_trains_bit_identical_weights(method):
     retain_freed_memory()
     with reference_step():
         reference = trained_state(method)
@@ -79,7 +71,7 @@ def test_fast_lif_gives_the_reference_bits_forward_and_backward(width):
     assert 0 < results[1][0].mean() < 1 and results[1][2] != 0
 
 
-def test_the_comparison_sees_a_different_surrogate_width(one_thread):
+def test_the_comparison_sees_a_different_surrogate_width():
     """The bit-identity check can fail: a surrogate of width 0.45 instead of 0.5 trains other weights."""
     with reference_step():
         reference = trained_state("pssa")

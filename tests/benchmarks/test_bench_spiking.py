@@ -55,26 +55,12 @@ class DSFormerStep(TrainingStep):
         self.model.set_lambda(0.0)
         predicted = reference_forward(self.model, batch)
         m = batch.mask[..., None]
-        loss = (((predicted - batch.actions) ** 2) * m).sum() / (m.sum() * DIMS.action_dim)
-        self.optimizer.zero_grad(set_to_none=True)
-        loss.backward()
-        torch.nn.utils.clip_grad_norm_(self.model.parameters(), self.config.grad_clip)
-        self.optimizer.step()
-        self.scheduler.step()
-        self.step += 1
-
-
-@pytest.fixture
-def one_thread():
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+        self.update((((predicted - batch.actions) ** 2) * m).sum() / (m.sum() * DIMS.action_dim))
 
 
 @pytest.mark.parametrize("size", ["frozen", "reference"])
 @pytest.mark.parametrize("case", ["pssa-before", "pssa-after", "sdmb-before", "sdmb-after", "dsformer"])
-def test_bench_spiking_train_step(benchmark, one_thread, case, size):
+def test_bench_spiking_train_step(benchmark, case, size):
     method, _, path = case.partition("-")
     sizes = SIZES[size]
     if method == "dsformer":
