@@ -345,10 +345,11 @@ def report_settings(params: dict, profile: Profile) -> ReportSettings:
 def stage_tables(params: dict, profile: Profile, paths: Paths):
     from sdmb.reports import build_tables
     from sdmb.reports.published import committed_studies
-    from sdmb.reports.sensitivity import write_studies
+    from sdmb.reports.studies import write_studies
 
     full = _report_plan(profile, paths)
-    studies = write_studies(paths, full)  # before tables.md links them
+    base = params["profiles"][profile.name].get("base")
+    studies = write_studies(paths, full, base and Paths.for_profile(params, base))  # before tables.md links them
     studies += committed_studies(paths)  # study profiles' reports published into this tree (publish-study)
     return build_tables(paths, _base_methods_only(full), report_settings(params, profile), studies)
 

@@ -17,8 +17,8 @@ from sdmb.core.errors import UserError
 from sdmb.core.io import atomic_path, read_json, write_json
 from sdmb.core.layout import Paths
 from sdmb.reports.sensitivity import robustness_across
+from sdmb.reports.studies import REPORTS  # what a profile's tables stage writes beside its tables.md
 
-REPORTS = ("sensitivity", "robustness")  # what sdmb/reports/sensitivity.py writes beside a profile's tables.md
 
 
 def committed_studies(tree: Paths) -> list[str]:

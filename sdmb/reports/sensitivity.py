@@ -88,7 +88,7 @@ def scale_sentence(records: list[RunRecord]) -> str:
             "read these numbers as this harness's CPU-scale behaviour, not as a test of the paper's.")
 
 
-def _save(fig: MplFigure, figures_dir: Path, stem: str) -> list[Path]:
+def save_figure(fig: MplFigure, figures_dir: Path, stem: str) -> list[Path]:
     paths = []
     for fmt in FORMATS:
         path = figures_dir / f"{stem}.{fmt}"
@@ -213,7 +213,7 @@ def _sensitivity_figures(frame, axes, ref_rows, base, reference, figures_dir) ->
                 ax.set_ylabel(name if j == 0 else "", fontsize=8)
                 if i == 0:
                     ax.set_title(setting, fontsize=9)
-        _save(fig, figures_dir, stem)
+        save_figure(fig, figures_dir, stem)
         out.append((stem, caption))
     fig = MplFigure(figsize=(8.0, 4.2))
     ax = fig.subplots()
@@ -233,7 +233,7 @@ def _sensitivity_figures(frame, axes, ref_rows, base, reference, figures_dir) ->
     ax.legend(fontsize=6, loc="upper left", bbox_to_anchor=(1.01, 1.0), handlelength=0.8, frameon=False)
     ax.set_xlabel("energy (µJ / inference)")
     ax.set_ylabel("normalised score, last")
-    _save(fig, figures_dir, "sensitivity-scatter")
+    save_figure(fig, figures_dir, "sensitivity-scatter")
     out.append(("sensitivity-scatter", f"Score (last) against energy per inference: {reference} (orange), {base} "
                                        "(blue) and every variant (green), mean and 95% t-interval over seeds. "
                                        "The paper's claim is the upper left of the reference: higher score, less energy."))
@@ -248,7 +248,7 @@ def _sensitivity_figures(frame, axes, ref_rows, base, reference, figures_dir) ->
                     alpha=1.0 if method in (base, reference) else 0.5)
         ax.set_xticks(range(len(layers)), [c.removeprefix("rate:") for c in layers], rotation=60, ha="right", fontsize=6)
         ax.set_ylabel("firing rate")
-        _save(fig, figures_dir, "sensitivity-firing-rates")
+        save_figure(fig, figures_dir, "sensitivity-firing-rates")
         out.append(("sensitivity-firing-rates", f"Firing rate per LIF layer (mean over seeds): {reference} (orange), "
                                                 f"{base} (blue), variants (green)."))
     return out
@@ -311,7 +311,7 @@ def build_robustness(records: list[RunRecord], out_dir: Path) -> list[Path]:
         terms_ax.set_xlabel(f"{kind} noise (fraction of std)")
         terms_ax.set_ylabel("SDMB's terms, end of training")
         stem = "robustness-" + re.sub(r"[^a-z0-9]+", "-", kind)
-        _save(fig, figures_dir, stem)
+        save_figure(fig, figures_dir, stem)
         caption = (f"Left: normalised score (last) against {kind} noise level per method; right: SDMB's bottleneck "
                    "terms at the end of training. Mean and 95% t-interval over seeds.")
         lines += [f"![{caption}](figures/{stem}.png)", "", f"*{caption}*", ""]
@@ -330,26 +330,6 @@ def _kind_level(data_noise: str, eval_noise: float) -> tuple[str, float]:
     if eval_noise:
         return "evaluation obs", float(eval_noise)
     return "clean", 0.0
-
-
-def study_links(records: list[RunRecord]) -> list[str]:
-    """Which study reports a profile's runs call for: variants -> sensitivity, noise -> robustness."""
-    links = []
-    if any(parse(r.method).is_variant for r in records):
-        links.append("sensitivity")
-    if any("+" in r.task or (r.ok and (r.metrics.get("protocol") or {}).get("obs_noise")) for r in records):
-        links.append("robustness")
-    return links
-
-
-def write_studies(paths: Paths, plan: Plan) -> list[str]:
-    """Every study report a profile's plan calls for, written beside tables.md; returns their names (for its links)."""
-    records = collect_runs(paths, plan)
-    builders = {"sensitivity": build_sensitivity, "robustness": build_robustness}
-    names = study_links(records)
-    for name in names:
-        builders[name](records, paths.results)
-    return names
 
 
 def robustness_across(trees: list[Paths], out_dir: Path) -> list[Path]:
