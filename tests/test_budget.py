@@ -34,8 +34,9 @@ def test_the_report_names_the_first_budget_at_which_each_baseline_reaches_its_pu
                _record("hopper-medium", "bc", 0, 4000, "constant", 52.0), _record("hopper-medium", "bc", 1, 4000, "constant", 50.0)]
     written = build_budget(records, tmp_path)
     text = (tmp_path / "budget.md").read_text()
-    assert "- `last`: BC first at 4,000 steps (constant); DT first at 16,000 steps (cosine); PSSA at none of its " \
-           "measured budgets (at most 86%); no measured budget holds every baseline at its level." in text
+    assert "- `last`: BC first at 4,000 steps (constant) on hopper-medium; DT first at 16,000 steps (cosine) on " \
+           "hopper-medium; PSSA at none of its measured budgets on hopper-medium (at most 86%); no measured budget " \
+           "holds every baseline at its level." in text
     assert "| dt | cosine | 16,000 | 1 × 1 | 62.0 | 67.0 | 92% | 99% |" in text
     assert "| bc | constant | 4,000 | 1 × 2 | 51.0 | 56.0 | 95% | 81% ⚠ |" in text  # the mean over seeds, per protocol's source
     assert "CORL README (tinkoff-ai/CORL@022e449b)" in text and "AMD EPYC (AVX2; 2 cores)" in text
@@ -49,6 +50,19 @@ def test_a_level_is_left_out_where_a_rung_ran_on_a_task_without_a_published_scor
                _record("pendulum-medium", "dt", 0, 4000, "linear-warmup", 10.0)]
     build_budget(records, tmp_path)
     assert "| dt | linear-warmup | 4,000 | 2 × 1 | 38.8 | 43.8 | — | — |" in (tmp_path / "budget.md").read_text()
+
+
+def test_rungs_are_compared_on_the_tasks_they_all_ran(tmp_path):
+    # the frozen rung holds two tasks, the new one only hopper so far: both are read on hopper-medium alone
+    records = [_record("hopper-medium", "dt", 0, 4000, "linear-warmup", 33.8),
+               _record("walker2d-medium", "dt", 0, 4000, "linear-warmup", 74.0),
+               _record("hopper-medium", "dt@steps=16000", 0, 16000, "linear-warmup", 67.6)]
+    build_budget(records, tmp_path)
+    text = (tmp_path / "budget.md").read_text()
+    assert "| dt | linear-warmup | 4,000 | 1 × 1 | 33.8 | 38.8 | 50% ⚠ |" in text
+    assert "| dt | linear-warmup | 16,000 | 1 × 1 | 67.6 | 72.6 | 100% |" in text
+    assert "DT first at 16,000 steps (linear-warmup) on hopper-medium" in text
+    assert "| walker2d-medium | dt | linear-warmup | 4,000 | 1 | 74.0 |" in text  # every rung still shown by task
 
 
 def test_the_published_dt_and_pssa_scores_are_the_papers_table_1_columns():

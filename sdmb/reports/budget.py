@@ -73,21 +73,31 @@ def budget_frame(records: list[RunRecord]) -> pd.DataFrame:
     return frame.sort_values(["base_method", "schedule", "steps", "task", "seed"]) if len(frame) else frame
 
 
+def shared_tasks(frame: pd.DataFrame) -> dict[str, list[str]]:
+    """Method -> the tasks every one of its rungs ran: its rungs are compared on these only, since a level over
+    other tasks is another number (the frozen rungs hold every task, a new rung may hold one so far)."""
+    shared = {}
+    for base, part in frame.groupby("base_method"):
+        sets = [set(rung["task"]) for _, rung in part.groupby(["schedule", "steps"])]
+        shared[base] = sorted(set.intersection(*sets))
+    return shared
+
+
 def levels(frame: pd.DataFrame, published: dict[tuple[str, str], Published]) -> pd.DataFrame:
-    """Per (method, schedule, steps): the mean over the tasks it was run on and the seeds of each, and that
-    mean as a % of the published mean on the same tasks, under each protocol."""
+    """Per (method, schedule, steps): the mean over the method's shared tasks (each task's mean over its seeds),
+    and that mean as a % of the published mean on the same tasks, under each protocol."""
     rows = []
+    shared = shared_tasks(frame)
     for (base, schedule, steps), part in frame.groupby(["base_method", "schedule", "steps"], sort=True):
-        per_task = part.groupby("task")[["score_last", "score_best"]].mean()
-        tasks = [t for t in per_task.index if (base, t) in published]
-        row = {"method": base, "schedule": schedule, "steps": int(steps), "tasks": len(per_task),
-               "task_names": " ".join(per_task.index), "seeds": int(part["seed"].nunique()),
-               "train_s": float(part["train_s"].mean())}
+        tasks = shared[base]
+        per_task = part[part["task"].isin(tasks)].groupby("task")[["score_last", "score_best"]].mean()
+        row = {"method": base, "schedule": schedule, "steps": int(steps), "tasks": len(tasks),
+               "task_names": ", ".join(tasks), "seeds": int(part["seed"].nunique()), "train_s": float(part["train_s"].mean())}
+        cited = all((base, t) in published for t in tasks)
         for protocol in PROTOCOLS:
-            row[protocol] = float(per_task[f"score_{protocol}"].mean())
-            reference = [getattr(published[(base, t)], protocol) for t in tasks]
-            row[f"level_{protocol}"] = (float(100 * per_task.loc[tasks, f"score_{protocol}"].mean() / np.mean(reference))
-                                        if tasks and len(tasks) == len(per_task) else float("nan"))
+            row[protocol] = float(per_task[f"score_{protocol}"].mean()) if tasks else float("nan")
+            reference = [getattr(published[(base, t)], protocol) for t in tasks] if cited else []
+            row[f"level_{protocol}"] = float(100 * row[protocol] / np.mean(reference)) if reference else float("nan")
         rows.append(row)
     return pd.DataFrame(rows)
 
@@ -112,8 +122,9 @@ def verdict_sentences(table: pd.DataFrame) -> list[str]:
         for method in measured:
             hit = found[method]
             best = table.loc[table["method"] == method, f"level_{protocol}"].max()
-            parts.append(f"{method.upper()} first at {hit[0]:,} steps ({hit[1]})" if hit else
-                         f"{method.upper()} at none of its measured budgets (at most {best:.0f}%)")
+            on = table.loc[table["method"] == method, "task_names"].iloc[0]
+            parts.append(f"{method.upper()} first at {hit[0]:,} steps ({hit[1]}) on {on}" if hit else
+                         f"{method.upper()} at none of its measured budgets on {on} (at most {best:.0f}%)")
         reached = [found[m] for m in measured]
         whole = (f"all of {', '.join(m.upper() for m in measured)} from {max(h[0] for h in reached):,} steps"
                  if reached and all(reached) else "no measured budget holds every baseline at its level")
@@ -143,6 +154,7 @@ def build_budget(records: list[RunRecord], out_dir: Path, published: dict | None
         return written + [out_dir / "budget.md"]
     table = levels(frame, published)
     lines += ["## What it decides", "", *verdict_sentences(table), "",
+              "Each method's rungs on the tasks all of them ran (each task's mean over its seeds, then over the tasks):", "",
               "| method | schedule | steps | tasks × seeds | last | best | level last | level best | train s / run |",
               "|" + "---|" * 9]
     for row in table.itertuples():
@@ -157,8 +169,11 @@ def build_budget(records: list[RunRecord], out_dir: Path, published: dict | None
         lines.append(f"| {task} | {base} | {schedule} | {steps:,} | {len(part)} | {fmt_interval(part['score_last'])} | "
                      f"{fmt_interval(part['score_best'])} | {cited} |")
     sources = sorted({p.source for (m, _), p in published.items() if m in set(frame["base_method"])})
+    unrecorded = int((frame["cpu"].fillna("") == "").sum())
     lines += ["", "Sources: " + "; ".join(sources) + ".", "",
-              "CPUs: " + ", ".join(sorted({c for c in frame["cpu"] if c}) or ["not recorded (runs before the CPU was)"]) + ".", ""]
+              "CPUs, as the runs recorded them: " + ", ".join(sorted({c for c in frame["cpu"].fillna("") if c}) or ["none"])
+              + (f"; {unrecorded} runs made before metrics.json recorded its CPU (the frozen tree's: its README names "
+                 "the CPU kind)" if unrecorded else "") + ".", ""]
     for task in sorted(set(frame["task"])):
         stem = f"budget-{task}"
         _curve_figure(task, [r for r in kept if r.task == task], published, figures_dir, stem)

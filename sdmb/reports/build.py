@@ -57,7 +57,9 @@ def _write_csv(frame, path: Path) -> None:
         frame.to_csv(tmp, index=False, float_format="%.6g")
 
 
-STUDY_TITLES = {"sensitivity": "SDMB's settings, one at a time", "robustness": "Robustness to noise"}
+STUDY_TITLES = {"sensitivity": "SDMB's settings, one at a time", "robustness": "Robustness to noise",
+                "budget": "Each baseline against its training budget and schedule"}
+CLAIM_REPORTS = ("sensitivity", "robustness")  # studies whose runs include SDMB's; the budget ladder runs baselines only
 
 
 def _study_title(name: str, source: Mapping[str, Any] | None = None) -> str:
@@ -86,7 +88,7 @@ def claim_sources(report, paths: Paths, studies: dict[str, dict]) -> list[Source
     sources = [Source(f"{report.profile_name} profile", "tables.md", study_frame(report.records))]
     for name, source in studies.items():
         csv = paths.results / f"{name}.csv"
-        if csv.exists():
+        if csv.exists() and Path(name).name in CLAIM_REPORTS:
             sources.append(Source(f"{Path(name).parent.name or Path(name).name} study", f"{name}.md", pd.read_csv(csv),
                                   source.get("models")))
     return sources
