@@ -190,7 +190,7 @@ profiles:
     # also run with the other's. One seed first, 3 at the points that decide; ~4.3 h of a core per task (measured costs).
     base: mujoco
     tasks: [hopper-medium, walker2d-medium, halfcheetah-medium]
-    seeds: [0, 1, 2]   # seed 0 at every rung first, 1 and 2 at the rungs that decide (docs/STUDIES.md)
+    seeds: [0, 1, 2]   # the whole ladder; made seed 0 first, then 1 and 2 at the rungs that decide (docs/STUDIES.md)
     methods: [dt@schedule=cosine, dt@steps=16000, dt@steps=16000@schedule=cosine, dt@steps=50000,
               dt@steps=50000@schedule=cosine, pssa@schedule=linear-warmup, pssa@steps=16000, pssa@steps=50000,
               bc@steps=16000, bc@steps=50000]

@@ -94,6 +94,8 @@ def test_a_baseline_below_its_published_level_is_named_in_the_line():
     assert all(m.baseline_level is not None and m.baseline_level < 90 for m in found["mujoco-vs-pssa"])
     assert "below its published level" in text and "seeds per task for 80% power" in text
     assert "Holm" in text
+    assert "budget ladder" not in text  # no ladder committed: nothing to point to
+    assert "[budget ladder](studies/ladder/budget.md)" in render_claims(found, "t", "studies/ladder/budget.md")
 
 
 def test_the_first_source_that_measures_a_reading_is_the_one_shown():

@@ -103,7 +103,7 @@ def reading_defaults(report) -> dict[str, dict]:
 def build_tables(paths: Paths, plan: Plan, settings: ReportSettings, studies: Sequence[str] = ()) -> TablesOutput:
     """Aggregate every planned run of the tree into its tables, per-seed CSV, figures and manifest, as one set.
 
-    studies: the study reports written beside tables.md (sdmb/reports/sensitivity.py), which it links to.
+    studies: the study reports written beside tables.md (sdmb/reports/studies.py), which it links to.
     """
     recover_tables(paths)  # stray temporary folders of an earlier version; `staged` recovers its own set
     with staged(paths.root, TABLES, whole=[paths.views]) as staging:
@@ -117,8 +117,9 @@ def build_tables(paths: Paths, plan: Plan, settings: ReportSettings, studies: Se
         summary = write_summary(report, out.summary)
         metrics = write_method_metrics(summary, out, plan.methods)
         views = write_plot_views(report, out.views)
+        ladder = next((f"{name}.md" for name in studies if Path(name).name == "budget"), None)
         claims = write_claims(claim_sources(report, paths, sources), reading_defaults(report), report.profile_name,
-                              out.claims_md, out.claims_csv)
+                              out.claims_md, out.claims_csv, ladder)
         staged_figures = [f.path(out.figures, fmt) for f in figures for fmt in ("png", "pdf")]
         # The manifest last: it hashes the outputs above as well as the inputs, each under the path it lands at.
         written = [out.tables_md, out.tables_csv, out.runs_csv, *staged_figures, out.summary, *metrics, *views, *claims]

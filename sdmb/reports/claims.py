@@ -318,7 +318,8 @@ def claims_frame(found: dict[str, list[Measurement]]) -> pd.DataFrame:
     return pd.DataFrame(rows, columns=columns)
 
 
-def render_claims(found: dict[str, list[Measurement]], profile: str) -> str:
+def render_claims(found: dict[str, list[Measurement]], profile: str, ladder: str | None = None) -> str:
+    """The ledger; `ladder`: the budget ladder's report, named where a baseline's level is in question."""
     measured = [m for ms in found.values() for m in ms]
     names = list(dict.fromkeys(m.source for m in measured))  # the trees some line comes from, in the ledger's order
     short = {name: f"[{i + 1}]" for i, name in enumerate(names)}
@@ -336,6 +337,9 @@ def render_claims(found: dict[str, list[Measurement]], profile: str) -> str:
         "Rules: sdmb/reports/claims.py; per-line numbers: [claims.csv](claims.csv).", "",
         "Trees: " + ("; ".join(f"{short[n]} [{n}]({links[n]})" for n in names) or "none") + ".", "",
     ]
+    if ladder and any(m.baseline_level is not None and m.baseline_level < BASELINE_FLOOR for m in measured):
+        lines += [f"A ⚠ names a baseline below its published level at its tree's budget: the [budget ladder]({ladder}) "
+                  "measures each baseline's score against its training steps and schedule.", ""]
     for claim in CLAIMS:
         ms = found[claim.key]
         size = f"; claimed effect {_number(claim.claimed, claim.unit, 1)}" if claim.claimed is not None else ""
@@ -346,8 +350,9 @@ def render_claims(found: dict[str, list[Measurement]], profile: str) -> str:
     return "\n".join(lines)
 
 
-def write_claims(sources: Sequence[Source], defaults: dict[str, dict], profile: str, md: Path, csv: Path) -> list[Path]:
+def write_claims(sources: Sequence[Source], defaults: dict[str, dict], profile: str, md: Path, csv: Path,
+                 ladder: str | None = None) -> list[Path]:
     found = ledger(sources, defaults)
-    write_text(md, render_claims(found, profile))
+    write_text(md, render_claims(found, profile, ladder))
     write_text(csv, claims_frame(found).to_csv(index=False, float_format="%.6g"))
     return [md, csv]
