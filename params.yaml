@@ -159,6 +159,14 @@ profiles:
     base: mujoco
     tasks: []
 
+  mujoco16k:    # issue 40: the verdicts' profile -- mujoco's data, sizes, schedules and protocol at the budget the budget
+    # ladder chose (16,000 steps; results/studies/ladder/budget.md, docs/MUJOCO.md "The verdicts' profile"): the three
+    # medium sets and hopper-medium-replay (table 4's task), every method of the tables, 3 seeds. Built across sessions
+    # (`sdmb --profile mujoco16k resume --within HOURS`), its records committed as they land; ~16 h of two cores.
+    base: mujoco
+    tasks: [hopper-medium, walker2d-medium, halfcheetah-medium, hopper-medium-replay]
+    train: {steps: 16000, eval_every: 2000}   # the ladder's rungs: an evaluation point every 2000 steps
+
   # ---- studies (issue 11; docs/STUDIES.md has the commands and the CPU-time estimates) ----------------
   # Scale: the quick profile's CPU sizes (embed 64, 2 blocks, K 10; DT embed 64, 2 layers), 4000 steps,
   # batch 64 -- not the paper's (embed 256, 3 blocks, K 20, 100k steps).
