@@ -27,7 +27,7 @@ def test_the_ladders_rungs_are_a_baselines_budget_and_schedule_only():
 def test_the_report_names_the_first_budget_at_which_each_baseline_reaches_its_published_level(tmp_path):
     # hopper-medium: DT published 67.6, PSSA 58.3, BC 53.51 / 69.04 (CORL last / best)
     records = [_record("hopper-medium", "dt", 0, 4000, "linear-warmup", 30.0),
-               _record("hopper-medium", "dt@steps=16000", 0, 16000, "linear-warmup", 55.0),
+               _record("hopper-medium", "dt@steps=16000", 0, 16000, "linear-warmup", 57.0),  # best 62: 92%
                _record("hopper-medium", "dt@steps=16000@schedule=cosine", 0, 16000, "cosine", 62.0),  # 92%
                _record("hopper-medium", "pssa", 0, 4000, "cosine", 40.0),
                _record("hopper-medium", "pssa@steps=16000", 0, 16000, "cosine", 50.0),
@@ -38,6 +38,9 @@ def test_the_report_names_the_first_budget_at_which_each_baseline_reaches_its_pu
            "hopper-medium; PSSA at none of its measured budgets on hopper-medium (at most 86%); no measured budget " \
            "holds every baseline at its level." in text
     assert "| dt | cosine | 16,000 | 1 × 1 | 62.0 | 67.0 | 92% | 99% |" in text
+    assert "- `best`: BC at none of its measured budgets on hopper-medium (at most 81%); DT first at 16,000 steps " \
+           "(cosine, linear-warmup) on hopper-medium;" in text  # both schedules reach it at 16k under best
+    assert "- 6 of the 6 rungs have fewer than 3 seeds (bc constant 4,000, " in text and "a first look, not a level." in text
     assert "| bc | constant | 4,000 | 1 × 2 | 51.0 | 56.0 | 95% | 81% ⚠ |" in text  # the mean over seeds, per protocol's source
     assert "CORL README (tinkoff-ai/CORL@022e449b)" in text and "AMD EPYC (AVX2; 2 cores)" in text
     assert (tmp_path / "figures/budget-hopper-medium.png") in written and (tmp_path / "figures/budget-hopper-medium.png").exists()

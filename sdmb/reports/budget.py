@@ -103,11 +103,15 @@ def levels(frame: pd.DataFrame, published: dict[tuple[str, str], Published]) -> 
 
 
 def first_at_level(table: pd.DataFrame, protocol: str) -> dict[str, tuple[int, str] | None]:
-    """Method -> the fewest measured steps (and that rung's schedule) at which it reaches LEVEL, or None."""
+    """Method -> the fewest measured steps at which it reaches LEVEL, with the schedules that do there, or None."""
     found = {}
     for method in BASELINES:
         part = table[(table["method"] == method) & (table[f"level_{protocol}"] >= LEVEL)]
-        found[method] = None if part.empty else min(((int(s), sch) for s, sch in zip(part["steps"], part["schedule"])))
+        if part.empty:
+            found[method] = None
+            continue
+        steps = int(part["steps"].min())
+        found[method] = (steps, ", ".join(sorted(part.loc[part["steps"] == steps, "schedule"])))
     return found
 
 
@@ -129,6 +133,11 @@ def verdict_sentences(table: pd.DataFrame) -> list[str]:
         whole = (f"all of {', '.join(m.upper() for m in measured)} from {max(h[0] for h in reached):,} steps"
                  if reached and all(reached) else "no measured budget holds every baseline at its level")
         lines.append(f"- `{protocol}`: {'; '.join(parts)}; {whole}.")
+    few = table[table["seeds"] < 3]
+    if len(few):
+        lines.append(f"- {len(few)} of the {len(table)} rungs have fewer than 3 seeds ("
+                     + ", ".join(f"{r.method} {r.schedule} {r.steps:,}" for r in few.itertuples())
+                     + "): a first look, not a level.")
     return lines
 
 
